@@ -1,0 +1,1 @@
+//! Learned dynamics models (probabilistic ensembles). See issue 4.
