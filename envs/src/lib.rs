@@ -20,9 +20,13 @@
 use std::any::Any;
 use std::collections::BTreeMap;
 
+pub mod cartpole;
 pub mod pendulum;
+pub mod point_mass;
 
+pub use cartpole::CartPole;
 pub use pendulum::Pendulum;
+pub use point_mass::PointMass;
 
 /// Bounds of an observation or action space (observations may have infinite bounds).
 #[derive(Debug, Clone, PartialEq)]
@@ -239,9 +243,7 @@ impl Options {
     pub fn finish(self, env: &str) -> Result<(), EnvError> {
         match self.values.keys().next() {
             None => Ok(()),
-            Some(k) => Err(EnvError::Option(format!(
-                "{env} has no option {k:?}"
-            ))),
+            Some(k) => Err(EnvError::Option(format!("{env} has no option {k:?}"))),
         }
     }
 }
@@ -260,12 +262,33 @@ pub struct EnvInfo {
 
 /// All environments, in listing order.
 pub fn registry() -> &'static [EnvInfo] {
-    &[EnvInfo {
-        name: "pendulum",
-        description: "Pendulum swing-up, the dynamics and reward of gymnasium's Pendulum-v1",
-        options: "max_steps=200",
-        make: pendulum::Pendulum::from_options,
-    }]
+    &[
+        EnvInfo {
+            name: "pendulum",
+            description: "Pendulum swing-up, the dynamics and reward of gymnasium's Pendulum-v1",
+            options: "max_steps=200",
+            make: pendulum::Pendulum::from_options,
+        },
+        EnvInfo {
+            name: "cartpole",
+            description:
+                "CartPole swing-up from hanging, continuous force, PETS tip-distance reward",
+            options: "max_steps=200",
+            make: cartpole::CartPole::from_options,
+        },
+        EnvInfo {
+            name: "point_mass_1d",
+            description: "1-D double integrator with walls, reward −(p² + 0.01·u²)",
+            options: "max_steps=100,dt=0.1,arena=5,goal=0,random_start=0",
+            make: point_mass::PointMass::<1>::from_options,
+        },
+        EnvInfo {
+            name: "point_mass_2d",
+            description: "2-D double integrator with walls, reward −(‖p‖² + 0.01·‖u‖²)",
+            options: "max_steps=100,dt=0.1,arena=5,goal=0,random_start=0",
+            make: point_mass::PointMass::<2>::from_options,
+        },
+    ]
 }
 
 /// Creates an environment from `"name"` or `"name:key=value,..."`.

@@ -6,7 +6,8 @@
 //! - **Action** (1): torque in `[-2, 2]` (clipped).
 //! - **Dynamics**: g = 10, m = 1, l = 1, dt = 0.05;
 //!   θ̇' = clip(θ̇ + (3g/2l·sin θ + 3/(ml²)·u)·dt, −8, 8), θ' = θ + θ̇'·dt.
-//! - **Reward**: −(wrap(θ)² + 0.1·θ̇² + 0.001·u²), computed on the state *before* the step.
+//! - **Reward**: −(wrap(θ)² + 0.1·θ̇² + 0.001·u²), computed on the observation *before* the
+//!   step (θ = atan2 of its f32 sin/cos, so that [`Env::cost_batch`] gives exactly −reward).
 //! - **Reset**: θ ~ U(−π, π), θ̇ ~ U(−1, 1); truncated after 200 steps (option
 //!   `max_steps`). Never terminates.
 //!
@@ -61,7 +62,9 @@ impl Pendulum {
         let max_steps = o.take("max_steps", 200.0);
         o.finish("pendulum")?;
         if !(1.0..=1e9).contains(&max_steps) {
-            return Err(EnvError::Option(format!("max_steps {max_steps} out of range")));
+            return Err(EnvError::Option(format!(
+                "max_steps {max_steps} out of range"
+            )));
         }
         Ok(Box::new(Self::new(max_steps as u32)))
     }
@@ -70,6 +73,11 @@ impl Pendulum {
     fn cost(th: f64, thdot: f64, u: f64) -> f64 {
         let th = wrap_angle(th);
         th * th + 0.1 * thdot * thdot + 0.001 * u * u
+    }
+
+    /// Cost of one transition from the observation before it and the (clipped) torque.
+    fn obs_cost(o: &[f32], u: f64) -> f64 {
+        Self::cost((o[1] as f64).atan2(o[0] as f64), o[2] as f64, u)
     }
 }
 
@@ -99,8 +107,11 @@ impl Env for Pendulum {
     }
     fn step_into(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo {
         let u = (action[0] as f64).clamp(-MAX_TORQUE, MAX_TORQUE);
+        // The reward is computed from the f32 observation, exactly as `cost_batch` does.
+        let mut before = [0.0f32; 3];
+        self.observe(&mut before);
+        let reward = -Self::obs_cost(&before, u);
         let State { th, thdot, steps } = self.state;
-        let reward = -Self::cost(th, thdot, u);
         let newthdot = (thdot + (3.0 * G / (2.0 * L) * th.sin() + 3.0 / (M * L * L) * u) * DT)
             .clamp(-MAX_SPEED, MAX_SPEED);
         self.state = State {
@@ -129,7 +140,10 @@ impl Env for Pendulum {
     }
     fn set_state_from_observation(&mut self, obs: &[f32]) -> Result<(), EnvError> {
         if obs.len() != 3 {
-            return Err(EnvError::Length { expected: 3, got: obs.len() });
+            return Err(EnvError::Length {
+                expected: 3,
+                got: obs.len(),
+            });
         }
         self.state.th = (obs[1] as f64).atan2(obs[0] as f64);
         self.state.thdot = obs[2] as f64;
@@ -140,10 +154,8 @@ impl Env for Pendulum {
     }
     fn cost_batch(&self, obs: &[f32], act: &[f32], _next_obs: &[f32], out: &mut [f32]) {
         for (i, c) in out.iter_mut().enumerate() {
-            let o = &obs[i * 3..i * 3 + 3];
-            let th = (o[1] as f64).atan2(o[0] as f64);
             let u = (act[i] as f64).clamp(-MAX_TORQUE, MAX_TORQUE);
-            *c = Self::cost(th, o[2] as f64, u) as f32;
+            *c = Self::obs_cost(&obs[i * 3..i * 3 + 3], u) as f32;
         }
     }
     fn boxed_clone(&self) -> Box<dyn Env> {
@@ -160,7 +172,11 @@ mod tests {
         // Reference values computed with gymnasium's Pendulum-v1 equations by hand:
         // th = pi/4, thdot = 0.5, u = 1.0.
         let mut p = Pendulum::new(200);
-        p.state = State { th: std::f64::consts::FRAC_PI_4, thdot: 0.5, steps: 0 };
+        p.state = State {
+            th: std::f64::consts::FRAC_PI_4,
+            thdot: 0.5,
+            steps: 0,
+        };
         let r = p.step(&[1.0]);
         let th = std::f64::consts::FRAC_PI_4;
         let expected_cost = th * th + 0.1 * 0.25 + 0.001;
