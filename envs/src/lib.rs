@@ -20,13 +20,17 @@
 use std::any::Any;
 use std::collections::BTreeMap;
 
+pub mod bench;
 pub mod cartpole;
 pub mod pendulum;
+pub mod physics;
 pub mod point_mass;
+pub mod three_bridges;
 
 pub use cartpole::CartPole;
 pub use pendulum::Pendulum;
 pub use point_mass::PointMass;
+pub use three_bridges::ThreeBridges;
 
 /// Bounds of an observation or action space (observations may have infinite bounds).
 #[derive(Debug, Clone, PartialEq)]
@@ -287,6 +291,13 @@ pub fn registry() -> &'static [EnvInfo] {
             description: "2-D double integrator with walls, reward −(‖p‖² + 0.01·‖u‖²)",
             options: "max_steps=100,dt=0.1,arena=5,goal=0,random_start=0",
             make: point_mass::PointMass::<2>::from_options,
+        },
+        EnvInfo {
+            name: "three_bridges",
+            description: "ThreeBridges (thesis 5.3): point mass over three bridges above lava, \
+                          wind on the middle one (rapier3d)",
+            options: "max_steps=80,wind=1.5,normalize=1",
+            make: three_bridges::ThreeBridges::from_options,
         },
     ]
 }
