@@ -1,18 +1,52 @@
 //! Ground-truth rollout model: copies of an `envs` environment set to the observed state.
+//!
+//! **Particles.** A deterministic environment needs one particle per candidate (the default).
+//! For a noisy environment (ThreeBridges' wind, NoisyPickPlace's grip noise) set
+//! [`GroundTruthModel::with_particles`]: particle `p` of every candidate is an independent
+//! noisy copy whose noise RNG is reseeded ([`Env::reseed_noise`]) from the step's rollout seed
+//! and `p` only. All candidates of a planning step therefore see the same `P` noise
+//! realisations (common random numbers): their costs are compared on equal terms, a kept
+//! elite's cost stays valid across iterations, and the result does not depend on which
+//! worker thread ran which candidate.
+//!
+//! **Uncertainty.** The simulator has no epistemic uncertainty (`epistemic = 0`). Its
+//! aleatoric measure 𝔄_h is the spread of the particles: the sum over observation coordinates
+//! of the particle variance (ddof 0) of the predicted state at step `h + 1`. This is the
+//! trace of what RAZER's moment matching sees, and it is what the thesis' noisy-simulator
+//! experiments (NoisyPickPlace, Solo8) substitute for the ensemble's predicted variance. With
+//! one particle it is 0.
 
-use foresight_envs::Env;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use foresight_envs::{Env, Snapshot};
 use rayon::prelude::*;
 
-use super::{PlanError, RolloutModel};
+use super::{PlanError, RolloutModel, RolloutOutput, RolloutRequest};
 
 /// Rolls candidate sequences out on copies of an environment, in parallel with rayon: one
-/// copy and one start snapshot per worker chunk, restored before each candidate.
+/// copy and one start snapshot per worker chunk, restored before each particle of each
+/// candidate. Copies are pooled, so a planning step does not allocate environments.
 pub struct GroundTruthModel {
     prototype: Box<dyn Env>,
+    /// State every pooled copy is restored to before it is set from an observation, so
+    /// that nothing (step counter, noise RNG) leaks from one rollout batch to the next.
+    canonical: Snapshot,
+    particles: usize,
+    pool: Mutex<Vec<Box<dyn Env>>>,
+}
+
+impl std::fmt::Debug for GroundTruthModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GroundTruthModel")
+            .field("env", &self.prototype.name())
+            .field("particles", &self.particles)
+            .finish()
+    }
 }
 
 impl GroundTruthModel {
-    /// A model from an environment whose observation is its full state.
+    /// A model from an environment whose observation is its full state, with one particle.
     pub fn new(prototype: Box<dyn Env>) -> Result<Self, PlanError> {
         if !prototype.observation_is_state() {
             return Err(PlanError::Model(format!(
@@ -20,12 +54,49 @@ impl GroundTruthModel {
                 prototype.name()
             )));
         }
-        Ok(Self { prototype })
+        let canonical = prototype.snapshot();
+        Ok(Self {
+            prototype,
+            canonical,
+            particles: 1,
+            pool: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// Uses `particles ≥ 1` independent noisy copies per candidate (see the module docs).
+    pub fn with_particles(mut self, particles: usize) -> Self {
+        self.particles = particles.max(1);
+        self
+    }
+
+    /// The environment this model copies.
+    pub fn env(&self) -> &dyn Env {
+        self.prototype.as_ref()
+    }
+
+    fn take_env(&self) -> Box<dyn Env> {
+        let popped = self.pool.lock().map(|mut p| p.pop()).unwrap_or(None);
+        popped.unwrap_or_else(|| self.prototype.boxed_clone())
+    }
+
+    fn put_env(&self, env: Box<dyn Env>) {
+        if let Ok(mut p) = self.pool.lock() {
+            p.push(env);
+        }
     }
 }
 
 /// Candidates per rayon task.
-const CHUNK: usize = 16;
+const CHUNK: usize = 8;
+
+/// Noise seed of particle `p` for a step's rollout seed (SplitMix64 of both).
+pub(crate) fn particle_seed(seed: u64, p: usize) -> u64 {
+    let mut z = seed ^ (p as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
 
 impl RolloutModel for GroundTruthModel {
     fn obs_dim(&self) -> usize {
@@ -34,37 +105,75 @@ impl RolloutModel for GroundTruthModel {
     fn act_dim(&self) -> usize {
         self.prototype.act_dim()
     }
-    fn evaluate(
+    fn particles(&self) -> usize {
+        self.particles
+    }
+    fn rollout(
         &self,
-        obs: &[f32],
-        actions: &[f32],
-        horizon: usize,
-        costs: &mut [f32],
-    ) -> Result<(), PlanError> {
-        let a = self.act_dim();
-        let seq_len = horizon * a;
-        costs
-            .par_chunks_mut(CHUNK)
-            .zip(actions.par_chunks(CHUNK * seq_len))
-            .try_for_each(|(cost_chunk, act_chunk)| {
-                let mut env = self.prototype.boxed_clone();
-                env.set_state_from_observation(obs)
-                    .map_err(|e| PlanError::Model(e.to_string()))?;
-                let start = env.snapshot();
-                let mut next = vec![0.0f32; env.obs_dim()];
-                for (c, seq) in cost_chunk.iter_mut().zip(act_chunk.chunks(seq_len)) {
-                    env.restore(&start).map_err(|e| PlanError::Model(e.to_string()))?;
-                    let mut total = 0.0f32;
-                    for u in seq.chunks(a) {
-                        let info = env.step_into(u, &mut next);
-                        total -= info.reward;
-                        if info.terminated {
-                            break;
+        req: &RolloutRequest<'_>,
+        out: &mut RolloutOutput<'_>,
+    ) -> Result<bool, PlanError> {
+        let (d, a, h, p) = (self.obs_dim(), self.act_dim(), req.horizon, self.particles);
+        let n = req.candidates;
+        let traj = (h + 1) * d;
+        let seq = h * a;
+        req.check(d, a, p, out)?;
+        let aborted = std::sync::atomic::AtomicBool::new(false);
+        out.states[..n * p * traj]
+            .par_chunks_mut(CHUNK * p * traj)
+            .zip(req.actions[..n * seq].par_chunks(CHUNK * seq))
+            .zip(out.aleatoric[..n * h].par_chunks_mut(CHUNK * h))
+            .zip(out.epistemic[..n * h].par_chunks_mut(CHUNK * h))
+            .try_for_each(|(((states, acts), alea), epi)| -> Result<(), PlanError> {
+                let mut env = self.take_env();
+                let res = (|| {
+                    env.restore(&self.canonical)
+                        .map_err(|e| PlanError::Model(e.to_string()))?;
+                    env.set_state_from_observation(req.obs)
+                        .map_err(|e| PlanError::Model(e.to_string()))?;
+                    let start = env.snapshot();
+                    for (c, u_seq) in acts.chunks(seq).enumerate() {
+                        if let Some(t) = req.abort_at {
+                            if Instant::now() >= t {
+                                aborted.store(true, std::sync::atomic::Ordering::Relaxed);
+                                return Ok(());
+                            }
+                        }
+                        for k in 0..p {
+                            env.restore(&start)
+                                .map_err(|e| PlanError::Model(e.to_string()))?;
+                            env.reseed_noise(particle_seed(req.seed, k));
+                            let tr = &mut states[(c * p + k) * traj..(c * p + k + 1) * traj];
+                            tr[..d].copy_from_slice(req.obs);
+                            for (step, u) in u_seq.chunks(a).enumerate() {
+                                let next = &mut tr[(step + 1) * d..(step + 2) * d];
+                                env.step_into(u, next);
+                            }
+                        }
+                        // Particle spread per step.
+                        let cs = &states[c * p * traj..(c + 1) * p * traj];
+                        for step in 0..h {
+                            let mut var = 0.0f32;
+                            if p > 1 {
+                                for j in 0..d {
+                                    let off = (step + 1) * d + j;
+                                    let mean =
+                                        (0..p).map(|k| cs[k * traj + off]).sum::<f32>() / p as f32;
+                                    var += (0..p)
+                                        .map(|k| (cs[k * traj + off] - mean).powi(2))
+                                        .sum::<f32>()
+                                        / p as f32;
+                                }
+                            }
+                            alea[c * h + step] = var;
+                            epi[c * h + step] = 0.0;
                         }
                     }
-                    *c = total;
-                }
-                Ok(())
-            })
+                    Ok(())
+                })();
+                self.put_env(env);
+                res
+            })?;
+        Ok(!aborted.load(std::sync::atomic::Ordering::Relaxed))
     }
 }

@@ -4,16 +4,43 @@
 //! The daemon talks to this module through [`Planner`] only: built once per agent spec,
 //! then [`Planner::plan`] per query with the agent's current [`RolloutModel`] and the
 //! episode's [`EpisodeMemory`].
+//!
+//! - [`RolloutModel`]: batched prediction of particle trajectories and per-step
+//!   uncertainties; [`GroundTruthModel`] runs `envs` copies with rayon.
+//! - Optimizers (one loop, [`foresight_proto::PlannerKind`] picks the variant): random
+//!   shooting, CEM, CEM_MPC, CEM_PETS, iCEM (thesis Alg. 2), MPPI. See [`optimizer`].
+//! - [`budget`]: thesis Table 4.1 presets; [`noise`]: colored noise C^β; [`cost`]: task
+//!   costs, RAZER's uncertainty and safety costs, the auxiliary-cost hook.
+//!
+//! **Determinism.** All sampling happens on the calling thread from a ChaCha8 RNG seeded by
+//! [`PlanInput::seed`]; rollouts get one rollout seed per step and must make each
+//! candidate's result depend only on its actions and that seed; ranking breaks ties by
+//! index. Hence the same seed, observation and memory give the same action, whatever the
+//! thread count — unless a deadline cut iterations short, which depends on timing.
+//!
+//! **Deadlines.** With [`PlanInput::deadline`], the planner measures its time per evaluated
+//! candidate (per episode, with a planner-wide value for an episode's first step) and does not
+//! start an iteration it predicts would end after the deadline; the first iteration is shrunk
+//! to what fits. Rollouts also receive the deadline and may stop early, in which case the
+//! unfinished iteration is dropped. The reply carries the best sequence so far and the number
+//! of completed iterations.
 
+pub mod budget;
+pub mod cost;
 pub mod ground_truth;
+pub mod noise;
+pub mod optimizer;
 
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
-use foresight_proto::{AgentSpec, PlannerKind};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use foresight_proto::AgentSpec;
 
+pub use cost::{AuxiliaryCost, BoxConstraint, CandidateCost, CostFunction, SafetyMode};
 pub use ground_truth::GroundTruthModel;
+pub use noise::ColoredNoise;
+pub use optimizer::Settings;
 
 /// Errors of planning.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -26,7 +53,80 @@ pub enum PlanError {
     Model(String),
 }
 
-/// A batched dynamics model that scores candidate action sequences.
+/// A batch of candidate action sequences to roll out from one observation.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutRequest<'a> {
+    /// Start observation (`obs_dim`).
+    pub obs: &'a [f32],
+    /// `candidates × horizon × act_dim`, row-major, sequences back to back.
+    pub actions: &'a [f32],
+    /// Number of candidate sequences.
+    pub candidates: usize,
+    /// Steps per sequence.
+    pub horizon: usize,
+    /// Seed of the rollout's randomness (particle noise, member assignment). The same for
+    /// every candidate and iteration of a planning step: a candidate's result must depend
+    /// only on its actions and this seed (not on batch position or thread).
+    pub seed: u64,
+    /// The model may stop when this instant has passed and return `Ok(false)`.
+    pub abort_at: Option<Instant>,
+}
+
+impl RolloutRequest<'_> {
+    /// Checks the request and output buffers against a model's dimensions.
+    pub fn check(
+        &self,
+        obs_dim: usize,
+        act_dim: usize,
+        particles: usize,
+        out: &RolloutOutput<'_>,
+    ) -> Result<(), PlanError> {
+        let (n, h) = (self.candidates, self.horizon);
+        let bad = |what: &str| {
+            Err(PlanError::Model(format!(
+                "rollout: {what} has the wrong length"
+            )))
+        };
+        if self.obs.len() != obs_dim {
+            return bad("observation");
+        }
+        if self.actions.len() < n * h * act_dim {
+            return bad("actions");
+        }
+        if out.states.len() < n * particles * (h + 1) * obs_dim {
+            return bad("states");
+        }
+        if out.aleatoric.len() < n * h || out.epistemic.len() < n * h {
+            return bad("uncertainty buffers");
+        }
+        if let Some(r) = &out.rewards {
+            if r.len() < n * particles * h {
+                return bad("rewards");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Where a rollout writes its predictions (buffers owned by the planner's workspace).
+#[derive(Debug)]
+pub struct RolloutOutput<'a> {
+    /// `candidates × particles × (horizon + 1) × obs_dim`: each particle trajectory starts
+    /// with the start observation, followed by the predicted states.
+    pub states: &'a mut [f32],
+    /// `candidates × particles × horizon` predicted rewards, when the model has a reward
+    /// head (`Some` only if [`RolloutModel::predicts_reward`]).
+    pub rewards: Option<&'a mut [f32]>,
+    /// `candidates × horizon`: aleatoric uncertainty 𝔄_h of the state at step `h + 1`, in
+    /// variance form (thesis eq. 5.15), summed over observation coordinates.
+    pub aleatoric: &'a mut [f32],
+    /// `candidates × horizon`: epistemic uncertainty 𝔈_h (eq. 5.16), summed over
+    /// coordinates; 0 for models without an ensemble.
+    pub epistemic: &'a mut [f32],
+}
+
+/// A batched dynamics model that rolls candidate action sequences out into particle
+/// trajectories.
 pub trait RolloutModel: Send + Sync {
     /// Observation dimension.
     fn obs_dim(&self) -> usize;
@@ -36,16 +136,19 @@ pub trait RolloutModel: Send + Sync {
     fn version(&self) -> u64 {
         0
     }
-    /// Rolls out `costs.len()` action sequences, each `horizon × act_dim` (row-major,
-    /// sequences back to back in `actions`), from `obs`, and writes each sequence's total
-    /// cost into `costs`.
-    fn evaluate(
+    /// Particles per candidate sequence.
+    fn particles(&self) -> usize;
+    /// Whether [`RolloutOutput::rewards`] is filled (a learned reward head).
+    fn predicts_reward(&self) -> bool {
+        false
+    }
+    /// Rolls out `req.candidates` sequences. Returns `Ok(false)` if it stopped early at
+    /// `req.abort_at` (the outputs are then incomplete), `Ok(true)` when done.
+    fn rollout(
         &self,
-        obs: &[f32],
-        actions: &[f32],
-        horizon: usize,
-        costs: &mut [f32],
-    ) -> Result<(), PlanError>;
+        req: &RolloutRequest<'_>,
+        out: &mut RolloutOutput<'_>,
+    ) -> Result<bool, PlanError>;
 }
 
 /// What a query asks of the planner.
@@ -64,11 +167,12 @@ pub struct PlanInput<'a> {
 /// The planner's answer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanOutput {
-    /// First action of the best sequence.
+    /// Action to execute (inside the bounds).
     pub action: Vec<f32>,
     /// Iterations completed.
     pub iterations: u32,
-    /// Model cost of the best sequence.
+    /// Model cost of the best sequence evaluated (total cost, with RAZER and auxiliary
+    /// terms); 0 if no iteration completed.
     pub predicted_cost: f32,
     /// Σ √𝔄_h of the best sequence.
     pub aleatoric: f32,
@@ -76,34 +180,86 @@ pub struct PlanOutput {
     pub epistemic: f32,
 }
 
-/// Planner state carried from step to step of one episode.
-#[derive(Debug, Clone, Default)]
+/// Planner state carried from step to step of one episode: the shifted mean and the elites
+/// of the previous step (iCEM, CEM_MPC, CEM_PETS, MPPI), the preallocated workspace of the
+/// optimizer and the measured time per candidate. A new episode starts from
+/// `EpisodeMemory::default()`; dropping it is all eviction needs.
+#[derive(Debug, Default)]
 pub struct EpisodeMemory {
-    /// Best sequence of the previous step (`horizon × act_dim`), if any.
-    pub previous_best: Option<Vec<f32>>,
+    pub(crate) carry: Option<optimizer::Carry>,
+    pub(crate) ws: optimizer::Workspace,
+    /// Measured seconds per evaluated candidate, 0 before the first step.
+    pub(crate) secs_per_candidate: f64,
+    /// Steps planned in this episode.
+    pub(crate) steps: u64,
+}
+
+impl EpisodeMemory {
+    /// Steps planned with this memory.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
 }
 
 /// A configured planner for one agent.
-#[derive(Debug, Clone)]
 pub struct Planner {
-    kind: PlannerKind,
-    budget: usize,
-    horizon: usize,
-    low: Vec<f32>,
-    high: Vec<f32>,
+    settings: Settings,
+    cost: CostFunction,
+    aux: Vec<Arc<dyn AuxiliaryCost>>,
+    noise: ColoredNoise,
+    /// Planner-wide seconds per candidate (f64 bits), for an episode's first step.
+    secs_per_candidate: AtomicU64,
+}
+
+impl std::fmt::Debug for Planner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Planner")
+            .field("settings", &self.settings)
+            .field("cost", &self.cost)
+            .field("aux", &self.aux.len())
+            .finish()
+    }
 }
 
 impl Planner {
-    /// Builds the planner of a resolved spec.
+    /// Builds the planner of a resolved spec (dimensions and bounds filled in).
     pub fn new(spec: &AgentSpec) -> Result<Self, PlanError> {
-        let p = &spec.planner;
-        Ok(Self {
-            kind: p.kind,
-            budget: p.budget as usize,
-            horizon: p.horizon as usize,
-            low: spec.action_low.clone(),
-            high: spec.action_high.clone(),
-        })
+        let settings = Settings::from_spec(spec)?;
+        let cost = CostFunction::from_spec(spec)?;
+        Ok(Self::with_cost(settings, cost))
+    }
+
+    /// A planner from explicit settings and cost.
+    pub fn with_cost(settings: Settings, cost: CostFunction) -> Self {
+        let noise = ColoredNoise::new(settings.horizon, settings.beta);
+        Self {
+            settings,
+            cost,
+            aux: Vec::new(),
+            noise,
+            secs_per_candidate: AtomicU64::new(0f64.to_bits()),
+        }
+    }
+
+    /// Adds an auxiliary cost with the adaptive weight of thesis eq. 4.6–4.7.
+    pub fn add_auxiliary(&mut self, aux: Arc<dyn AuxiliaryCost>) {
+        self.aux.push(aux);
+    }
+
+    /// Switches the safety term between RAZER's probabilistic constraint and the fixed
+    /// per-particle penalty baseline.
+    pub fn set_safety_mode(&mut self, mode: SafetyMode) {
+        self.cost.set_safety_mode(mode);
+    }
+
+    /// The optimizer settings in effect (iterations and population resolved from the budget).
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// The cost function.
+    pub fn cost(&self) -> &CostFunction {
+        &self.cost
     }
 
     /// Plans one step.
@@ -113,33 +269,49 @@ impl Planner {
         input: &PlanInput<'_>,
         memory: &mut EpisodeMemory,
     ) -> Result<PlanOutput, PlanError> {
-        let _ = self.kind;
-        let (h, a) = (self.horizon, self.low.len());
-        let mut rng = ChaCha8Rng::seed_from_u64(input.seed);
-        let n = self.budget;
-        let mut actions = vec![0.0f32; n * h * a];
-        for (j, x) in actions.iter_mut().enumerate() {
-            let d = j % a;
-            *x = rng.random_range(self.low[d]..=self.high[d]);
+        let s = &self.settings;
+        if model.obs_dim() != s.obs_dim || model.act_dim() != s.act_dim {
+            return Err(PlanError::Model(format!(
+                "model has dimensions {}/{}, the planner {}/{}",
+                model.obs_dim(),
+                model.act_dim(),
+                s.obs_dim,
+                s.act_dim
+            )));
         }
-        // Keep the previous plan, shifted by one step, as the first candidate.
-        if let Some(prev) = &memory.previous_best {
-            actions[..(h - 1) * a].copy_from_slice(&prev[a..]);
+        if input.observation.len() != s.obs_dim {
+            return Err(PlanError::Model(format!(
+                "observation has {} values, expected {}",
+                input.observation.len(),
+                s.obs_dim
+            )));
         }
-        let mut costs = vec![0.0f32; n];
-        model.evaluate(input.observation, &actions, h, &mut costs)?;
-        let best = (0..n)
-            .min_by(|&i, &j| costs[i].total_cmp(&costs[j]))
-            .expect("budget is at least 1");
-        let seq = actions[best * h * a..(best + 1) * h * a].to_vec();
-        let out = PlanOutput {
-            action: seq[..a].to_vec(),
-            iterations: 1,
-            predicted_cost: costs[best],
-            aleatoric: 0.0,
-            epistemic: 0.0,
-        };
-        memory.previous_best = Some(seq);
+        if let Some(n) = self.cost.needs_goal() {
+            if input.goal.is_none_or(|g| g.len() < n) {
+                return Err(PlanError::Unsupported(format!(
+                    "the cost needs a goal with {n} values in the query"
+                )));
+            }
+        }
+        if self.cost.needs_reward() && !model.predicts_reward() {
+            return Err(PlanError::Unsupported(
+                "the cost is the learned reward but the model has no reward head".into(),
+            ));
+        }
+        if memory.secs_per_candidate <= 0.0 {
+            memory.secs_per_candidate =
+                f64::from_bits(self.secs_per_candidate.load(Ordering::Relaxed));
+        }
+        let out = optimizer::optimize(self, &self.aux, model, input, memory)?;
+        if memory.secs_per_candidate > 0.0 {
+            self.secs_per_candidate
+                .store(memory.secs_per_candidate.to_bits(), Ordering::Relaxed);
+        }
+        memory.steps += 1;
         Ok(out)
+    }
+
+    pub(crate) fn noise(&self) -> &ColoredNoise {
+        &self.noise
     }
 }
