@@ -22,12 +22,14 @@ use std::collections::BTreeMap;
 
 pub mod bench;
 pub mod cartpole;
+pub mod noisy_pick_place;
 pub mod pendulum;
 pub mod physics;
 pub mod point_mass;
 pub mod three_bridges;
 
 pub use cartpole::CartPole;
+pub use noisy_pick_place::NoisyPickPlace;
 pub use pendulum::Pendulum;
 pub use point_mass::PointMass;
 pub use three_bridges::ThreeBridges;
@@ -298,6 +300,14 @@ pub fn registry() -> &'static [EnvInfo] {
                           wind on the middle one (rapier3d)",
             options: "max_steps=80,wind=1.5,normalize=1",
             make: three_bridges::ThreeBridges::from_options,
+        },
+        EnvInfo {
+            name: "noisy_pick_place",
+            description: "Noisy Fetch Pick&Place analogue (thesis 5.3): Cartesian gripper, cube, \
+                          in-air target, grip noise, fragile-box safety region (rapier3d)",
+            options: "max_steps=50,noise=1.0,noise_line=0.2,jitter=0,box_x=0,box_y=0,box_z=0.06,\
+                      box_hx=0.1,box_hy=0.03,box_hz=0.06",
+            make: noisy_pick_place::NoisyPickPlace::from_options,
         },
     ]
 }
