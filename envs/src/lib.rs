@@ -27,12 +27,14 @@ pub mod pendulum;
 pub mod physics;
 pub mod point_mass;
 pub mod three_bridges;
+pub mod warehouse;
 
 pub use cartpole::CartPole;
 pub use noisy_pick_place::NoisyPickPlace;
 pub use pendulum::Pendulum;
 pub use point_mass::PointMass;
 pub use three_bridges::ThreeBridges;
+pub use warehouse::Warehouse;
 
 /// Bounds of an observation or action space (observations may have infinite bounds).
 #[derive(Debug, Clone, PartialEq)]
@@ -308,6 +310,13 @@ pub fn registry() -> &'static [EnvInfo] {
             options: "max_steps=50,noise=1.0,noise_line=0.2,jitter=0,box_x=0,box_y=0,box_z=0.06,\
                       box_hx=0.1,box_hy=0.03,box_hz=0.06",
             make: noisy_pick_place::NoisyPickPlace::from_options,
+        },
+        EnvInfo {
+            name: "warehouse",
+            description: "Warehouse (thesis 3.3): robot, forklift, anvil, cone (bolted in half \
+                          the trials), drone; 16-D, five (x, y) task spaces (analytic)",
+            options: "max_steps=1600,task=2,goal_x=0,goal_y=0",
+            make: warehouse::Warehouse::from_options,
         },
     ]
 }

@@ -1,0 +1,446 @@
+//! Warehouse (thesis 3.3, eq. 3.20–3.23, Table B.1): the CWYC environment, analytic and fast.
+//!
+//! A 20 × 20 arena (`[−10, 10]²`) with a robot the agent drives and four objects:
+//!
+//! | task | entity | behaviour |
+//! | --- | --- | --- |
+//! | 0 | robot | 2-D double integrator with friction, driven by forces `(F_x, F_y)` |
+//! | 1 | forklift | picked up when the robot comes within 0.5 of it; then moves with the robot |
+//! | 2 | anvil | picked up only while the robot holds the forklift and the forklift comes within 0.5 of it; then moves with the robot |
+//! | 3 | cone | bolted to the floor (never moves) in a random half of the trials; otherwise picked up like the forklift |
+//! | 4 | drone | random walk (0.2 · U(−1, 1)² per step), never controllable |
+//!
+//! Held objects keep their offset to the robot: each step they move by the robot's
+//! displacement (clamped to the arena). Possession lasts until the end of the trial. Objects
+//! are not obstacles.
+//!
+//! - **Observation / state** (16, eq. 3.21): `[o⁰, o¹, o², o³, o⁴, ẋ, ẏ, p¹, p², p³, p⁴]` with
+//!   `oᵀ = (x, y)` of robot, forklift, anvil, cone, drone (dims `2T, 2T+1`), the robot's
+//!   velocity (dims 10, 11) and the possession indicators (dims 12–15, 0 or 1; `p⁴` is always 0).
+//!   The state is kept as exactly these 16 `f32`, so `o = s` (eq. 3.20) holds literally.
+//!   Hidden noise-process state: whether the cone is bolted and the drone's RNG; on
+//!   [`Env::set_state_from_observation`] both stay as they are, except that `p³ = 1` implies an
+//!   unbolted cone.
+//! - **Action** (2, eq. 3.22): `(F_x, F_y) ∈ [−1, 1]²` (clipped).
+//! - **Dynamics**: period 0.1; `v' = v + 0.1·(2·F − v)` (friction 1 s⁻¹, top speed 2 per
+//!   axis), `x' = clip(x + 0.1·v')` into the arena (the velocity component into a wall is
+//!   zeroed).
+//! - **Reward** (eq. 3.23 for one task, on the next observation): `−‖oᵀ' − g‖²` for the task
+//!   `T` = option `task` (default 2, the anvil) and the goal `g = (goal_x, goal_y)` (default
+//!   `(0, 0)`). CWYC computes its own per-task rewards from [`Env::task_spaces`]; a goal is
+//!   reached when `‖oᵀ − g‖ ≤ δ = 1.0` ([`DELTA`], Table B.1), see [`Warehouse::success`].
+//!   Never terminates; truncated after `T_max = 1600` steps (option `max_steps`).
+//! - **Reset**: the robot starts at rest in the middle; forklift, anvil, cone and drone are
+//!   placed uniformly in `[−9, 9]²`, at least 2 from the robot and from each other; the cone is
+//!   bolted with probability 1/2.
+//!
+//! Differences from the thesis: an analytic simulator instead of MuJoCo, with our own
+//! constants (grab radius, forces, friction, drone flight); the thesis gives only the arena
+//! size, `T_max`, δ and the interaction rules.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::{snapshot_as, Env, EnvError, Options, Snapshot, Space, StepInfo, TaskSpace};
+
+/// Observation dimension.
+pub const OBS_DIM: usize = 16;
+/// Goal-reaching threshold δ (Table B.1).
+pub const DELTA: f32 = 1.0;
+/// Half of the arena's side.
+pub const HALF_ARENA: f32 = 10.0;
+/// Distance at which the robot (or the held forklift) picks an object up.
+pub const GRAB: f32 = 0.5;
+const DT: f32 = 0.1;
+const FORCE: f32 = 2.0;
+const FRICTION: f32 = 1.0;
+const DRONE_STEP: f32 = 0.2;
+/// Task names in task order.
+pub const TASKS: [&str; 5] = ["robot", "forklift", "anvil", "cone", "drone"];
+/// Index of the velocity in the observation.
+pub const VEL: usize = 10;
+/// Index of `p¹` in the observation (`p^i` is at `POSSESS + i − 1`).
+pub const POSSESS: usize = 12;
+
+#[derive(Debug, Clone, PartialEq)]
+struct State {
+    s: [f32; OBS_DIM],
+    bolted: bool,
+    rng: ChaCha8Rng,
+    steps: u32,
+}
+
+/// The Warehouse environment (see the module docs).
+#[derive(Debug, Clone)]
+pub struct Warehouse {
+    st: State,
+    max_steps: u32,
+    task: usize,
+    goal: [f32; 2],
+    obs_space: Space,
+    act_space: Space,
+}
+
+fn dist2(a: &[f32], b: &[f32]) -> f32 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)
+}
+
+impl Warehouse {
+    /// A warehouse whose reward is task `task` (0–4) with goal `goal`.
+    pub fn new(max_steps: u32, task: usize, goal: [f32; 2]) -> Self {
+        assert!(task < 5, "task {task} out of range");
+        let h = HALF_ARENA;
+        let mut low = vec![-h; 10];
+        low.extend([-FORCE / FRICTION, -FORCE / FRICTION, 0.0, 0.0, 0.0, 0.0]);
+        let mut high = vec![h; 10];
+        high.extend([FORCE / FRICTION, FORCE / FRICTION, 1.0, 1.0, 1.0, 1.0]);
+        let mut w = Self {
+            st: State {
+                s: [0.0; OBS_DIM],
+                bolted: false,
+                rng: ChaCha8Rng::seed_from_u64(0),
+                steps: 0,
+            },
+            max_steps,
+            task,
+            goal,
+            obs_space: Space::new(low, high),
+            act_space: Space::new(vec![-1.0; 2], vec![1.0; 2]),
+        };
+        w.reset(0);
+        w
+    }
+
+    /// Registry constructor; options `max_steps=1600`, `task=2`, `goal_x=0`, `goal_y=0`.
+    pub fn from_options(mut o: Options) -> Result<Box<dyn Env>, EnvError> {
+        let max_steps = o.take("max_steps", 1600.0);
+        let task = o.take("task", 2.0);
+        let gx = o.take("goal_x", 0.0);
+        let gy = o.take("goal_y", 0.0);
+        o.finish("warehouse")?;
+        if !(1.0..=1e9).contains(&max_steps) {
+            return Err(EnvError::Option(format!(
+                "max_steps {max_steps} out of range"
+            )));
+        }
+        if !(0.0..=4.0).contains(&task) || task.fract() != 0.0 {
+            return Err(EnvError::Option(format!("task {task} must be 0..=4")));
+        }
+        let h = HALF_ARENA as f64;
+        if !(-h..=h).contains(&gx) || !(-h..=h).contains(&gy) {
+            return Err(EnvError::Option("goal must lie in the arena".into()));
+        }
+        Ok(Box::new(Self::new(
+            max_steps as u32,
+            task as usize,
+            [gx as f32, gy as f32],
+        )))
+    }
+
+    /// Whether the cone is bolted to the floor in this trial.
+    pub fn cone_bolted(&self) -> bool {
+        self.st.bolted
+    }
+
+    /// Whether task `task`'s entity is within δ of `goal` in `obs` (eq. 3.19).
+    pub fn success(obs: &[f32], task: usize, goal: [f32; 2]) -> bool {
+        dist2(&obs[2 * task..2 * task + 2], &goal) <= DELTA * DELTA
+    }
+
+    fn cost(&self, next: &[f32]) -> f32 {
+        dist2(&next[2 * self.task..2 * self.task + 2], &self.goal)
+    }
+}
+
+impl Env for Warehouse {
+    fn name(&self) -> &str {
+        "warehouse"
+    }
+    fn observation_space(&self) -> &Space {
+        &self.obs_space
+    }
+    fn action_space(&self) -> &Space {
+        &self.act_space
+    }
+    fn max_episode_steps(&self) -> u32 {
+        self.max_steps
+    }
+    fn reset(&mut self, seed: u64) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut s = [0.0f32; OBS_DIM];
+        for obj in 1..5 {
+            loop {
+                let p = [rng.random_range(-9.0..9.0), rng.random_range(-9.0..9.0)];
+                if (0..obj).all(|o| dist2(&p, &s[2 * o..2 * o + 2]) >= 4.0) {
+                    s[2 * obj..2 * obj + 2].copy_from_slice(&p);
+                    break;
+                }
+            }
+        }
+        let bolted = rng.random_bool(0.5);
+        self.st = State {
+            s,
+            bolted,
+            rng,
+            steps: 0,
+        };
+        s.to_vec()
+    }
+    fn step_into(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo {
+        let h = HALF_ARENA;
+        let st = &mut self.st;
+        let s = &mut st.s;
+        let old = [s[0], s[1]];
+        for k in 0..2 {
+            let f = FORCE * action[k].clamp(-1.0, 1.0);
+            let mut v = s[VEL + k] + DT * (f - FRICTION * s[VEL + k]);
+            let mut x = s[k] + DT * v;
+            if x > h || x < -h {
+                x = x.clamp(-h, h);
+                v = 0.0;
+            }
+            s[k] = x;
+            s[VEL + k] = v;
+        }
+        let delta = [s[0] - old[0], s[1] - old[1]];
+        // Held objects move with the robot.
+        for obj in 1..4 {
+            if s[POSSESS + obj - 1] == 1.0 {
+                for k in 0..2 {
+                    s[2 * obj + k] = (s[2 * obj + k] + delta[k]).clamp(-h, h);
+                }
+            }
+        }
+        // Pick-ups (after the move).
+        let g2 = GRAB * GRAB;
+        let robot = [s[0], s[1]];
+        if s[POSSESS] == 0.0 && dist2(&robot, &s[2..4]) <= g2 {
+            s[POSSESS] = 1.0;
+        }
+        if s[POSSESS] == 1.0 && s[POSSESS + 1] == 0.0 && dist2(&s[2..4], &s[4..6]) <= g2 {
+            s[POSSESS + 1] = 1.0;
+        }
+        if !st.bolted && s[POSSESS + 2] == 0.0 && dist2(&robot, &s[6..8]) <= g2 {
+            s[POSSESS + 2] = 1.0;
+        }
+        // The drone flies on its own.
+        let (dx, dy): (f32, f32) = (
+            st.rng.random_range(-1.0..1.0),
+            st.rng.random_range(-1.0..1.0),
+        );
+        s[8] = (s[8] + DRONE_STEP * dx).clamp(-h, h);
+        s[9] = (s[9] + DRONE_STEP * dy).clamp(-h, h);
+        st.steps += 1;
+        obs.copy_from_slice(s);
+        StepInfo {
+            reward: -self.cost(obs),
+            terminated: false,
+            truncated: self.st.steps >= self.max_steps,
+        }
+    }
+    fn observe(&self, obs: &mut [f32]) {
+        obs.copy_from_slice(&self.st.s);
+    }
+    fn snapshot(&self) -> Snapshot {
+        Box::new(self.st.clone())
+    }
+    fn restore(&mut self, snapshot: &Snapshot) -> Result<(), EnvError> {
+        self.st.clone_from(snapshot_as::<State>(snapshot)?);
+        Ok(())
+    }
+    fn set_state_from_observation(&mut self, obs: &[f32]) -> Result<(), EnvError> {
+        if obs.len() != OBS_DIM {
+            return Err(EnvError::Length {
+                expected: OBS_DIM,
+                got: obs.len(),
+            });
+        }
+        let s = &mut self.st.s;
+        s.copy_from_slice(obs);
+        for x in &mut s[..10] {
+            *x = x.clamp(-HALF_ARENA, HALF_ARENA);
+        }
+        for p in &mut s[POSSESS..] {
+            *p = if *p >= 0.5 { 1.0 } else { 0.0 };
+        }
+        s[POSSESS + 3] = 0.0;
+        if s[POSSESS + 2] == 1.0 {
+            self.st.bolted = false;
+        }
+        Ok(())
+    }
+    fn observation_is_state(&self) -> bool {
+        true
+    }
+    fn reseed_noise(&mut self, seed: u64) {
+        self.st.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+    fn cost_batch(&self, _obs: &[f32], _act: &[f32], next_obs: &[f32], out: &mut [f32]) {
+        for (i, c) in out.iter_mut().enumerate() {
+            *c = self.cost(&next_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+        }
+    }
+    fn task_spaces(&self) -> Vec<TaskSpace> {
+        TASKS
+            .iter()
+            .enumerate()
+            .map(|(t, n)| TaskSpace {
+                name: n.to_string(),
+                dims: vec![2 * t, 2 * t + 1],
+            })
+            .collect()
+    }
+    fn boxed_clone(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// PD force towards `target` for the robot.
+    fn towards(o: &[f32], target: [f32; 2]) -> [f32; 2] {
+        std::array::from_fn(|k| (2.0 * (target[k] - o[k]) - 1.0 * o[VEL + k]).clamp(-1.0, 1.0))
+    }
+
+    fn drive(env: &mut Warehouse, o: &mut Vec<f32>, target: impl Fn(&[f32]) -> [f32; 2], n: usize) {
+        let mut next = vec![0.0; OBS_DIM];
+        for _ in 0..n {
+            let a = towards(o, target(o));
+            let anvil_before = [o[4], o[5]];
+            let held_forklift = o[POSSESS] == 1.0;
+            env.step_into(&a, &mut next);
+            if !held_forklift {
+                assert_eq!(
+                    [next[4], next[5]],
+                    anvil_before,
+                    "anvil moved without forklift"
+                );
+            }
+            o.copy_from_slice(&next);
+        }
+    }
+
+    #[test]
+    fn anvil_moves_only_with_the_forklift() {
+        let mut moved_with_forklift = 0;
+        for seed in 0..20 {
+            let mut env = Warehouse::new(1600, 2, [0.0, 0.0]);
+            let mut o = env.reset(seed);
+            let anvil0 = [o[4], o[5]];
+            // Drive onto the anvil without the forklift (may pick up the forklift on the way
+            // only if it happens to lie there; `drive` checks the rule every step).
+            drive(&mut env, &mut o, |o| [o[4], o[5]], 150);
+            if o[POSSESS] == 0.0 {
+                assert_eq!([o[4], o[5]], anvil0);
+                assert_eq!(o[POSSESS + 1], 0.0);
+            }
+            // Fetch the forklift, then the anvil, then bring it to the middle.
+            drive(&mut env, &mut o, |o| [o[2], o[3]], 150);
+            assert_eq!(o[POSSESS], 1.0, "seed {seed}: forklift not picked up");
+            drive(
+                &mut env,
+                &mut o,
+                |o| {
+                    // Steer so that the forklift (held at an offset) reaches the anvil.
+                    [o[4] - (o[2] - o[0]), o[5] - (o[3] - o[1])]
+                },
+                200,
+            );
+            assert_eq!(o[POSSESS + 1], 1.0, "seed {seed}: anvil not picked up");
+            drive(&mut env, &mut o, |o| [-(o[4] - o[0]), -(o[5] - o[1])], 200);
+            assert!(Warehouse::success(&o, 2, [0.0, 0.0]), "seed {seed}: {o:?}");
+            moved_with_forklift += 1;
+        }
+        assert_eq!(moved_with_forklift, 20);
+        // Random actions: the anvil stays unless the forklift is held.
+        for seed in 0..20 {
+            let mut env = Warehouse::new(1600, 2, [0.0, 0.0]);
+            let mut o = env.reset(100 + seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut next = vec![0.0; OBS_DIM];
+            for _ in 0..1600 {
+                let a = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+                env.step_into(&a, &mut next);
+                if o[POSSESS] == 0.0 {
+                    assert_eq!([next[4], next[5]], [o[4], o[5]]);
+                }
+                o.copy_from_slice(&next);
+            }
+        }
+    }
+
+    #[test]
+    fn drone_never_responds_to_actions_and_is_never_held() {
+        let mut a = Warehouse::new(1600, 4, [0.0, 0.0]);
+        let mut b = a.clone();
+        let mut oa = a.reset(5);
+        let mut ob = b.reset(5);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut moved = 0.0f32;
+        for _ in 0..1600 {
+            let ua = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+            // b chases the drone.
+            let ub = towards(&ob, [ob[8], ob[9]]);
+            let prev = [oa[8], oa[9]];
+            a.step_into(&ua, &mut oa);
+            b.step_into(&ub, &mut ob);
+            assert_eq!(
+                [oa[8], oa[9]],
+                [ob[8], ob[9]],
+                "drone depends on the actions"
+            );
+            assert_eq!(ob[POSSESS + 3], 0.0);
+            moved += (oa[8] - prev[0]).abs() + (oa[9] - prev[1]).abs();
+        }
+        assert!(moved > 10.0, "the drone must fly");
+    }
+
+    #[test]
+    fn cone_is_bolted_in_about_half_of_the_resets_and_then_never_moves() {
+        let mut env = Warehouse::new(1600, 3, [0.0, 0.0]);
+        let bolted = (0..1000u64)
+            .filter(|&s| {
+                env.reset(s);
+                env.cone_bolted()
+            })
+            .count();
+        assert!((400..=600).contains(&bolted), "bolted in {bolted} of 1000");
+        let (mut saw_bolted, mut saw_free) = (false, false);
+        for seed in 0..10 {
+            let mut o = env.reset(seed);
+            let cone0 = [o[6], o[7]];
+            drive(&mut env, &mut o, |o| [o[6], o[7]], 150);
+            drive(&mut env, &mut o, |_| [0.0, 0.0], 150);
+            if env.cone_bolted() {
+                saw_bolted = true;
+                assert_eq!([o[6], o[7]], cone0, "bolted cone moved");
+                assert_eq!(o[POSSESS + 2], 0.0);
+            } else {
+                saw_free = true;
+                assert_eq!(o[POSSESS + 2], 1.0);
+                assert!(
+                    dist2(&o[6..8], &[0.0, 0.0]) < 1.0,
+                    "free cone not carried: {o:?}"
+                );
+            }
+        }
+        assert!(saw_bolted && saw_free);
+    }
+
+    #[test]
+    fn robot_is_a_damped_double_integrator_in_the_arena() {
+        let mut env = Warehouse::new(1600, 0, [0.0, 0.0]);
+        let mut o = env.reset(0);
+        assert_eq!(&o[0..2], &[0.0, 0.0]);
+        env.step_into(&[1.0, 0.0], &mut o);
+        assert!((o[VEL] - 0.2).abs() < 1e-6 && (o[0] - 0.02).abs() < 1e-6);
+        for _ in 0..1000 {
+            env.step_into(&[1.0, -1.0], &mut o);
+        }
+        assert_eq!((o[0], o[1]), (HALF_ARENA, -HALF_ARENA));
+        assert_eq!(env.task_spaces().len(), 5);
+        assert_eq!(env.task_spaces()[3].dims, vec![6, 7]);
+    }
+}
