@@ -26,6 +26,7 @@ pub mod noisy_pick_place;
 pub mod pendulum;
 pub mod physics;
 pub mod point_mass;
+pub mod reacher;
 pub mod three_bridges;
 pub mod warehouse;
 
@@ -33,6 +34,7 @@ pub use cartpole::CartPole;
 pub use noisy_pick_place::NoisyPickPlace;
 pub use pendulum::Pendulum;
 pub use point_mass::PointMass;
+pub use reacher::Reacher;
 pub use three_bridges::ThreeBridges;
 pub use warehouse::Warehouse;
 
@@ -295,6 +297,12 @@ pub fn registry() -> &'static [EnvInfo] {
             description: "2-D double integrator with walls, reward −(‖p‖² + 0.01·‖u‖²)",
             options: "max_steps=100,dt=0.1,arena=5,goal=0,random_start=0",
             make: point_mass::PointMass::<2>::from_options,
+        },
+        EnvInfo {
+            name: "reacher",
+            description: "Reacher-2D: two-link planar arm reaching a random target",
+            options: "max_steps=50",
+            make: reacher::Reacher::from_options,
         },
         EnvInfo {
             name: "three_bridges",
