@@ -1,1 +1,104 @@
-//! Learned dynamics models (probabilistic ensembles). See issue 4.
+//! Learned dynamics models: probabilistic ensembles (PETS / PETSUS, thesis 5.2.2–5.2.5)
+//! with separated aleatoric and epistemic uncertainty, evaluated at GEMM speed.
+//!
+//! Everything here is pure computation (rayon for parallelism) except
+//! [`checkpoint`], which reads and writes files.
+//!
+//! # Model
+//!
+//! An [`Ensemble`] holds `E` members (default 5 × 4 hidden layers × 200 SiLU, from
+//! [`foresight_proto::EnsembleSpec`]). Member `k` maps the normalised `[obs, act]` to the
+//! mean and raw log-variance of a diagonal Gaussian over the normalised
+//! `[next_obs − obs, reward?]`; the log-variance is soft-clamped,
+//! `lv = max − softplus(max − lv); lv = min + softplus(lv − min)`, with `min_logvar` /
+//! `max_logvar` of the spec **in normalised target units** (the target is divided by its
+//! training standard deviation, so the bounds do not depend on the scale of each state
+//! coordinate). All predictions leave the model in data units.
+//!
+//! # For the planner
+//!
+//! ```ignore
+//! use foresight_server::model::{Ensemble, RolloutRequest, RolloutWorkspace};
+//! let mut ws = RolloutWorkspace::default();          // one per planning thread, reused
+//! let req = RolloutRequest {
+//!     start_obs: &obs,                                // obs_dim
+//!     actions: &actions,                              // n_seq × horizon × act_dim
+//!     n_seq, horizon, particles: 20,
+//!     propagation: Propagation::Ts1,                  // or TsInf, Expectation
+//!     uncertainty: true,                              // run the PETSUS mean path
+//!     seed,
+//! };
+//! model.rollout(&req, &mut ws, |step| {
+//!     // step.h; step.states / step.next_states: n_seq × P × obs_dim (particle j of
+//!     // sequence s is row s·P + j); step.reward: Option<n_seq × P>;
+//!     // step.uncertainty: Option<StepUncertainty> with per-sequence
+//!     // aleatoric_var / epistemic_var (eq. 5.15/5.16), aleatoric_entropy /
+//!     // epistemic_entropy (eq. 5.13/5.14), and the mean-path states.
+//! })?;
+//! ```
+//!
+//! [`Ensemble::rollout`] evaluates each planning step as one batched, parallel pass over
+//! all particles of all sequences plus the mean path (`n_seq × E` extra rows), and does
+//! not allocate once the workspace has grown. It is `&self`: share the model as
+//! `Arc<Ensemble>` between query threads, each with its own [`RolloutWorkspace`].
+//! Rollouts are deterministic for a given `seed` (independent of the thread count).
+//!
+//! # For the trainer
+//!
+//! ```ignore
+//! let mut next = (*current).clone();                  // never train the published model
+//! let report = next.fit(&Transitions { obs, act, next_obs, reward: None },
+//!                       &TrainConfig { seed, ..TrainConfig::from_spec(&spec) })?;
+//! next.set_version(current.version() + 1);
+//! checkpoint::save(&next, &dir)?;                     // atomic
+//! slot.store(Arc::new(next));
+//! ```
+//!
+//! [`Ensemble::fit`] recomputes the normaliser from its training split, holds out
+//! `validation_fraction` for early stopping, and trains each member on its own
+//! bootstrap resample with AdamW. One-step predictions: [`Ensemble::predict`] /
+//! [`Ensemble::predict_into`] → [`MemberPredictions`] (per-member means and variances,
+//! plus [`MemberPredictions::aleatoric_var`] and [`MemberPredictions::epistemic_var`]).
+//!
+//! # Checkpoints
+//!
+//! [`checkpoint::save`] / [`checkpoint::load`]: a directory with `model.safetensors`
+//! (weights and normaliser) and `model.json` (architecture, version); see [`checkpoint`]
+//! for the tensor names. Loading gives bit-identical predictions.
+//!
+//! # Benchmark
+//!
+//! [`bench::run`] measures this machine's sgemm peak and the ensemble forward pass,
+//! rollout and training speed, returning a serialisable [`bench::Report`].
+
+pub mod bench;
+pub mod checkpoint;
+pub mod ensemble;
+pub mod kernel;
+pub mod rollout;
+
+pub use ensemble::{
+    Ensemble, MemberPredictions, Normalizer, TrainConfig, TrainReport, Transitions,
+};
+pub use kernel::BatchWorkspace;
+pub use rollout::{RolloutRequest, RolloutStep, RolloutWorkspace, StepUncertainty, Trajectories};
+
+/// Errors of the model layer.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// A slice has the wrong length for the model's dimensions.
+    #[error("shape: {0}")]
+    Shape(String),
+    /// The spec cannot be built.
+    #[error("config: {0}")]
+    Config(String),
+    /// The training data is unusable (too few rows, NaN/Inf).
+    #[error("data: {0}")]
+    Data(String),
+    /// A checkpoint is missing, malformed or does not match.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    /// An I/O error while reading or writing a checkpoint.
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+}

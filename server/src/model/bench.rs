@@ -1,0 +1,354 @@
+//! Speed of the ensemble kernel on this machine (`foresight bench model`).
+//!
+//! [`run`] first measures the single-precision GEMM peak the kernel can reach here
+//! (`matrixmultiply::sgemm` on a 1500×200×200 problem, rows split over all rayon threads,
+//! each call single-threaded — exactly how the ensemble uses it), then times the ensemble
+//! forward pass on `rows_per_member` rows per member and reports its GFLOP/s and the ratio
+//! to that peak, a planning rollout, and one training epoch.
+
+use std::time::Instant;
+
+use foresight_proto::{EnsembleSpec, Propagation};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::kernel::{run_batched, BatchWorkspace};
+use super::{
+    Ensemble, MemberPredictions, RolloutRequest, RolloutWorkspace, TrainConfig, Transitions,
+};
+
+/// What to measure. Defaults: HalfCheetah sizes (obs 18, act 6), 5 × 4 × 200 SiLU,
+/// 1500 rows per member, rollout 75 sequences × 20 particles × 10 steps with the mean path,
+/// one epoch on 10 000 transitions at batch 256.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct BenchOptions {
+    /// Observation dimension.
+    pub obs_dim: usize,
+    /// Action dimension.
+    pub act_dim: usize,
+    /// Ensemble members.
+    pub members: u32,
+    /// Hidden layers.
+    pub hidden_layers: u32,
+    /// Hidden width.
+    pub hidden_width: u32,
+    /// Rows per member of the forward benchmark.
+    pub rows_per_member: usize,
+    /// Rollout: sequences.
+    pub rollout_sequences: usize,
+    /// Rollout: particles per sequence.
+    pub rollout_particles: usize,
+    /// Rollout: horizon.
+    pub rollout_horizon: usize,
+    /// Transitions of the training epoch.
+    pub train_transitions: usize,
+    /// Minibatch size of the training epoch.
+    pub batch_size: usize,
+    /// Minimum measuring time per row, seconds (at least 3 repetitions).
+    pub min_seconds: f64,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            obs_dim: 18,
+            act_dim: 6,
+            members: 5,
+            hidden_layers: 4,
+            hidden_width: 200,
+            rows_per_member: 1500,
+            rollout_sequences: 75,
+            rollout_particles: 20,
+            rollout_horizon: 10,
+            train_transitions: 10_000,
+            batch_size: 256,
+            min_seconds: 1.0,
+        }
+    }
+}
+
+/// One measured operation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BenchRow {
+    /// What was measured.
+    pub name: String,
+    /// Achieved GFLOP/s (from the fastest repetition), counting 2 FLOPs per multiply-add
+    /// of the matrix products only.
+    pub gflops: Option<f64>,
+    /// `gflops` over the measured sgemm peak.
+    pub ratio_to_peak: Option<f64>,
+    /// Single-member network evaluations (rows) per second.
+    pub evals_per_s: Option<f64>,
+    /// Fastest repetition, milliseconds.
+    pub best_ms: f64,
+    /// Median repetition, milliseconds.
+    pub median_ms: f64,
+    /// Repetitions timed.
+    pub repetitions: usize,
+}
+
+/// Result of [`run`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Rayon threads used.
+    pub threads: usize,
+    /// Measured sgemm peak (all threads), GFLOP/s.
+    pub peak_gflops: f64,
+    /// The options measured.
+    pub options: BenchOptions,
+    /// Measurements, peak first.
+    pub rows: Vec<BenchRow>,
+}
+
+fn time<F: FnMut()>(min_seconds: f64, mut f: F) -> (f64, f64, usize) {
+    f(); // warm-up
+    let mut t = Vec::new();
+    let start = Instant::now();
+    while t.len() < 3 || start.elapsed().as_secs_f64() < min_seconds {
+        let s = Instant::now();
+        f();
+        t.push(s.elapsed().as_secs_f64());
+        if t.len() >= 10_000 {
+            break;
+        }
+    }
+    t.sort_by(f64::total_cmp);
+    (t[0], t[t.len() / 2], t.len())
+}
+
+fn row(
+    name: String,
+    flops: Option<f64>,
+    evals: Option<f64>,
+    peak: Option<f64>,
+    (best, median, reps): (f64, f64, usize),
+) -> BenchRow {
+    let gflops = flops.map(|f| f / best / 1e9);
+    BenchRow {
+        name,
+        gflops,
+        ratio_to_peak: gflops.zip(peak).map(|(g, p)| g / p),
+        evals_per_s: evals.map(|e| e / best),
+        best_ms: best * 1e3,
+        median_ms: median * 1e3,
+        repetitions: reps,
+    }
+}
+
+fn sgemm_rows(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    // SAFETY: a is m×k, b is k×n, c is m×n, all row-major contiguous (checked by callers'
+    // slice lengths below).
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            k as isize,
+            1,
+            b.as_ptr(),
+            n as isize,
+            1,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+/// Runs the benchmark (takes a few seconds per row with the default `min_seconds`).
+pub fn run(opts: &BenchOptions) -> Report {
+    let threads = rayon::current_num_threads();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut rows = Vec::new();
+
+    // 1. sgemm peak: 1500×200×200.
+    let (m, k, n) = (1500usize, 200usize, 200usize);
+    let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut c = vec![0.0f32; m * n];
+    let flops = 2.0 * (m * k * n) as f64;
+    let per = m.div_ceil(threads);
+    let t_all = time(opts.min_seconds, || {
+        c.par_chunks_mut(per * n)
+            .zip(a.par_chunks(per * k))
+            .for_each(|(c, a)| sgemm_rows(a.len() / k, k, n, a, &b, c));
+    });
+    let peak = flops / t_all.0 / 1e9;
+    rows.push(row(
+        format!("sgemm peak {m}x{k}x{n} ({threads} threads)"),
+        Some(flops),
+        None,
+        Some(peak),
+        t_all,
+    ));
+    let t_one = time(opts.min_seconds, || sgemm_rows(m, k, n, &a, &b, &mut c));
+    rows.push(row(
+        format!("sgemm {m}x{k}x{n} (1 thread)"),
+        Some(flops),
+        None,
+        Some(peak),
+        t_one,
+    ));
+
+    // 2. Ensemble forward.
+    let spec = EnsembleSpec {
+        members: opts.members,
+        hidden_layers: opts.hidden_layers,
+        hidden_width: opts.hidden_width,
+        ..Default::default()
+    };
+    let (od, ad) = (opts.obs_dim, opts.act_dim);
+    let model = Ensemble::new(&spec, od, ad, 3).expect("valid bench spec");
+    let e = model.members();
+    let r = opts.rows_per_member;
+    let ind = od + ad;
+    let x: Vec<f32> = (0..r * ind).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let macs = model.macs_per_row() as f64;
+    let fwd_flops = 2.0 * macs * (r * e) as f64;
+    let mut ws = BatchWorkspace::default();
+    ws.reserve(model.networks(), r);
+    let counts = vec![r; e];
+    let t = time(opts.min_seconds, || {
+        run_batched(
+            model.networks(),
+            &counts,
+            &mut ws,
+            |_, r0, inp| inp.copy_from_slice(&x[r0 * ind..r0 * ind + inp.len()]),
+            |_, _, _| {},
+        )
+    });
+    rows.push(row(
+        format!(
+            "ensemble forward {}x{}x{} {:?}, {r} rows/member",
+            e, opts.hidden_layers, opts.hidden_width, spec.activation
+        ),
+        Some(fwd_flops),
+        Some((r * e) as f64),
+        Some(peak),
+        t,
+    ));
+
+    // 3. One-step prediction (normalisation and decoding included).
+    let obs: Vec<f32> = (0..r * od).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let act: Vec<f32> = (0..r * ad).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut pred = MemberPredictions::default();
+    let t = time(opts.min_seconds, || {
+        model
+            .predict_into(&obs, &act, &mut ws, &mut pred)
+            .expect("shapes match")
+    });
+    rows.push(row(
+        format!("ensemble predict, {r} rows x {e} members"),
+        Some(fwd_flops),
+        Some((r * e) as f64),
+        Some(peak),
+        t,
+    ));
+
+    // 4. Planning rollout with TS1 and the mean path.
+    let (ns, p, hz) = (
+        opts.rollout_sequences,
+        opts.rollout_particles,
+        opts.rollout_horizon,
+    );
+    let actions: Vec<f32> = (0..ns * hz * ad)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let start = &obs[..od];
+    let mut rws = RolloutWorkspace::default();
+    let req = RolloutRequest {
+        start_obs: start,
+        actions: &actions,
+        n_seq: ns,
+        horizon: hz,
+        particles: p,
+        propagation: Propagation::Ts1,
+        uncertainty: true,
+        seed: 9,
+    };
+    let mut sink = 0.0f32;
+    let t = time(opts.min_seconds, || {
+        model
+            .rollout(&req, &mut rws, |s| sink += s.next_states[0])
+            .expect("shapes match")
+    });
+    let evals = ((ns * p + ns * e) * hz) as f64;
+    rows.push(row(
+        format!("rollout TS1+mean path, {ns} seq x {p} particles x {hz} steps"),
+        Some(2.0 * macs * evals),
+        Some(evals),
+        Some(peak),
+        t,
+    ));
+
+    // 5. One training epoch.
+    let nt = opts.train_transitions;
+    let tobs: Vec<f32> = (0..nt * od).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let tact: Vec<f32> = (0..nt * ad).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let tnext: Vec<f32> = tobs
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| v + 0.1 * (v * 3.0).sin() + 0.05 * tact[(i / od) * ad + i % ad])
+        .collect();
+    let data = Transitions {
+        obs: &tobs,
+        act: &tact,
+        next_obs: &tnext,
+        reward: None,
+    };
+    let cfg = TrainConfig {
+        max_epochs: 1,
+        batch_size: opts.batch_size,
+        validation_fraction: 0.0,
+        ..TrainConfig::from_spec(&spec)
+    };
+    let mut tm = model.clone();
+    let t = time(opts.min_seconds.min(0.1), || {
+        tm.fit(&data, &cfg).expect("valid data");
+    });
+    // Forward plus the two gradient products per layer.
+    rows.push(row(
+        format!("train epoch, {nt} transitions, batch {}", opts.batch_size),
+        Some(6.0 * macs * (nt * e) as f64),
+        Some((nt * e) as f64),
+        Some(peak),
+        t,
+    ));
+    std::hint::black_box(sink);
+    Report {
+        threads,
+        peak_gflops: peak,
+        options: opts.clone(),
+        rows,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_runs_small() {
+        let opts = BenchOptions {
+            hidden_width: 32,
+            rows_per_member: 100,
+            rollout_sequences: 4,
+            rollout_horizon: 3,
+            train_transitions: 300,
+            min_seconds: 0.0,
+            ..Default::default()
+        };
+        let r = run(&opts);
+        assert_eq!(r.rows.len(), 6);
+        assert!(r.peak_gflops > 0.0);
+        assert!(r.rows.iter().all(|x| x.best_ms > 0.0));
+        serde_json::to_string(&r).unwrap();
+    }
+}

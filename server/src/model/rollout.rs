@@ -1,0 +1,445 @@
+//! Batched multi-step rollouts for planning: TS1, TSinf, expectation and the PETSUS mean
+//! path with the aleatoric / epistemic uncertainties of thesis eq. 5.13–5.16.
+
+use foresight_proto::Propagation;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::ensemble::Ensemble;
+use super::kernel::{run_batched, BatchWorkspace};
+use super::ModelError;
+
+/// `0.5·ln(2πe)`: entropy of a unit Gaussian, per dimension.
+const HALF_LN_2PI_E: f32 = 1.418_938_5;
+/// Variance floor of the entropy form of the epistemic uncertainty.
+pub const ENTROPY_VAR_FLOOR: f32 = 1e-8;
+
+/// A batch of candidate action sequences to roll out from one start observation.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutRequest<'a> {
+    /// Start observation, `obs_dim`.
+    pub start_obs: &'a [f32],
+    /// Actions, `n_seq × horizon × act_dim`, row-major (sequences back to back).
+    pub actions: &'a [f32],
+    /// Number of candidate sequences.
+    pub n_seq: usize,
+    /// Steps per sequence.
+    pub horizon: usize,
+    /// Particles per sequence `P` (≥ 1).
+    pub particles: usize,
+    /// How particles move through the members.
+    pub propagation: Propagation,
+    /// Also run the PETSUS mean path and report [`StepUncertainty`] per step.
+    pub uncertainty: bool,
+    /// Seed of member assignment and sampling noise; equal seeds give equal rollouts.
+    pub seed: u64,
+}
+
+/// Uncertainties of one planning step, one value per sequence, computed on the PETSUS
+/// mean path (member `k` propagates its own mean `μᵏ`, members in fixed order) and summed
+/// over the observation dimensions (the reward is excluded). Variances are population
+/// variances over the `E` members.
+#[derive(Debug, Clone, Copy)]
+pub struct StepUncertainty<'a> {
+    /// 𝔄_h, eq. 5.15: `Σ_d (1/E) Σ_k Σᵏ_d`.
+    pub aleatoric_var: &'a [f32],
+    /// 𝔈_h, eq. 5.16: `Σ_d Var_k[μᵏ_d] + Var_k[Σᵏ_d]`.
+    pub epistemic_var: &'a [f32],
+    /// 𝔄_h, eq. 5.13: mean over members of the differential entropy of `N(μᵏ, Σᵏ)`,
+    /// `(1/E) Σ_k Σ_d ½ ln(2πe Σᵏ_d)`.
+    pub aleatoric_entropy: &'a [f32],
+    /// 𝔈_h, eq. 5.14: entropy of the members' Gaussian parameters, as the entropy of a
+    /// diagonal Gaussian fitted to them:
+    /// `Σ_d ½ ln(2πe (Var_k[μᵏ_d] + ε)) + ½ ln(2πe (Var_k[Σᵏ_d] + ε))`, ε =
+    /// [`ENTROPY_VAR_FLOOR`].
+    pub epistemic_entropy: &'a [f32],
+    /// Mean-path states after the step, `n_seq × E × obs_dim`.
+    pub mean_path: &'a [f32],
+    /// Their predicted variances `Σᵏ`, `n_seq × E × target_dim` (the observation
+    /// dimensions, then the reward's if the ensemble has a reward head).
+    pub mean_path_var: &'a [f32],
+}
+
+/// What the rollout hands to the callback after each step `h`. Particle `j` of sequence
+/// `s` is row `s·P + j` of `states` / `next_states`.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutStep<'a> {
+    /// Step index, `0..horizon`.
+    pub h: usize,
+    /// Sequences.
+    pub n_seq: usize,
+    /// Particles per sequence.
+    pub particles: usize,
+    /// Observation dimension.
+    pub obs_dim: usize,
+    /// Particle states before the step, `n_seq × P × obs_dim` (the start observation,
+    /// repeated, for `h = 0`).
+    pub states: &'a [f32],
+    /// Particle states after applying action `h`, `n_seq × P × obs_dim`.
+    pub next_states: &'a [f32],
+    /// Predicted rewards of the step, `n_seq × P`, if the ensemble has a reward head
+    /// (sampled like the states).
+    pub reward: Option<&'a [f32]>,
+    /// Mean-path uncertainties, if requested.
+    pub uncertainty: Option<StepUncertainty<'a>>,
+}
+
+/// Reusable rollout buffers: create one per planning thread and pass it to every
+/// [`Ensemble::rollout`]. Grows to the largest request seen, then never allocates again.
+#[derive(Debug, Clone, Default)]
+pub struct RolloutWorkspace {
+    batch: BatchWorkspace,
+    cur: Vec<f32>,
+    next: Vec<f32>,
+    reward: Vec<f32>,
+    mean_cur: Vec<f32>,
+    mean_next: Vec<f32>,
+    mean_var: Vec<f32>,
+    mean_reward: Vec<f32>,
+    rows: Vec<u32>,
+    counts: Vec<usize>,
+    perm: Vec<u32>,
+    unc: Vec<f32>,
+    cap: usize,
+}
+
+fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// SplitMix64 finaliser, to derive independent stream seeds.
+#[inline]
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl Ensemble {
+    /// Rolls out `n_seq` action sequences with `P` particles each and calls `on_step` once
+    /// per step with the particle states before and after it (and, if requested, the
+    /// mean-path uncertainties), so that a planner can accumulate costs without storing
+    /// the whole trajectory tensor.
+    ///
+    /// Propagation (thesis 5.2.3):
+    /// - [`Propagation::Ts1`]: at every step each sequence's particles are randomly
+    ///   permuted and dealt to the members (particle `j` goes to member `π(j) mod E`), then
+    ///   each particle samples `s' = s + μᵏ + √Σᵏ·ε`.
+    /// - [`Propagation::TsInf`]: particle `j` stays with member `j mod E`; sampled likewise.
+    /// - [`Propagation::Expectation`]: particle `j` follows the mean path of member
+    ///   `j mod E` (no sampling).
+    ///
+    /// All per-step work is batched into one parallel ensemble evaluation (particles and
+    /// mean-path rows together). Does not allocate once `ws` has grown to the request.
+    pub fn rollout<F>(
+        &self,
+        req: &RolloutRequest<'_>,
+        ws: &mut RolloutWorkspace,
+        mut on_step: F,
+    ) -> Result<(), ModelError>
+    where
+        F: FnMut(&RolloutStep<'_>),
+    {
+        let (od, ad, dim, e) = (
+            self.obs_dim,
+            self.act_dim,
+            self.target_dim(),
+            self.members(),
+        );
+        let (ns, hz, p) = (req.n_seq, req.horizon, req.particles);
+        if req.start_obs.len() != od {
+            return Err(ModelError::Shape(format!(
+                "start_obs has {} values, want {od}",
+                req.start_obs.len()
+            )));
+        }
+        if req.actions.len() != ns * hz * ad {
+            return Err(ModelError::Shape(format!(
+                "actions has {} values, want n_seq {ns} × horizon {hz} × act_dim {ad}",
+                req.actions.len()
+            )));
+        }
+        if p == 0 {
+            return Err(ModelError::Shape("particles must be at least 1".into()));
+        }
+        if ns == 0 || hz == 0 {
+            return Ok(());
+        }
+        let expectation = req.propagation == Propagation::Expectation;
+        let sample = !expectation;
+        let mean_path = req.uncertainty || expectation;
+        let n = ns * p;
+
+        // Sizes and buffers.
+        let per_seq = if sample { p.div_ceil(e) } else { 0 };
+        let cap = ns * per_seq + if mean_path { ns } else { 0 };
+        ws.batch.reserve(&self.members, cap);
+        let cap = ws.batch.capacity();
+        if ws.rows.len() < e * cap {
+            ws.rows.resize(e * cap, 0);
+        }
+        ws.cap = cap;
+        ws.counts.resize(e, 0);
+        if ws.perm.len() < p {
+            ws.perm.resize(p, 0);
+        }
+        grow(&mut ws.cur, n * od);
+        grow(&mut ws.next, n * od);
+        grow(&mut ws.reward, n);
+        grow(&mut ws.mean_cur, ns * e * od);
+        grow(&mut ws.mean_next, ns * e * od);
+        grow(&mut ws.mean_var, ns * e * dim);
+        grow(&mut ws.mean_reward, ns * e);
+        grow(&mut ws.unc, 4 * ns);
+        for i in 0..n {
+            ws.cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
+        }
+        for i in 0..ns * e {
+            ws.mean_cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
+        }
+
+        let dec = self.decoder();
+        let ind = od + ad;
+        let has_reward = self.predicts_reward();
+        for h in 0..hz {
+            // 1. Deal particles (and mean-path rows) to members.
+            let RolloutWorkspace {
+                batch,
+                cur,
+                next,
+                reward,
+                mean_cur,
+                mean_next,
+                mean_var,
+                mean_reward,
+                rows,
+                counts,
+                perm,
+                unc,
+                ..
+            } = &mut *ws;
+            counts.iter_mut().for_each(|c| *c = 0);
+            if sample {
+                let mut rng = ChaCha8Rng::seed_from_u64(mix(req.seed ^ mix(h as u64)));
+                let perm = &mut perm[..p];
+                for s in 0..ns {
+                    if req.propagation == Propagation::Ts1 {
+                        for (j, v) in perm.iter_mut().enumerate() {
+                            *v = j as u32;
+                        }
+                        for j in (1..p).rev() {
+                            let i = rng.random_range(0..=j);
+                            perm.swap(i, j);
+                        }
+                    }
+                    for j in 0..p {
+                        let slot = if req.propagation == Propagation::Ts1 {
+                            perm[j] as usize
+                        } else {
+                            j
+                        };
+                        let k = slot % e;
+                        rows[k * cap + counts[k]] = (s * p + j) as u32;
+                        counts[k] += 1;
+                    }
+                }
+            }
+            if mean_path {
+                for k in 0..e {
+                    for s in 0..ns {
+                        rows[k * cap + counts[k]] = (n + s) as u32;
+                        counts[k] += 1;
+                    }
+                }
+            }
+
+            // 2. One parallel ensemble evaluation; sampling inside the tasks.
+            let (rows_r, cur_r, mean_cur_r) = (&*rows, &*cur, &*mean_cur);
+            let state_of = |k: usize, idx: usize| -> (&[f32], usize) {
+                if idx < n {
+                    (&cur_r[idx * od..(idx + 1) * od], idx / p)
+                } else {
+                    let s = idx - n;
+                    (&mean_cur_r[(s * e + k) * od..(s * e + k + 1) * od], s)
+                }
+            };
+            run_batched(
+                &self.members,
+                &counts[..],
+                batch,
+                |k, r0, inp| {
+                    for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
+                        let idx = rows_r[k * cap + r0 + j] as usize;
+                        let (st, s) = state_of(k, idx);
+                        let a = &req.actions[(s * hz + h) * ad..(s * hz + h + 1) * ad];
+                        self.normalize_input(st, a, row);
+                    }
+                },
+                |k, r0, o| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(mix(
+                        req.seed ^ mix((h as u64) << 40 ^ (k as u64) << 32 ^ r0 as u64)
+                    ));
+                    for (j, row) in o.chunks_exact_mut(2 * dim).enumerate() {
+                        dec.decode_in_place(row);
+                        let idx = rows_r[k * cap + r0 + j] as usize;
+                        let (st, _) = state_of(k, idx);
+                        if idx < n && sample {
+                            for d in 0..dim {
+                                let eps: f32 = rng.sample(StandardNormal);
+                                let base = if d < od { st[d] } else { 0.0 };
+                                row[d] = base + row[d] + row[dim + d].sqrt() * eps;
+                            }
+                        } else {
+                            for d in 0..od {
+                                row[d] += st[d];
+                            }
+                        }
+                    }
+                },
+            );
+
+            // 3. Scatter back to particle order.
+            for k in 0..e {
+                let out = batch.output(&self.members, k);
+                for r in 0..counts[k] {
+                    let idx = rows[k * cap + r] as usize;
+                    let o = &out[r * 2 * dim..(r + 1) * 2 * dim];
+                    if idx < n {
+                        next[idx * od..(idx + 1) * od].copy_from_slice(&o[..od]);
+                        if has_reward {
+                            reward[idx] = o[od];
+                        }
+                    } else {
+                        let m = (idx - n) * e + k;
+                        mean_next[m * od..(m + 1) * od].copy_from_slice(&o[..od]);
+                        mean_var[m * dim..(m + 1) * dim].copy_from_slice(&o[dim..]);
+                        if has_reward {
+                            mean_reward[m] = o[od];
+                        }
+                    }
+                }
+            }
+            if expectation {
+                for s in 0..ns {
+                    for j in 0..p {
+                        let (i, m) = (s * p + j, s * e + j % e);
+                        next[i * od..(i + 1) * od]
+                            .copy_from_slice(&mean_next[m * od..(m + 1) * od]);
+                        if has_reward {
+                            reward[i] = mean_reward[m];
+                        }
+                    }
+                }
+            }
+
+            // 4. Uncertainties of the mean path.
+            if req.uncertainty {
+                let ef = e as f32;
+                let (ale_v, rest) = unc.split_at_mut(ns);
+                let (epi_v, rest) = rest.split_at_mut(ns);
+                let (ale_h, epi_h) = rest.split_at_mut(ns);
+                for s in 0..ns {
+                    let (mut av, mut ev, mut ah, mut eh) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+                    for d in 0..od {
+                        let (mut m1, mut v1, mut v2, mut lv) = (0.0f32, 0.0, 0.0, 0.0);
+                        for k in 0..e {
+                            let mu = mean_next[(s * e + k) * od + d];
+                            let var = mean_var[(s * e + k) * dim + d];
+                            m1 += mu;
+                            v1 += var;
+                            v2 += var * var;
+                            lv += var.ln();
+                        }
+                        let (m1, v1) = (m1 / ef, v1 / ef);
+                        // Two-pass variance of the means for accuracy at large offsets.
+                        let mut vm = 0.0f32;
+                        for k in 0..e {
+                            let mu = mean_next[(s * e + k) * od + d] - m1;
+                            vm += mu * mu;
+                        }
+                        let vm = vm / ef;
+                        let vv = (v2 / ef - v1 * v1).max(0.0);
+                        av += v1;
+                        ev += vm + vv;
+                        ah += HALF_LN_2PI_E + 0.5 * lv / ef;
+                        eh += 2.0 * HALF_LN_2PI_E
+                            + 0.5 * (vm + ENTROPY_VAR_FLOOR).ln()
+                            + 0.5 * (vv + ENTROPY_VAR_FLOOR).ln();
+                    }
+                    ale_v[s] = av;
+                    epi_v[s] = ev;
+                    ale_h[s] = ah;
+                    epi_h[s] = eh;
+                }
+            }
+
+            // 5. Report and advance.
+            let unc_view = req.uncertainty.then(|| StepUncertainty {
+                aleatoric_var: &unc[..ns],
+                epistemic_var: &unc[ns..2 * ns],
+                aleatoric_entropy: &unc[2 * ns..3 * ns],
+                epistemic_entropy: &unc[3 * ns..4 * ns],
+                mean_path: &mean_next[..ns * e * od],
+                mean_path_var: &mean_var[..ns * e * dim],
+            });
+            let step = RolloutStep {
+                h,
+                n_seq: ns,
+                particles: p,
+                obs_dim: od,
+                states: &cur[..n * od],
+                next_states: &next[..n * od],
+                reward: has_reward.then(|| &reward[..n]),
+                uncertainty: unc_view,
+            };
+            on_step(&step);
+            std::mem::swap(cur, next);
+            std::mem::swap(mean_cur, mean_next);
+        }
+        Ok(())
+    }
+
+    /// [`Ensemble::rollout`] that stores everything (for tests and diagnostics):
+    /// allocates.
+    pub fn rollout_collect(&self, req: &RolloutRequest<'_>) -> Result<Trajectories, ModelError> {
+        let mut ws = RolloutWorkspace::default();
+        let mut t = Trajectories::default();
+        self.rollout(req, &mut ws, |st| {
+            t.states.extend_from_slice(st.next_states);
+            if let Some(r) = st.reward {
+                t.reward.extend_from_slice(r);
+            }
+            if let Some(u) = st.uncertainty {
+                t.aleatoric_var.extend_from_slice(u.aleatoric_var);
+                t.epistemic_var.extend_from_slice(u.epistemic_var);
+                t.aleatoric_entropy.extend_from_slice(u.aleatoric_entropy);
+                t.epistemic_entropy.extend_from_slice(u.epistemic_entropy);
+                t.mean_path.extend_from_slice(u.mean_path);
+            }
+        })?;
+        Ok(t)
+    }
+}
+
+/// Everything a rollout produced, step-major. Empty vectors for what was not computed.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Trajectories {
+    /// `[horizon, n_seq, P, obs_dim]` particle states after each step.
+    pub states: Vec<f32>,
+    /// `[horizon, n_seq, P]` predicted rewards.
+    pub reward: Vec<f32>,
+    /// `[horizon, n_seq]` eq. 5.15.
+    pub aleatoric_var: Vec<f32>,
+    /// `[horizon, n_seq]` eq. 5.16.
+    pub epistemic_var: Vec<f32>,
+    /// `[horizon, n_seq]` eq. 5.13.
+    pub aleatoric_entropy: Vec<f32>,
+    /// `[horizon, n_seq]` eq. 5.14.
+    pub epistemic_entropy: Vec<f32>,
+    /// `[horizon, n_seq, E, obs_dim]` mean-path states.
+    pub mean_path: Vec<f32>,
+}
