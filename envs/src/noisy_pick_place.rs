@@ -3,10 +3,11 @@
 //!
 //! ## Scene
 //!
-//! A table (top at z = 0, x ∈ [−0.5, 0.5], y ∈ [−0.5, 0.5]); a 5 cm cube (0.1 kg, friction
-//! 1) starting at `(0, −0.25, 0.025)`; a fixed in-air target at `(0, 0.25, 0.15)` on the far
-//! side; the end-effector starts open at `(0, −0.1, 0.15)`. Start and target are fixed, as in
-//! the thesis (option `jitter` adds a uniform x/y jitter of that size to the cube's start).
+//! A table (top at z = 0, x ∈ [−0.5, 0.5], y ∈ [−0.5, 0.5]); a 5 cm cube of 0.1 kg with
+//! friction 1 starting at `(0, −0.25, 0.025)`; a fixed in-air target at `(0, 0.25, 0.15)` on
+//! the far side; the end-effector starts open at `(0, −0.1, 0.15)`. Start and target are
+//! fixed, as in the thesis (option `jitter` adds a uniform x/y jitter of that size to the
+//! cube's start).
 //!
 //! ## End-effector and grasp rule
 //!
@@ -234,7 +235,7 @@ impl NoisyPickPlace {
         if !(0.0..=0.2).contains(&cfg.jitter) {
             return Err(EnvError::Option("jitter must be in [0, 0.2]".into()));
         }
-        if cfg.box_half.iter().any(|&h| !(h >= 0.0))
+        if cfg.box_half.iter().any(|&h| h.is_nan() || h < 0.0)
             || cfg.box_center.iter().any(|c| !c.is_finite())
         {
             return Err(EnvError::Option("box half extents must be >= 0".into()));

@@ -147,8 +147,8 @@ impl<const D: usize> Env for PointMass<D> {
     }
     fn step_into(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo {
         let s = &mut self.state;
-        for d in 0..D {
-            let u = action[d].clamp(-1.0, 1.0) as f64;
+        for (d, &a) in action.iter().enumerate().take(D) {
+            let u = a.clamp(-1.0, 1.0) as f64;
             s.v[d] += self.dt * u;
             s.p[d] += self.dt * s.v[d];
             if s.p[d].abs() > self.arena {

@@ -304,7 +304,7 @@ mod tests {
         std::array::from_fn(|k| (2.0 * (target[k] - o[k]) - 1.0 * o[VEL + k]).clamp(-1.0, 1.0))
     }
 
-    fn drive(env: &mut Warehouse, o: &mut Vec<f32>, target: impl Fn(&[f32]) -> [f32; 2], n: usize) {
+    fn drive(env: &mut Warehouse, o: &mut [f32], target: impl Fn(&[f32]) -> [f32; 2], n: usize) {
         let mut next = vec![0.0; OBS_DIM];
         for _ in 0..n {
             let a = towards(o, target(o));
