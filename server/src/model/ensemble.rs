@@ -95,8 +95,9 @@ pub struct TrainConfig {
     pub weight_decay: f32,
     /// Fraction of the data held out for validation and early stopping (0 disables both).
     pub validation_fraction: f32,
-    /// Stop when no member improved its validation MSE by more than 1 % for this many
-    /// epochs; each member is then restored to its best epoch.
+    /// Stop when no member improved its validation NLL (by more than
+    /// `max(1e-3, 0.5 %)`) for this many epochs; each member is then restored to the
+    /// weights of its best validation NLL.
     pub patience: usize,
     /// Each member trains on its own bootstrap resample (with replacement) of the training
     /// split; otherwise on the split itself. Either way in its own shuffled order.
@@ -145,7 +146,10 @@ pub struct TrainReport {
     pub train_nll: Vec<f32>,
     /// Validation MSE of the normalised target, averaged over members, of each epoch.
     pub validation_mse: Vec<f32>,
-    /// Each member's best validation MSE (the weights kept).
+    /// Validation Gaussian NLL per row, summed over members, of each epoch (the early
+    /// stopping criterion).
+    pub validation_nll: Vec<f32>,
+    /// Each member's validation MSE at its best-NLL epoch (the weights kept).
     pub best_validation_mse: Vec<f32>,
     /// Whether early stopping ended training before `max_epochs`.
     pub stopped_early: bool,
@@ -582,6 +586,7 @@ impl Ensemble {
                     rng: mrng,
                     loss: 0.0,
                     best_mse: f32::INFINITY,
+                    best_nll: f32::INFINITY,
                     best: None,
                 }
             })
@@ -593,6 +598,7 @@ impl Ensemble {
             validation_rows: val_idx.len(),
             train_nll: vec![],
             validation_mse: vec![],
+            validation_nll: vec![],
             best_validation_mse: vec![],
             stopped_early: false,
         };
@@ -641,17 +647,23 @@ impl Ensemble {
             if val_idx.is_empty() {
                 continue;
             }
-            let mse = self.validation_mse(&x, &y, &val_idx, &mut ws);
+            let scores = self.validation_scores(&x, &y, &val_idx, &mut ws);
             report
                 .validation_mse
-                .push(mse.iter().sum::<f32>() / e as f32);
+                .push(scores.iter().map(|s| s.0).sum::<f32>() / e as f32);
+            report
+                .validation_nll
+                .push(scores.iter().map(|s| s.1).sum::<f32>());
             let mut improved = false;
             for (k, st) in states.iter_mut().enumerate() {
-                if mse[k] < st.best_mse * 0.99 || !st.best_mse.is_finite() {
+                let (mse, nll) = scores[k];
+                let margin = 1e-3f32.max(0.005 * st.best_nll.abs());
+                if !st.best_nll.is_finite() || nll < st.best_nll - margin {
                     improved = true;
                 }
-                if mse[k] < st.best_mse {
-                    st.best_mse = mse[k];
+                if nll < st.best_nll {
+                    st.best_nll = nll;
+                    st.best_mse = mse;
                     st.best = Some(self.members[k].clone());
                 }
             }
@@ -674,14 +686,14 @@ impl Ensemble {
         Ok(report)
     }
 
-    /// Per-member MSE of the predicted normalised mean on rows `idx` of `x`/`y`.
-    fn validation_mse(
+    /// Per-member `(MSE, NLL)` of the normalised prediction on rows `idx` of `x`/`y`.
+    fn validation_scores(
         &self,
         x: &[f32],
         y: &[f32],
         idx: &[usize],
         ws: &mut BatchWorkspace,
-    ) -> Vec<f32> {
+    ) -> Vec<(f32, f32)> {
         let ind = self.obs_dim + self.act_dim;
         let dim = self.target_dim();
         let e = self.members();
@@ -700,17 +712,20 @@ impl Ensemble {
             },
             |_, _, _| {},
         );
+        let dec = self.decoder();
         (0..e)
             .map(|k| {
                 let o = ws.output(&self.members, k);
-                let mut s = 0.0f64;
+                let (mut se, mut nll) = (0.0f64, 0.0f64);
                 for (j, &r) in idx.iter().enumerate() {
                     for d in 0..dim {
                         let err = o[j * 2 * dim + d] - y[r * dim + d];
-                        s += (err * err) as f64;
+                        let lv = dec.clamp_logvar(o[j * 2 * dim + dim + d]);
+                        se += (err * err) as f64;
+                        nll += 0.5 * (err * err * exp_approx(-lv) + lv) as f64;
                     }
                 }
-                (s / (n * dim) as f64) as f32
+                ((se / (n * dim) as f64) as f32, (nll / n as f64) as f32)
             })
             .collect()
     }
@@ -762,6 +777,7 @@ struct MemberTrainer {
     rng: ChaCha8Rng,
     loss: f64,
     best_mse: f32,
+    best_nll: f32,
     best: Option<Mlp>,
 }
 

@@ -162,7 +162,39 @@ pub fn softplus(x: f32) -> f32 {
 }
 
 /// Applies `y = act(y + bias)` row by row, in place; `y` is `rows × bias.len()`.
+///
+/// Dispatches at run time to an AVX-512 or AVX2 build of the same loop where the CPU has
+/// them (the same IEEE operations lane by lane, so results are bit-identical to the
+/// baseline build).
 pub fn bias_activation(y: &mut [f32], bias: &[f32], act: Activation) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { bias_activation_avx512(y, bias, act) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { bias_activation_avx2(y, bias, act) };
+        }
+    }
+    bias_activation_generic(y, bias, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn bias_activation_avx512(y: &mut [f32], bias: &[f32], act: Activation) {
+    bias_activation_generic(y, bias, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn bias_activation_avx2(y: &mut [f32], bias: &[f32], act: Activation) {
+    bias_activation_generic(y, bias, act)
+}
+
+#[inline(always)]
+fn bias_activation_generic(y: &mut [f32], bias: &[f32], act: Activation) {
     let n = bias.len();
     if n == 0 {
         return;
@@ -494,8 +526,36 @@ impl Mlp {
     }
 }
 
-/// Applies `act` element-wise in place.
+/// Applies `act` element-wise in place (dispatching like [`bias_activation`]).
 pub fn activate(y: &mut [f32], act: Activation) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { activate_avx512(y, act) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { activate_avx2(y, act) };
+        }
+    }
+    activate_generic(y, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn activate_avx512(y: &mut [f32], act: Activation) {
+    activate_generic(y, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn activate_avx2(y: &mut [f32], act: Activation) {
+    activate_generic(y, act)
+}
+
+#[inline(always)]
+fn activate_generic(y: &mut [f32], act: Activation) {
     match act {
         Activation::Silu => y.iter_mut().for_each(|v| *v /= 1.0 + exp_approx(-*v)),
         Activation::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
@@ -722,6 +782,10 @@ mod tests {
         ] {
             let mut y = xs.clone();
             bias_activation(&mut y, &[0.25], act);
+            let mut g = xs.clone();
+            bias_activation_generic(&mut g, &[0.25], act);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&y), bits(&g), "dispatched and baseline builds agree");
             for (&x, &y) in xs.iter().zip(&y) {
                 let z = (x + 0.25) as f64;
                 let r = match act {

@@ -102,3 +102,5 @@ pub enum ModelError {
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
 }
+#[cfg(test)]
+mod tests;

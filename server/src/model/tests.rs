@@ -1,0 +1,473 @@
+//! Acceptance tests of issue 4 (gradient check, calibration, uncertainty separation,
+//! Pendulum / CartPole one-step accuracy, rollout semantics). Checkpoint round trips are
+//! tested in [`super::checkpoint`].
+
+use std::sync::OnceLock;
+
+use foresight_proto::{EnsembleSpec, Propagation};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::*;
+
+fn small_spec(members: u32, layers: u32, width: u32) -> EnsembleSpec {
+    EnsembleSpec {
+        members,
+        hidden_layers: layers,
+        hidden_width: width,
+        ..Default::default()
+    }
+}
+
+/// Finite-difference check of the Gaussian NLL gradient through the whole ensemble:
+/// normalised inputs, every member, SiLU layers, mean head and the soft-clamped
+/// log-variance head (bounds narrow enough that the clamp is active).
+#[test]
+fn nll_gradient_matches_finite_differences() {
+    let spec = EnsembleSpec {
+        members: 3,
+        hidden_layers: 2,
+        hidden_width: 12,
+        predict_reward: true,
+        min_logvar: -1.0,
+        max_logvar: 0.3,
+        ..Default::default()
+    };
+    let (od, ad, rows) = (2, 1, 7);
+    let mut m = Ensemble::new(&spec, od, ad, 11).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    // Larger output weights push raw log-variances into both clamp regions.
+    for net in m.networks_mut() {
+        let last = net.layers.last_mut().unwrap();
+        last.weight.iter_mut().for_each(|w| *w *= 6.0);
+        for l in &mut net.layers {
+            l.bias
+                .iter_mut()
+                .for_each(|b| *b = rng.random_range(-0.3..0.3));
+        }
+    }
+    let e = m.members();
+    let dim = m.target_dim();
+    let x: Vec<f32> = (0..e * rows * (od + ad))
+        .map(|_| rng.random_range(-1.5..1.5))
+        .collect();
+    let y: Vec<f32> = (0..e * rows * dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let (_, grads) = m.nll_and_grad(&x, &y, rows);
+    let (mut num, mut den, mut count) = (0.0f64, 0.0f64, 0usize);
+    for k in 0..e {
+        for li in 0..m.networks()[k].layers.len() {
+            let nw = m.networks()[k].layers[li].weight.len();
+            let nb = m.networks()[k].layers[li].bias.len();
+            for pi in 0..nw + nb {
+                let h = 5e-3f32;
+                let eval = |delta: f32, m: &mut Ensemble| {
+                    let l = &mut m.networks_mut()[k].layers[li];
+                    let p = if pi < nw {
+                        &mut l.weight[pi]
+                    } else {
+                        &mut l.bias[pi - nw]
+                    };
+                    let orig = *p;
+                    *p = orig + delta;
+                    let v = m.nll_and_grad(&x, &y, rows).0;
+                    let l = &mut m.networks_mut()[k].layers[li];
+                    if pi < nw {
+                        l.weight[pi] = orig;
+                    } else {
+                        l.bias[pi - nw] = orig;
+                    }
+                    v
+                };
+                let fd = (eval(h, &mut m) - eval(-h, &mut m)) / (2.0 * h as f64);
+                let an = if pi < nw {
+                    grads[k].weight[li][pi]
+                } else {
+                    grads[k].bias[li][pi - nw]
+                } as f64;
+                num += (fd - an).powi(2);
+                den += fd.powi(2);
+                count += 1;
+            }
+        }
+    }
+    let rel = (num / den).sqrt();
+    assert!(count > 500);
+    assert!(
+        rel < 1e-2,
+        "relative gradient error {rel} over {count} parameters"
+    );
+}
+
+/// 1-D regression as a dynamics model: obs = x, no action, next_obs = x + y.
+fn regression_data(
+    n: usize,
+    lo: f32,
+    hi: f32,
+    sigma: impl Fn(f32) -> f32,
+    seed: u64,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let x: Vec<f32> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
+    let next = x
+        .iter()
+        .map(|&x| {
+            let eps: f32 = rng.sample(StandardNormal);
+            x + x.sin() + sigma(x) * eps
+        })
+        .collect();
+    (x, next)
+}
+
+fn fit_1d(sigma: fn(f32) -> f32, seed: u64) -> Ensemble {
+    let (x, next) = regression_data(4000, -2.0, 2.0, sigma, seed);
+    let mut m = Ensemble::new(&small_spec(5, 3, 64), 1, 0, seed).unwrap();
+    let cfg = TrainConfig {
+        max_epochs: 150,
+        batch_size: 128,
+        learning_rate: 2e-3,
+        patience: 15,
+        seed,
+        ..Default::default()
+    };
+    let rep = m
+        .fit(
+            &Transitions {
+                obs: &x,
+                act: &[],
+                next_obs: &next,
+                reward: None,
+            },
+            &cfg,
+        )
+        .unwrap();
+    assert!(rep.epochs > 5, "{rep:?}");
+    m
+}
+
+fn hetero_sigma(x: f32) -> f32 {
+    0.1 * (0.4 * x).exp()
+}
+
+fn homo_sigma(_x: f32) -> f32 {
+    0.1
+}
+
+fn hetero_model() -> &'static Ensemble {
+    static M: OnceLock<Ensemble> = OnceLock::new();
+    M.get_or_init(|| fit_1d(hetero_sigma, 1))
+}
+
+fn homo_model() -> &'static Ensemble {
+    static M: OnceLock<Ensemble> = OnceLock::new();
+    M.get_or_init(|| fit_1d(homo_sigma, 2))
+}
+
+fn grid(lo: f32, hi: f32, n: usize) -> Vec<f32> {
+    (0..n)
+        .map(|i| lo + (hi - lo) * i as f32 / (n - 1) as f32)
+        .collect()
+}
+
+/// y = sin x + σ(x)·ε with σ(x) = 0.1·e^{0.4x} (0.045 … 0.22 on the training range): the
+/// learned aleatoric σ is within 15 % of the truth, averaged over the range.
+#[test]
+fn heteroscedastic_aleatoric_sigma_is_calibrated() {
+    let m = hetero_model();
+    let xs = grid(-1.9, 1.9, 200);
+    let p = m.predict(&xs, &[]).unwrap();
+    let ale = p.aleatoric_var();
+    let mean = p.ensemble_mean();
+    let mut rel = 0.0;
+    let mut mean_err = 0.0;
+    for (i, &x) in xs.iter().enumerate() {
+        rel += ((ale[i].sqrt() - hetero_sigma(x)) / hetero_sigma(x)).abs();
+        mean_err += (mean[i] - x - x.sin()).abs();
+    }
+    rel /= xs.len() as f32;
+    mean_err /= xs.len() as f32;
+    eprintln!("mean relative σ error {rel:.4}, mean abs error of the mean {mean_err:.4}");
+    assert!(
+        rel < 0.15,
+        "aleatoric σ off by {:.1} % on average",
+        rel * 100.0
+    );
+    assert!(mean_err < 0.05, "mean off by {mean_err}");
+}
+
+/// Trained only on x ∈ [−2, 2]: epistemic variance at |x| ∈ [4, 6] is ≥ 5× its value
+/// inside; the aleatoric variance (true noise constant) does not jump the same way.
+#[test]
+fn epistemic_grows_outside_training_range_aleatoric_does_not() {
+    let m = homo_model();
+    let inside = grid(-2.0, 2.0, 101);
+    let mut outside = grid(-6.0, -4.0, 51);
+    outside.extend(grid(4.0, 6.0, 51));
+    let avg = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let pi = m.predict(&inside, &[]).unwrap();
+    let po = m.predict(&outside, &[]).unwrap();
+    let (ei, eo) = (avg(&pi.epistemic_var()), avg(&po.epistemic_var()));
+    let (ai, ao) = (avg(&pi.aleatoric_var()), avg(&po.aleatoric_var()));
+    let (er, ar) = (eo / ei, ao / ai);
+    eprintln!("epistemic {ei:.3e} → {eo:.3e} (×{er:.1}); aleatoric {ai:.3e} → {ao:.3e} (×{ar:.2})");
+    assert!(er >= 5.0, "epistemic only ×{er}");
+    assert!(ar < 0.2 * er, "aleatoric jumps ×{ar} (epistemic ×{er})");
+    // Inside, the aleatoric part dominates and matches the true noise variance 0.01.
+    assert!(
+        (ai.sqrt() - 0.1).abs() < 0.015,
+        "aleatoric σ inside {}",
+        ai.sqrt()
+    );
+    assert!(ei < ai);
+}
+
+/// Random-action transitions of an environment: `episodes` episodes of `steps` steps.
+fn env_data(name: &str, episodes: u64, steps: usize, seed: u64) -> (usize, usize, [Vec<f32>; 3]) {
+    let mut env = foresight_envs::make(name).unwrap();
+    let od = env.observation_space().low.len();
+    let ad = env.action_space().low.len();
+    let (lo, hi) = (
+        env.action_space().low.clone(),
+        env.action_space().high.clone(),
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut obs, mut act, mut next) = (vec![], vec![], vec![]);
+    let mut o2 = vec![0.0; od];
+    for ep in 0..episodes {
+        let mut o = env.reset(seed * 1000 + ep);
+        for _ in 0..steps {
+            let a: Vec<f32> = (0..ad).map(|d| rng.random_range(lo[d]..=hi[d])).collect();
+            let info = env.step_into(&a, &mut o2);
+            obs.extend_from_slice(&o);
+            act.extend_from_slice(&a);
+            next.extend_from_slice(&o2);
+            if info.terminated || info.truncated {
+                o = env.reset(seed * 1000 + ep + 500_000 + obs.len() as u64);
+            } else {
+                o.copy_from_slice(&o2);
+            }
+        }
+    }
+    (od, ad, [obs, act, next])
+}
+
+/// One-step normalised MSE on held-out episodes: per dimension, MSE of the predicted
+/// mean change over the variance of the true change, averaged over dimensions.
+fn env_nmse(name: &str) -> f32 {
+    let (od, ad, [obs, act, next]) = env_data(name, 24, 150, 1);
+    let (_, _, [tobs, tact, tnext]) = env_data(name, 6, 150, 2);
+    let mut m = Ensemble::new(&small_spec(5, 3, 128), od, ad, 5).unwrap();
+    let cfg = TrainConfig {
+        max_epochs: 60,
+        batch_size: 128,
+        learning_rate: 2e-3,
+        patience: 8,
+        ..Default::default()
+    };
+    let rep = m
+        .fit(
+            &Transitions {
+                obs: &obs,
+                act: &act,
+                next_obs: &next,
+                reward: None,
+            },
+            &cfg,
+        )
+        .unwrap();
+    let p = m.predict(&tobs, &tact).unwrap();
+    let mean = p.ensemble_mean();
+    let n = tobs.len() / od;
+    let mut nmse = 0.0;
+    for d in 0..od {
+        let delta: Vec<f32> = (0..n)
+            .map(|i| tnext[i * od + d] - tobs[i * od + d])
+            .collect();
+        let mu = delta.iter().sum::<f32>() / n as f32;
+        let var = delta.iter().map(|v| (v - mu).powi(2)).sum::<f32>() / n as f32;
+        let mse = (0..n)
+            .map(|i| (mean[i * od + d] - tnext[i * od + d]).powi(2))
+            .sum::<f32>()
+            / n as f32;
+        nmse += mse / var.max(1e-12);
+    }
+    nmse /= od as f32;
+    eprintln!(
+        "{name}: held-out one-step NMSE {nmse:.5} after {} epochs",
+        rep.epochs
+    );
+    nmse
+}
+
+#[test]
+fn pendulum_one_step_nmse_below_005() {
+    let nmse = env_nmse("pendulum");
+    assert!(nmse < 0.05, "pendulum NMSE {nmse}");
+}
+
+#[test]
+fn cartpole_one_step_nmse_below_005() {
+    let nmse = env_nmse("cartpole");
+    assert!(nmse < 0.05, "cartpole NMSE {nmse}");
+}
+
+fn rollout_model() -> Ensemble {
+    let spec = EnsembleSpec {
+        members: 4,
+        hidden_layers: 2,
+        hidden_width: 24,
+        predict_reward: true,
+        ..Default::default()
+    };
+    let mut m = Ensemble::new(&spec, 3, 2, 9).unwrap();
+    // Larger initial weights so members disagree visibly.
+    for net in m.networks_mut() {
+        for l in &mut net.layers {
+            l.weight.iter_mut().for_each(|w| *w *= 3.0);
+        }
+    }
+    m
+}
+
+/// The rollout's first step agrees with one-step prediction: the mean path of member k
+/// is member k's predicted mean, the uncertainties are the documented reductions of the
+/// members' predictions, expectation particles are mean-path states, and rollouts are
+/// reproducible from the seed.
+#[test]
+fn rollout_matches_prediction_and_is_reproducible() {
+    let m = rollout_model();
+    let (ns, hz, p) = (5usize, 4usize, 6usize);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let mk = |prop, seed| RolloutRequest {
+        start_obs: &start,
+        actions: &actions,
+        n_seq: ns,
+        horizon: hz,
+        particles: p,
+        propagation: prop,
+        uncertainty: true,
+        seed,
+    };
+    let e = m.members();
+    for prop in [
+        Propagation::Ts1,
+        Propagation::TsInf,
+        Propagation::Expectation,
+    ] {
+        let t = m.rollout_collect(&mk(prop, 1)).unwrap();
+        assert_eq!(t.states.len(), hz * ns * p * 3);
+        assert_eq!(t.reward.len(), hz * ns * p);
+        assert_eq!(t.aleatoric_var.len(), hz * ns);
+        assert!(t.states.iter().all(|v| v.is_finite()));
+        // Reproducible.
+        assert_eq!(t, m.rollout_collect(&mk(prop, 1)).unwrap());
+        if prop != Propagation::Expectation {
+            assert_ne!(t.states, m.rollout_collect(&mk(prop, 2)).unwrap().states);
+        }
+        // Step 0 against predict().
+        for s in 0..ns {
+            let a0 = &actions[s * hz * 2..s * hz * 2 + 2];
+            let pr = m.predict(&start, a0).unwrap();
+            let (mut ale, mut epi) = (0.0f32, 0.0f32);
+            let ale_d = pr.aleatoric_var();
+            let epi_d = pr.epistemic_var();
+            for d in 0..3 {
+                ale += ale_d[d];
+                epi += epi_d[d];
+            }
+            assert!((t.aleatoric_var[s] - ale).abs() <= 1e-5 * ale.abs().max(1.0));
+            assert!(
+                (t.epistemic_var[s] - epi).abs() <= 1e-4 * epi.abs().max(1e-3),
+                "{} {}",
+                t.epistemic_var[s],
+                epi
+            );
+            for k in 0..e {
+                for d in 0..3 {
+                    let mp = t.mean_path[(s * e + k) * 3 + d];
+                    assert_eq!(mp, pr.mean[k * 4 + d], "mean path member {k}");
+                }
+            }
+            if prop == Propagation::Expectation {
+                for j in 0..p {
+                    for d in 0..3 {
+                        assert_eq!(
+                            t.states[(s * p + j) * 3 + d],
+                            t.mean_path[(s * e + j % e) * 3 + d]
+                        );
+                    }
+                }
+            }
+        }
+    }
+    // Entropy forms are finite, and the mean path of a later step feeds each member its
+    // own previous mean: check step 1 of member 0 against a manual two-step prediction.
+    let t = m.rollout_collect(&mk(Propagation::Ts1, 1)).unwrap();
+    assert!(t
+        .aleatoric_entropy
+        .iter()
+        .chain(&t.epistemic_entropy)
+        .all(|v| v.is_finite()));
+    let s = 2;
+    for k in 0..e {
+        let s1 = &t.mean_path[(s * e + k) * 3..(s * e + k + 1) * 3];
+        let a1 = &actions[(s * hz + 1) * 2..(s * hz + 2) * 2];
+        let pr = m.predict(s1, a1).unwrap();
+        let s2 = &t.mean_path[((ns + s) * e + k) * 3..((ns + s) * e + k + 1) * 3];
+        assert_eq!(s2, &pr.mean[k * 4..k * 4 + 3]);
+    }
+}
+
+/// TS1 particles spread like the ensemble's predictive mixture: at step 0 the particle
+/// variance matches aleatoric + variance of the member means (law of total variance).
+#[test]
+fn ts1_particles_follow_the_predictive_mixture() {
+    let m = rollout_model();
+    let start = [0.1f32, 0.4, -0.3];
+    let (ns, p) = (1usize, 20_000usize);
+    let actions = vec![0.2f32, -0.5];
+    let t = m
+        .rollout_collect(&RolloutRequest {
+            start_obs: &start,
+            actions: &actions,
+            n_seq: ns,
+            horizon: 1,
+            particles: p,
+            propagation: Propagation::Ts1,
+            uncertainty: true,
+            seed: 3,
+        })
+        .unwrap();
+    let pr = m.predict(&start, &actions).unwrap();
+    let e = m.members() as f32;
+    for d in 0..3 {
+        let xs: Vec<f64> = (0..p).map(|j| t.states[j * 3 + d] as f64).collect();
+        let mu = xs.iter().sum::<f64>() / p as f64;
+        let var = xs.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / p as f64;
+        let mut mm = 0.0;
+        let mut al = 0.0;
+        for k in 0..m.members() {
+            mm += pr.mean[k * 4 + d] / e;
+            al += pr.var[k * 4 + d] / e;
+        }
+        let vm: f32 = (0..m.members())
+            .map(|k| (pr.mean[k * 4 + d] - mm).powi(2))
+            .sum::<f32>()
+            / e;
+        let want = (al + vm) as f64;
+        assert!(
+            (mu - mm as f64).abs() < 4.0 * (want / p as f64).sqrt() + 1e-6,
+            "mean dim {d}"
+        );
+        assert!(
+            (var - want).abs() < 0.05 * want,
+            "var dim {d}: {var} vs {want}"
+        );
+    }
+}
