@@ -1,1 +1,440 @@
-fn main() {}
+//! `foresight`: the command-line client of `foresightd`.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use foresight_client::runner::{run_episodes, EpisodeReport, RunOptions};
+use foresight_client::{Client, ClientConfig, DEFAULT_ENDPOINT};
+use foresight_proto::{AgentSpec, AgentStatus, PlannerKind};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+#[derive(Debug, Parser)]
+#[command(name = "foresight", version, about = "Query and drive foresightd planning agents")]
+struct Cli {
+    /// Daemon endpoint to connect to (repeatable).
+    #[arg(long, global = true)]
+    connect: Vec<String>,
+    /// Key prefix the daemon serves under.
+    #[arg(long, global = true, default_value = "foresight")]
+    prefix: String,
+    /// Reply timeout in milliseconds.
+    #[arg(long, global = true, default_value_t = 10_000)]
+    timeout_ms: u64,
+    /// One JSON object per result line instead of human output.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Start an embedded daemon with a pendulum agent and run the simulator client on it.
+    Demo {
+        /// Episodes to run.
+        #[arg(long, default_value_t = 3)]
+        episodes: u32,
+        /// Seed of the first episode.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Planning budget (trajectories per step).
+        #[arg(long, default_value_t = 1000)]
+        budget: u32,
+    },
+    /// Run episodes of an environment against a daemon's agent (the simulator client).
+    Run {
+        /// Environment (`foresight envs` lists them), e.g. `pendulum`.
+        #[arg(long)]
+        env: String,
+        /// Agent name.
+        #[arg(long)]
+        agent: String,
+        /// Episodes to run.
+        #[arg(long, default_value_t = 1)]
+        episodes: u32,
+        /// Seed of the first episode.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Cap on steps per episode.
+        #[arg(long)]
+        max_steps: Option<u32>,
+        /// Planning deadline per step, in milliseconds.
+        #[arg(long)]
+        deadline_ms: Option<f64>,
+        /// Do not stream transitions to the daemon.
+        #[arg(long)]
+        no_ingest: bool,
+    },
+    /// Ask an agent for one action.
+    Act {
+        /// Agent name.
+        #[arg(long)]
+        agent: String,
+        /// Observation, comma-separated.
+        #[arg(long, allow_hyphen_values = true)]
+        obs: String,
+        /// Episode id.
+        #[arg(long, default_value_t = 0)]
+        episode: u64,
+        /// Step index.
+        #[arg(long, default_value_t = 0)]
+        step: u32,
+    },
+    /// Print agent status (all agents without --agent).
+    Status {
+        /// Agent name.
+        #[arg(long)]
+        agent: Option<String>,
+    },
+    /// Create an agent from a spec file (TOML or JSON).
+    Create {
+        /// Spec file.
+        spec: PathBuf,
+    },
+    /// List the environments with their observation and action specs.
+    Envs,
+}
+
+fn client_config(cli: &Cli) -> ClientConfig {
+    ClientConfig {
+        connect: if cli.connect.is_empty() {
+            vec![DEFAULT_ENDPOINT.to_string()]
+        } else {
+            cli.connect.clone()
+        },
+        prefix: cli.prefix.clone(),
+        timeout: Duration::from_millis(cli.timeout_ms),
+        ..ClientConfig::default()
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_env("FORESIGHT_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,zenoh=error"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("tokio runtime");
+    if let Err(e) = rt.block_on(run(cli)) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+async fn run(cli: Cli) -> anyhow::Result<()> {
+    match &cli.command {
+        Command::Demo {
+            episodes,
+            seed,
+            budget,
+        } => demo(&cli, *episodes, *seed, *budget).await,
+        Command::Run {
+            env,
+            agent,
+            episodes,
+            seed,
+            max_steps,
+            deadline_ms,
+            no_ingest,
+        } => {
+            let client = Client::connect(&client_config(&cli)).await?;
+            let opts = RunOptions {
+                episodes: *episodes,
+                seed: *seed,
+                max_steps: *max_steps,
+                ingest: !no_ingest,
+                deadline_us: deadline_ms.map(|ms| (ms * 1e3) as u64),
+                ..RunOptions::default()
+            };
+            let reports = simulate(&client, agent, env, &opts, cli.json).await?;
+            summary(&reports, cli.json);
+            client.close().await?;
+            Ok(())
+        }
+        Command::Act {
+            agent,
+            obs,
+            episode,
+            step,
+        } => {
+            let observation = parse_vector(obs)?;
+            let client = Client::connect(&client_config(&cli)).await?;
+            let reply = client.agent(agent).act(*episode, *step, observation).await?;
+            if cli.json {
+                println!(
+                    "{}",
+                    json!({
+                        "agent": agent, "episode": reply.episode, "step": reply.step,
+                        "action": reply.action, "controller": format!("{:?}", reply.controller).to_lowercase(),
+                        "model_version": reply.model_version, "planning_us": reply.planning_us,
+                        "iterations": reply.iterations, "predicted_cost": reply.predicted_cost,
+                        "aleatoric": reply.aleatoric, "epistemic": reply.epistemic,
+                    })
+                );
+            } else {
+                println!(
+                    "action {:?}  ({:?}, model v{}, {} iterations in {:.2} ms, predicted cost {:.3}, aleatoric {:.3}, epistemic {:.3})",
+                    reply.action, reply.controller, reply.model_version, reply.iterations,
+                    reply.planning_us as f64 / 1e3, reply.predicted_cost, reply.aleatoric, reply.epistemic
+                );
+            }
+            client.close().await?;
+            Ok(())
+        }
+        Command::Status { agent } => {
+            let client = Client::connect(&client_config(&cli)).await?;
+            let names = match agent {
+                Some(a) => vec![a.clone()],
+                None => client.list_agents().await?,
+            };
+            if names.is_empty() && !cli.json {
+                println!("no agents");
+            }
+            for name in names {
+                print_status(&client.agent(&name).status().await?, cli.json);
+            }
+            client.close().await?;
+            Ok(())
+        }
+        Command::Create { spec } => {
+            let text = std::fs::read_to_string(spec)
+                .with_context(|| format!("reading {}", spec.display()))?;
+            let spec: AgentSpec = if spec.extension().is_some_and(|e| e == "json") {
+                serde_json::from_str(&text)?
+            } else {
+                toml::from_str(&text)?
+            };
+            let client = Client::connect(&client_config(&cli)).await?;
+            let created = client.create_agent(&spec).await?;
+            if cli.json {
+                println!("{}", serde_json::to_string(&created)?);
+            } else {
+                println!(
+                    "created agent {} (obs {}, act {})",
+                    created.name, created.obs_dim, created.act_dim
+                );
+            }
+            client.close().await?;
+            Ok(())
+        }
+        Command::Envs => {
+            for info in foresight_envs::registry() {
+                let env = (info.make)(Default::default())
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", info.name))?;
+                let (o, a) = (env.observation_space(), env.action_space());
+                if cli.json {
+                    println!(
+                        "{}",
+                        json!({
+                            "name": info.name, "description": info.description, "options": info.options,
+                            "obs_dim": o.dim(), "obs_low": o.low, "obs_high": o.high,
+                            "act_dim": a.dim(), "act_low": a.low, "act_high": a.high,
+                            "max_episode_steps": env.max_episode_steps(),
+                            "observation_is_state": env.observation_is_state(),
+                        })
+                    );
+                } else {
+                    println!("{:<20} {}", info.name, info.description);
+                    println!(
+                        "{:<20} obs {} · act {} in {:?}..{:?} · {} steps · options: {}",
+                        "",
+                        o.dim(),
+                        a.dim(),
+                        a.low,
+                        a.high,
+                        env.max_episode_steps(),
+                        if info.options.is_empty() { "none" } else { info.options }
+                    );
+                }
+            }
+            Ok(())
+        }
+    }
+}
+
+fn parse_vector(s: &str) -> anyhow::Result<Vec<f32>> {
+    s.split(',')
+        .map(|x| {
+            x.trim()
+                .parse::<f32>()
+                .with_context(|| format!("{x:?} is not a number"))
+        })
+        .collect()
+}
+
+fn print_status(s: &AgentStatus, json_out: bool) {
+    if json_out {
+        println!(
+            "{}",
+            json!({
+                "name": s.name, "model_version": s.model_version, "transitions": s.transitions,
+                "episodes": s.episodes, "training": s.training, "trainings_done": s.trainings_done,
+                "last_train_loss": s.last_train_loss, "last_validation": s.last_validation,
+                "last_error": s.last_error, "acts": s.acts, "act_p50_us": s.act_p50_us,
+                "act_p99_us": s.act_p99_us, "mean_iterations": s.mean_iterations,
+                "live_episodes": s.live_episodes, "uptime_s": s.uptime_s,
+            })
+        );
+    } else {
+        println!(
+            "{}: model v{} · {} transitions in {} episodes · {} acts, p50 {:.2} ms, p99 {:.2} ms, {:.1} iterations · training {}{}",
+            s.name,
+            s.model_version,
+            s.transitions,
+            s.episodes,
+            s.acts,
+            s.act_p50_us as f64 / 1e3,
+            s.act_p99_us as f64 / 1e3,
+            s.mean_iterations,
+            if s.training { "running" } else { "idle" },
+            s.last_error.as_ref().map(|e| format!(" · last error: {e}")).unwrap_or_default()
+        );
+    }
+}
+
+async fn simulate(
+    client: &Client,
+    agent: &str,
+    env_name: &str,
+    opts: &RunOptions,
+    json_out: bool,
+) -> anyhow::Result<Vec<EpisodeReport>> {
+    let mut env = foresight_envs::make(env_name)?;
+    let steps = opts.max_steps.unwrap_or(env.max_episode_steps()) as u64;
+    let bar = if json_out {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(steps * opts.episodes as u64);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{spinner} episode {msg} [{bar:30}] {pos}/{len} steps · {per_sec} · eta {eta}",
+            )
+            .expect("template")
+            .progress_chars("=> "),
+        );
+        b
+    };
+    let handle = client.agent(agent);
+    let total = opts.episodes;
+    let reports = run_episodes(
+        &handle,
+        env.as_mut(),
+        opts,
+        |ep, _| {
+            bar.set_message(format!("{}/{total}", ep + 1));
+            bar.inc(1);
+        },
+        |r| {
+            if json_out {
+                println!(
+                    "{}",
+                    json!({
+                        "type": "episode", "agent": agent, "env": env_name, "index": r.index,
+                        "episode": r.episode, "return": r.episode_return, "steps": r.steps,
+                        "mean_act_ms": r.mean_act_ms, "mean_iterations": r.mean_iterations,
+                        "model_version": r.model_version, "terminated": r.terminated,
+                    })
+                );
+            } else {
+                let line = format!(
+                    "episode {}/{total}: return {:9.2} · {} steps · {:.2} ms/act · model v{}",
+                    r.index + 1,
+                    r.episode_return,
+                    r.steps,
+                    r.mean_act_ms,
+                    r.model_version
+                );
+                if bar.is_hidden() {
+                    println!("{line}");
+                } else {
+                    bar.println(line);
+                }
+            }
+        },
+    )
+    .await?;
+    bar.finish_and_clear();
+    Ok(reports)
+}
+
+fn summary(reports: &[EpisodeReport], json_out: bool) {
+    let n = reports.len().max(1) as f64;
+    let mean = reports.iter().map(|r| r.episode_return).sum::<f64>() / n;
+    if json_out {
+        println!(
+            "{}",
+            json!({"type": "summary", "episodes": reports.len(), "mean_return": mean})
+        );
+    } else {
+        println!("mean return over {} episodes: {mean:.2}", reports.len());
+    }
+}
+
+/// Picks a free loopback TCP port.
+fn free_port() -> anyhow::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0")?;
+    Ok(l.local_addr()?.port())
+}
+
+async fn demo(cli: &Cli, episodes: u32, seed: u64, budget: u32) -> anyhow::Result<()> {
+    use foresight_server::service::{Daemon, DaemonConfig};
+    let port = free_port()?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let data = tempfile_dir()?;
+    let mut spec = AgentSpec::for_env("pendulum", "pendulum");
+    spec.planner.kind = PlannerKind::RandomShooting;
+    spec.planner.budget = budget;
+    spec.planner.horizon = 30;
+    spec.seed = seed;
+    let cfg = DaemonConfig {
+        listen: vec![endpoint.clone()],
+        prefix: cli.prefix.clone(),
+        data_dir: data.clone(),
+        agents: vec![spec],
+        ..DaemonConfig::default()
+    };
+    let daemon = Daemon::start(cfg).await?;
+    if !cli.json {
+        println!("embedded foresightd on {endpoint} · agent \"pendulum\" · random shooting on the ground-truth pendulum, budget {budget}");
+    }
+    let ccfg = ClientConfig {
+        connect: vec![endpoint],
+        prefix: cli.prefix.clone(),
+        timeout: Duration::from_millis(cli.timeout_ms),
+        ..ClientConfig::default()
+    };
+    let client = Client::connect(&ccfg).await?;
+    // The client's session needs a moment to learn the daemon's queryables.
+    client.wait_for_daemon(Duration::from_secs(10)).await?;
+    let opts = RunOptions {
+        episodes,
+        seed,
+        ..RunOptions::default()
+    };
+    let result = simulate(&client, "pendulum", "pendulum", &opts, cli.json).await;
+    client.close().await?;
+    daemon.shutdown(Duration::from_secs(5)).await?;
+    let _ = std::fs::remove_dir_all(&data);
+    let reports = result?;
+    summary(&reports, cli.json);
+    Ok(())
+}
+
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!(
+        "foresight-demo-{}-{}",
+        std::process::id(),
+        rand::random::<u32>()
+    ));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}

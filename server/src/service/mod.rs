@@ -1,1 +1,387 @@
-//! Zenoh service.
+//! The Zenoh service: queryables, the compute pool, agent lifecycle.
+//!
+//! One queryable per leaf (`act`, `ingest`, `status`, `config`) is declared on
+//! `<prefix>/agents/*/<leaf>` and serves every agent: a query for an agent that does not
+//! exist gets an `unknown_agent` error instead of silence, and an agent created at run time
+//! is served from the moment it exists, with no declaration race. Zenoh's callback threads
+//! only decode the key and hand the query to a pool: `act` to the compute pool (planning),
+//! everything else to the I/O pool (fsync, status). Replies are sent from the pool thread.
+
+pub mod config;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant};
+
+use foresight_proto::{
+    decode, encode, keys::check_agent_name, AgentList, AgentSpec, ConfigPatch, ErrorCode, Event,
+    EventKind, Keys, ProtoError, TransitionBatch, PROTOCOL_VERSION,
+};
+use zenoh::Wait;
+
+use crate::agent::{read_spec, Agent};
+pub use config::{DaemonConfig, Mode};
+
+/// A running daemon.
+pub struct Daemon {
+    inner: Arc<Inner>,
+    session: zenoh::Session,
+    queryables: Vec<zenoh::query::Queryable<()>>,
+    subscriber: Option<zenoh::pubsub::Subscriber<()>>,
+}
+
+struct Inner {
+    keys: Keys,
+    agents: RwLock<BTreeMap<String, Arc<Agent>>>,
+    data_dir: PathBuf,
+    compute: rayon::ThreadPool,
+    io: rayon::ThreadPool,
+    session: zenoh::Session,
+    inflight_acts: AtomicUsize,
+    inflight: AtomicUsize,
+    max_inflight_acts: usize,
+    closing: AtomicBool,
+    event_seq: AtomicU64,
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+impl Inner {
+    fn agent(&self, name: &str) -> Result<Arc<Agent>, ProtoError> {
+        self.agents
+            .read()
+            .expect("agents lock")
+            .get(name)
+            .cloned()
+            .ok_or_else(|| {
+                ProtoError::new(
+                    ErrorCode::UnknownAgent,
+                    format!("no agent named {name:?} is hosted here"),
+                )
+            })
+    }
+
+    fn agent_dir(&self, name: &str) -> PathBuf {
+        self.data_dir.join("agents").join(name)
+    }
+
+    fn publish(&self, agent: &str, kind: EventKind, model_version: u64, message: String) {
+        let ev = Event {
+            version: PROTOCOL_VERSION,
+            agent: agent.to_string(),
+            seq: self.event_seq.fetch_add(1, Ordering::Relaxed),
+            unix_ms: unix_ms(),
+            kind,
+            model_version,
+            message,
+        };
+        if let Err(e) = self.session.put(self.keys.events(agent), encode(&ev)).wait() {
+            tracing::warn!(agent, error = %e, "could not publish event");
+        }
+    }
+
+    /// Opens an agent and registers it. Fails if the name is taken.
+    fn add_agent(&self, spec: AgentSpec) -> Result<Arc<Agent>, ProtoError> {
+        check_agent_name(&spec.name)?;
+        let name = spec.name.clone();
+        if self.agents.read().expect("agents lock").contains_key(&name) {
+            return Err(ProtoError::new(
+                ErrorCode::AgentExists,
+                format!("an agent named {name:?} exists already"),
+            ));
+        }
+        let (agent, recovery) = Agent::open(spec, &self.agent_dir(&name))?;
+        let agent = Arc::new(agent);
+        {
+            let mut map = self.agents.write().expect("agents lock");
+            if map.contains_key(&name) {
+                return Err(ProtoError::new(
+                    ErrorCode::AgentExists,
+                    format!("an agent named {name:?} exists already"),
+                ));
+            }
+            map.insert(name.clone(), agent.clone());
+        }
+        if let Some(problem) = &recovery.problem {
+            let msg = format!(
+                "replay log repaired: {problem}; kept {} records, cut {} bytes{}",
+                recovery.records,
+                recovery.truncated_bytes,
+                recovery
+                    .quarantined
+                    .as_ref()
+                    .map(|q| format!(", saved to {}", q.display()))
+                    .unwrap_or_default()
+            );
+            tracing::error!(agent = %name, "{msg}");
+            self.publish(&name, EventKind::StoreRecovered, 0, msg);
+        }
+        tracing::info!(agent = %name, transitions = agent.status().transitions, "agent loaded");
+        Ok(agent)
+    }
+
+    fn handle_act(&self, agent: &str, payload: &[u8], received: Instant) -> Result<Vec<u8>, ProtoError> {
+        let agent = self.agent(agent)?;
+        let req = decode(payload)?;
+        Ok(encode(&agent.act(&req, received)?))
+    }
+
+    fn handle_ingest(&self, agent: &str, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
+        let agent = self.agent(agent)?;
+        let batch: TransitionBatch = decode(payload)?;
+        Ok(encode(&agent.ingest(&batch)?))
+    }
+
+    fn handle_status(&self, agent: &str) -> Result<Vec<u8>, ProtoError> {
+        Ok(encode(&self.agent(agent)?.status()))
+    }
+
+    fn handle_config(&self, agent: &str, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
+        let a = self.agent(agent)?;
+        if payload.is_empty() {
+            return Ok(encode(a.spec().as_ref()));
+        }
+        let patch: ConfigPatch = decode(payload)?;
+        let spec = a.reconfigure(&patch)?;
+        self.publish(agent, EventKind::ConfigChanged, a.status().model_version, format!("{patch:?}"));
+        Ok(encode(&spec))
+    }
+
+    fn handle_admin(&self, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
+        if payload.is_empty() {
+            let agents = self.agents.read().expect("agents lock").keys().cloned().collect();
+            return Ok(encode(&AgentList {
+                version: PROTOCOL_VERSION,
+                agents,
+            }));
+        }
+        let spec: AgentSpec = decode(payload)?;
+        let agent = self.add_agent(spec)?;
+        let spec = agent.spec();
+        self.publish(&spec.name, EventKind::AgentCreated, 0, "created through admin".into());
+        Ok(encode(spec.as_ref()))
+    }
+
+    fn dispatch(&self, query: zenoh::query::Query, received: Instant) {
+        let key = query.key_expr().as_str().to_string();
+        let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let result = if self.closing.load(Ordering::Acquire) {
+            Err(ProtoError::new(ErrorCode::Unavailable, "the daemon is shutting down"))
+        } else if key == self.keys.admin_agents() {
+            self.handle_admin(&payload)
+        } else {
+            match self.keys.parse_agent_key(&key) {
+                Some((agent, "act")) => self.handle_act(agent, &payload, received),
+                Some((agent, "ingest")) => self.handle_ingest(agent, &payload),
+                Some((agent, "status")) => self.handle_status(agent),
+                Some((agent, "config")) => self.handle_config(agent, &payload),
+                _ => Err(ProtoError::new(ErrorCode::Decode, format!("no such key {key}"))),
+            }
+        };
+        let sent = match result {
+            Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+            Err(e) => {
+                tracing::debug!(key, code = e.code.name(), "rejected: {}", e.message);
+                query.reply_err(encode(&e.to_reply())).wait()
+            }
+        };
+        if let Err(e) = sent {
+            tracing::warn!(key, error = %e, "could not send reply");
+        }
+    }
+}
+
+/// Counts a job in flight for as long as it lives.
+struct InflightGuard<'a>(&'a AtomicUsize);
+impl Drop for InflightGuard<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl Daemon {
+    /// Opens the Zenoh session, loads the agents (persisted ones from the data directory,
+    /// then those of the config not persisted yet) and declares the queryables.
+    pub async fn start(cfg: DaemonConfig) -> anyhow::Result<Self> {
+        let keys = Keys::new(&cfg.prefix)?;
+        let threads = if cfg.compute_threads == 0 {
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        } else {
+            cfg.compute_threads
+        };
+        let compute = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("foresight-plan-{i}"))
+            .build()?;
+        let io = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.io_threads.max(1))
+            .thread_name(|i| format!("foresight-io-{i}"))
+            .build()?;
+        std::fs::create_dir_all(cfg.data_dir.join("agents"))?;
+        let session = zenoh::open(cfg.zenoh_config()?)
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))?;
+        let inner = Arc::new(Inner {
+            keys: keys.clone(),
+            agents: RwLock::new(BTreeMap::new()),
+            data_dir: cfg.data_dir.clone(),
+            compute,
+            io,
+            session: session.clone(),
+            inflight_acts: AtomicUsize::new(0),
+            inflight: AtomicUsize::new(0),
+            max_inflight_acts: cfg.max_inflight_acts.max(1),
+            closing: AtomicBool::new(false),
+            event_seq: AtomicU64::new(0),
+        });
+        for spec in startup_specs(&cfg)? {
+            let name = spec.name.clone();
+            inner
+                .add_agent(spec)
+                .map_err(|e| anyhow::anyhow!("agent {name}: {e}"))?;
+        }
+
+        let mut queryables = Vec::new();
+        for key in ["act", "ingest", "status", "config"]
+            .into_iter()
+            .map(|leaf| keys.any_agent(leaf))
+            .chain([keys.admin_agents()])
+        {
+            let inner2 = inner.clone();
+            let q = session
+                .declare_queryable(key.clone())
+                .callback(move |query| {
+                    let received = Instant::now();
+                    let inner = inner2.clone();
+                    let is_act = query.key_expr().as_str().ends_with("/act");
+                    if is_act {
+                        let n = inner.inflight_acts.fetch_add(1, Ordering::AcqRel);
+                        if n >= inner.max_inflight_acts {
+                            inner.inflight_acts.fetch_sub(1, Ordering::AcqRel);
+                            let e = ProtoError::new(
+                                ErrorCode::Unavailable,
+                                format!("{n} act queries are in flight; retry later"),
+                            );
+                            let _ = query.reply_err(encode(&e.to_reply())).wait();
+                            return;
+                        }
+                    }
+                    inner.inflight.fetch_add(1, Ordering::AcqRel);
+                    let pool = if is_act { &inner.compute } else { &inner.io };
+                    let job_inner = inner.clone();
+                    pool.spawn(move || {
+                        let _all = InflightGuard(&job_inner.inflight);
+                        let _acts = is_act.then(|| InflightGuard(&job_inner.inflight_acts));
+                        job_inner.dispatch(query, received);
+                    });
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("cannot declare queryable {key}: {e}"))?;
+            queryables.push(q);
+        }
+        let inner2 = inner.clone();
+        let subscriber = session
+            .declare_subscriber(keys.any_agent("transitions"))
+            .callback(move |sample| {
+                let inner = inner2.clone();
+                let key = sample.key_expr().as_str().to_string();
+                let payload = sample.payload().to_bytes().into_owned();
+                inner.inflight.fetch_add(1, Ordering::AcqRel);
+                let job_inner = inner.clone();
+                inner.io.spawn(move || {
+                    let _g = InflightGuard(&job_inner.inflight);
+                    let Some((agent, _)) = job_inner.keys.parse_agent_key(&key) else {
+                        return;
+                    };
+                    if let Err(e) = job_inner.handle_ingest(agent, &payload) {
+                        tracing::warn!(agent, code = e.code.name(), "dropped published transitions: {}", e.message);
+                    }
+                });
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot declare the transitions subscriber: {e}"))?;
+        tracing::info!(
+            listen = ?cfg.listen,
+            connect = ?cfg.connect,
+            prefix = %cfg.prefix,
+            agents = inner.agents.read().expect("agents lock").len(),
+            "foresightd serving"
+        );
+        Ok(Self {
+            inner,
+            session,
+            queryables,
+            subscriber: Some(subscriber),
+        })
+    }
+
+    /// Names of the hosted agents.
+    pub fn agent_names(&self) -> Vec<String> {
+        self.inner.agents.read().expect("agents lock").keys().cloned().collect()
+    }
+
+    /// A hosted agent.
+    pub fn agent(&self, name: &str) -> Option<Arc<Agent>> {
+        self.inner.agents.read().expect("agents lock").get(name).cloned()
+    }
+
+    /// Stops serving: new queries are refused, the queryables are undeclared, queries in
+    /// flight finish (up to `grace`), the replay logs are flushed and the session closed.
+    pub async fn shutdown(mut self, grace: Duration) -> anyhow::Result<()> {
+        self.inner.closing.store(true, Ordering::Release);
+        for q in self.queryables.drain(..) {
+            let _ = q.undeclare().await;
+        }
+        if let Some(s) = self.subscriber.take() {
+            let _ = s.undeclare().await;
+        }
+        let until = Instant::now() + grace;
+        while self.inner.inflight.load(Ordering::Acquire) > 0 && Instant::now() < until {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        for (name, agent) in self.inner.agents.read().expect("agents lock").iter() {
+            if let Err(e) = agent.flush() {
+                tracing::error!(agent = %name, error = %e, "flush at shutdown failed");
+            }
+        }
+        self.session
+            .close()
+            .await
+            .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))?;
+        tracing::info!("foresightd stopped");
+        Ok(())
+    }
+}
+
+/// The specs to load at start: every agent persisted in the data directory (its spec there
+/// includes run-time changes and wins), then the config's agents that are not persisted.
+fn startup_specs(cfg: &DaemonConfig) -> anyhow::Result<Vec<AgentSpec>> {
+    let mut specs: BTreeMap<String, AgentSpec> = BTreeMap::new();
+    let dir = cfg.data_dir.join("agents");
+    let mut entries: Vec<_> = std::fs::read_dir(&dir)?.filter_map(Result::ok).collect();
+    entries.sort_by_key(|e| e.file_name());
+    for entry in entries {
+        let path: &Path = &entry.path();
+        if !path.is_dir() {
+            continue;
+        }
+        match read_spec(path) {
+            Ok(spec) => {
+                specs.insert(spec.name.clone(), spec);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => tracing::error!(dir = %path.display(), error = %e, "unreadable agent spec, skipped"),
+        }
+    }
+    for spec in &cfg.agents {
+        specs.entry(spec.name.clone()).or_insert_with(|| spec.clone());
+    }
+    Ok(specs.into_values().collect())
+}

@@ -1,0 +1,181 @@
+//! The daemon's configuration: a TOML or JSON5 file plus command-line overrides.
+
+use std::path::{Path, PathBuf};
+
+use foresight_proto::AgentSpec;
+use serde::{Deserialize, Serialize};
+
+/// Zenoh session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// A peer (default): talks directly to the peers and routers it connects to or that
+    /// connect to it.
+    #[default]
+    Peer,
+    /// A router: also routes between its clients and peers.
+    Router,
+    /// A client: needs a router or peer to connect to.
+    Client,
+}
+
+impl Mode {
+    /// Zenoh's name for the mode.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Router => "router",
+            Mode::Client => "client",
+        }
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "peer" => Ok(Mode::Peer),
+            "router" => Ok(Mode::Router),
+            "client" => Ok(Mode::Client),
+            _ => Err(format!("mode {s:?} is not one of peer, router, client")),
+        }
+    }
+}
+
+/// The default listen endpoint: loopback only.
+pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
+
+/// Everything `foresightd` is configured with.
+///
+/// ```toml
+/// mode = "peer"
+/// listen = ["tcp/127.0.0.1:7447"]
+/// connect = []
+/// multicast_scouting = false
+/// prefix = "foresight"
+/// data_dir = "foresight-data"
+/// compute_threads = 0        # 0 = all cores
+///
+/// [[agents]]
+/// name = "pendulum"
+/// env = "pendulum"
+/// planner = { kind = "icem", budget = 300, horizon = 30 }
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaemonConfig {
+    /// Zenoh mode.
+    pub mode: Mode,
+    /// Endpoints to listen on.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+    /// Multicast scouting (off by default: nothing leaves the machine unless configured).
+    pub multicast_scouting: bool,
+    /// Key-expression prefix.
+    pub prefix: String,
+    /// Data directory (one sub-directory per agent).
+    pub data_dir: PathBuf,
+    /// Planning threads (0 = all cores).
+    pub compute_threads: usize,
+    /// Threads for ingest, status, config and admin queries.
+    pub io_threads: usize,
+    /// Largest number of `act` queries queued or running before new ones are refused with
+    /// `unavailable`.
+    pub max_inflight_acts: usize,
+    /// Log filter (`tracing` env-filter syntax).
+    pub log_level: String,
+    /// Logs as JSON lines.
+    pub log_json: bool,
+    /// Agents to host (an agent's persisted spec in the data directory wins over this).
+    pub agents: Vec<AgentSpec>,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        Self {
+            mode: Mode::Peer,
+            listen: vec![DEFAULT_LISTEN.to_string()],
+            connect: Vec::new(),
+            multicast_scouting: false,
+            prefix: foresight_proto::keys::DEFAULT_PREFIX.to_string(),
+            data_dir: PathBuf::from("foresight-data"),
+            compute_threads: 0,
+            io_threads: 2,
+            max_inflight_acts: 1024,
+            log_level: "info".to_string(),
+            log_json: false,
+            agents: Vec::new(),
+        }
+    }
+}
+
+impl DaemonConfig {
+    /// Reads a config file: `.json5`/`.json` as JSON5, anything else as TOML.
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+        let cfg = if ext == "json5" || ext == "json" {
+            json5::from_str(&text)
+                .map_err(|e| anyhow::anyhow!("config {} (JSON5): {e}", path.display()))?
+        } else {
+            toml::from_str(&text)
+                .map_err(|e| anyhow::anyhow!("config {} (TOML): {e}", path.display()))?
+        };
+        Ok(cfg)
+    }
+
+    /// The Zenoh configuration: explicit endpoints, multicast scouting as configured.
+    pub fn zenoh_config(&self) -> anyhow::Result<zenoh::Config> {
+        let mut c = zenoh::Config::default();
+        let set = |c: &mut zenoh::Config, k: &str, v: String| {
+            c.insert_json5(k, &v)
+                .map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
+        };
+        set(&mut c, "mode", format!("{:?}", self.mode.as_str()))?;
+        set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+        set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        set(
+            &mut c,
+            "scouting/multicast/enabled",
+            self.multicast_scouting.to_string(),
+        )?;
+        Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_and_json5_agree() {
+        let toml_text = r#"
+            listen = ["tcp/127.0.0.1:9000"]
+            prefix = "lab"
+            [[agents]]
+            name = "p"
+            env = "pendulum"
+            planner = { kind = "random_shooting", budget = 500 }
+        "#;
+        let json5_text = r#"{
+            listen: ["tcp/127.0.0.1:9000"], prefix: "lab",
+            agents: [{ name: "p", env: "pendulum", planner: { kind: "random_shooting", budget: 500 } }],
+        }"#;
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("a.toml");
+        let b = dir.path().join("b.json5");
+        std::fs::write(&a, toml_text).unwrap();
+        std::fs::write(&b, json5_text).unwrap();
+        let ca = DaemonConfig::load(&a).unwrap();
+        let cb = DaemonConfig::load(&b).unwrap();
+        assert_eq!(ca, cb);
+        assert_eq!(ca.agents[0].planner.budget, 500);
+        assert!(!ca.multicast_scouting);
+        ca.zenoh_config().unwrap();
+        let bad = dir.path().join("c.toml");
+        std::fs::write(&bad, "listen = 3").unwrap();
+        assert!(DaemonConfig::load(&bad).is_err());
+    }
+}
