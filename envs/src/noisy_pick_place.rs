@@ -605,6 +605,43 @@ mod tests {
     }
 
     #[test]
+    fn noise_only_on_the_cube_side_of_the_line_and_reward_is_sparse() {
+        let mut env = NoisyPickPlace::new(Config {
+            noise: 3.0,
+            ..Config::default()
+        });
+        // Holding the cube beyond the line: huge noise never opens the gripper.
+        let mut o = env.reset(1);
+        let mut s = o.clone();
+        s[0..3].copy_from_slice(&[0.0, 0.3, 0.2]);
+        s[3] = 0.0;
+        s[4] = 1.0;
+        s[5..8].copy_from_slice(&[0.0, 0.3, 0.2]);
+        env.set_state_from_observation(&s).unwrap();
+        for _ in 0..200 {
+            env.step_into(&[0.0, 0.0, 0.0, 1.0], &mut o);
+            assert_eq!((o[3], o[4]), (0.0, 1.0), "noise beyond the line: {o:?}");
+        }
+        // On the cube's side, the same noise drops it.
+        s[1] = -0.1;
+        s[6] = -0.1;
+        env.set_state_from_observation(&s).unwrap();
+        let mut dropped = false;
+        for _ in 0..200 {
+            env.step_into(&[0.0, 0.0, 0.0, 1.0], &mut o);
+            dropped |= o[4] == 0.0;
+        }
+        assert!(dropped);
+        // Without touching the cube the reward is constant (partially sparse).
+        let mut o = env.reset(2);
+        let r0 = env.step_into(&[0.5, 0.5, 0.5, 0.0], &mut o).reward;
+        for _ in 0..20 {
+            let r = env.step_into(&[0.5, 0.5, 0.5, 1.0], &mut o).reward;
+            assert!((r - r0).abs() < 1e-4, "{r} vs {r0}");
+        }
+    }
+
+    #[test]
     fn safety_regions_follow_the_options() {
         let e = crate::make("noisy_pick_place:box_hx=0,box_hy=0,box_hz=0").unwrap();
         assert!(e.safety_regions().is_empty());

@@ -49,9 +49,16 @@ impl Clone for Physics {
             state: self.state.clone(),
             params: self.params,
             gravity: self.gravity,
-            pipeline: PhysicsPipeline::new(),
+            pipeline: quiet_pipeline(),
         }
     }
+}
+
+/// A pipeline with its timing counters off (they cost time on every step).
+fn quiet_pipeline() -> PhysicsPipeline {
+    let mut pipeline = PhysicsPipeline::new();
+    pipeline.counters.disable();
+    pipeline
 }
 
 impl Physics {
@@ -62,13 +69,11 @@ impl Physics {
             num_solver_iterations: iterations,
             ..IntegrationParameters::default()
         };
-        let mut pipeline = PhysicsPipeline::new();
-        pipeline.counters.disable();
         Self {
             state: PhysicsState::default(),
             params,
             gravity: Vector::new(0.0, 0.0, -9.81),
-            pipeline,
+            pipeline: quiet_pipeline(),
         }
     }
 

@@ -26,14 +26,18 @@
 //! A ball of radius 0.1 m and mass 1 kg with **locked rotations** and no friction, linear
 //! damping 2 s⁻¹; the action force is `5·a` N, so the top speed is 2.5 m/s. Control period
 //! 0.05 s = one rapier step (4 solver iterations). An 80-step episode is enough to cross by any
-//! bridge (the upper route takes ≈ 55 steps at full force).
+//! bridge (test `lower_and_upper_routes_never_fall_and_cross_in_time`).
 //!
 //! ## Wind (the aleatoric noise)
 //!
 //! Every 5 steps a wind force `F ~ U(0, F_max)` is drawn (option `wind`, default
-//! `F_max = 1.5` N); while the ball is on the middle bridge it pushes towards −y. A straight
-//! push along the middle bridge drifts ≈ 0.4 m sideways on average and falls in almost all
-//! trials (the bridge is 0.5 m wide); correcting against the wind with feedback can cross.
+//! `F_max = 7` N, more than the 5 N the agent can push with); while the ball is on the middle
+//! bridge it pushes towards −y. Measured over seeds 0–49 (test `middle_bridge_statistics`): a
+//! straight push along the middle bridge falls in every trial (0.5 m wide bridge); a
+//! PD-controller fighting the wind with full lateral force crosses in about 40 % of the
+//! trials and falls in the rest; the lower and upper routes never fall (they have no wind).
+//! With `wind=1.5` the straight push still falls in ≈ 90 % of the trials, but the
+//! PD-controller always crosses.
 //!
 //! ## Spaces
 //!
@@ -83,6 +87,8 @@ pub const Z_DEATH: f32 = -1.5;
 const START: (f32, f32) = (-3.0, 0.0);
 const START_DIST: f32 = X_STAR - START.0;
 const WIND_PERIOD: u32 = 5;
+/// Default `F_max` of the wind (N).
+pub const DEFAULT_WIND: f32 = 7.0;
 /// The middle bridge's half width.
 pub const MIDDLE_HALF_WIDTH: f32 = 0.25;
 /// The lower bridge's centre line.
@@ -189,11 +195,11 @@ impl ThreeBridges {
         }
     }
 
-    /// Registry constructor; options `max_steps=80`, `wind=1.5` (F_max in N, 0 disables the
+    /// Registry constructor; options `max_steps=80`, `wind=7` (F_max in N, 0 disables the
     /// wind), `normalize=1`.
     pub fn from_options(mut o: Options) -> Result<Box<dyn Env>, EnvError> {
         let max_steps = o.take("max_steps", 80.0);
-        let wind = o.take("wind", 1.5);
+        let wind = o.take("wind", DEFAULT_WIND as f64);
         let normalize = o.take("normalize", 1.0) != 0.0;
         o.finish("three_bridges")?;
         if !(1.0..=1e9).contains(&max_steps) {
@@ -363,7 +369,11 @@ mod tests {
     /// Drives to `(x, y_lane)` lanes with a P-controller: first to the lane on the start
     /// platform, then straight along +x. Returns (crossed, fell).
     fn run(seed: u64, lane: f32, correct_on_bridge: bool) -> (bool, bool) {
-        let mut env = ThreeBridges::new(80, 1.5, true);
+        run_wind(seed, lane, correct_on_bridge, DEFAULT_WIND)
+    }
+
+    fn run_wind(seed: u64, lane: f32, correct_on_bridge: bool, wind: f32) -> (bool, bool) {
+        let mut env = ThreeBridges::new(80, wind, true);
         let mut o = env.reset(seed);
         let mut fell = false;
         for _ in 0..80 {
@@ -400,6 +410,56 @@ mod tests {
         }
         assert!(fell > crossed, "fell {fell}, crossed {crossed}");
         assert!(fell >= 35, "fell only {fell} of 50");
+    }
+
+    #[test]
+    fn middle_bridge_statistics() {
+        // Straight push: mostly falls. With lateral feedback against the wind: crossable, but
+        // not always safe — the bridge is risky, not impossible.
+        let count = |correct: bool| {
+            let (mut c, mut f) = (0, 0);
+            for seed in 0..50 {
+                let (cr, fe) = run(seed, 0.0, correct);
+                c += cr as u32;
+                f += fe as u32;
+            }
+            (c, f)
+        };
+        let (c0, f0) = count(false);
+        let (c1, f1) = count(true);
+        eprintln!("straight: crossed {c0} fell {f0}; feedback: crossed {c1} fell {f1}");
+        assert!(f0 >= 45, "straight push fell only {f0} of 50");
+        assert!((8..=40).contains(&c1), "feedback crossed {c1} of 50");
+        assert_eq!(c1 + f1, 50);
+    }
+
+    #[test]
+    fn snapshot_on_the_windy_bridge_continues_bit_identically() {
+        let mut env = ThreeBridges::new(80, DEFAULT_WIND, true);
+        let mut o = env.reset(9);
+        for _ in 0..16 {
+            env.step_into(&[1.0, 0.0], &mut o);
+        }
+        assert!(ThreeBridges::on_middle_bridge(o[0], o[1], o[2]), "{o:?}");
+        let snap = env.snapshot();
+        let run = |env: &mut ThreeBridges| {
+            let mut o = [0.0f32; OBS_DIM];
+            (0..40)
+                .map(|_| {
+                    env.step_into(&[0.8, 0.1], &mut o);
+                    o.map(f32::to_bits)
+                })
+                .collect::<Vec<_>>()
+        };
+        let a = run(&mut env);
+        env.restore(&snap).unwrap();
+        let b = run(&mut env);
+        assert_eq!(a, b);
+        // The wind is really random: another noise seed gives another trajectory.
+        env.restore(&snap).unwrap();
+        env.reseed_noise(12345);
+        let c = run(&mut env);
+        assert_ne!(a, c);
     }
 
     #[test]
