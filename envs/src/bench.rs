@@ -11,7 +11,8 @@
 //! are included in the time). Single-threaded: one instance on the calling thread.
 //! Multi-threaded: `threads` instances on `threads` OS threads (0 = all cores, from
 //! `std::thread::available_parallelism`), each doing `steps` steps; the reported rate is the
-//! total over all threads.
+//! total over all threads. The row also reports the mean cost of one snapshot and one restore
+//! (what a ground-truth planner pays per candidate).
 
 use std::fmt;
 use std::time::Instant;
@@ -38,12 +39,16 @@ pub struct BenchRow {
     pub threads: usize,
     /// Total steps per second over all threads.
     pub multi_steps_per_s: f64,
+    /// Mean time of one [`Env::snapshot`], microseconds.
+    pub snapshot_us: f64,
+    /// Mean time of one [`Env::restore`], microseconds.
+    pub restore_us: f64,
 }
 
 impl BenchRow {
     /// Table header matching the `Display` of a row.
-    pub const HEADER: &'static str =
-        "env                  obs act      steps/s (1 thread)   steps/s (all threads)  threads";
+    pub const HEADER: &'static str = "env                  obs act   steps/s (1 thread) \
+         steps/s (all threads) threads snapshot µs restore µs";
 
     /// Multi-threaded steps per second per thread.
     pub fn per_thread_steps_per_s(&self) -> f64 {
@@ -55,13 +60,15 @@ impl fmt::Display for BenchRow {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{:<20} {:>3} {:>3} {:>20.0} {:>23.0} {:>8}",
+            "{:<20} {:>3} {:>3} {:>20.0} {:>21.0} {:>7} {:>11.3} {:>10.3}",
             self.name,
             self.obs_dim,
             self.act_dim,
             self.single_steps_per_s,
             self.multi_steps_per_s,
-            self.threads
+            self.threads,
+            self.snapshot_us,
+            self.restore_us
         )
     }
 }
@@ -119,6 +126,22 @@ pub fn try_run(name: &str, steps: u64, threads: usize) -> Result<BenchRow, EnvEr
         }
     });
     let multi = (steps * threads as u64) as f64 / t.elapsed().as_secs_f64();
+    // Snapshot and restore, mid-episode.
+    env.reset(4);
+    drive(&mut *env, 5, 4);
+    let reps = 2000u32;
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(env.snapshot());
+    }
+    let snapshot_us = t.elapsed().as_secs_f64() * 1e6 / reps as f64;
+    let snap = env.snapshot();
+    let t = Instant::now();
+    for _ in 0..reps {
+        env.restore(&snap)?;
+        std::hint::black_box(&*env);
+    }
+    let restore_us = t.elapsed().as_secs_f64() * 1e6 / reps as f64;
     Ok(BenchRow {
         name: env.name().to_string(),
         obs_dim: env.obs_dim(),
@@ -127,6 +150,8 @@ pub fn try_run(name: &str, steps: u64, threads: usize) -> Result<BenchRow, EnvEr
         single_steps_per_s: single,
         threads,
         multi_steps_per_s: multi,
+        snapshot_us,
+        restore_us,
     })
 }
 

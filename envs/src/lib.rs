@@ -14,6 +14,20 @@
 //!
 //! Environments are created by name through the registry: [`make`] takes
 //! `"name"` or `"name:key=value,key=value"` (see each environment's options).
+//!
+//! | name | obs | act | steps | module |
+//! | --- | --- | --- | --- | --- |
+//! | `pendulum` | 3 | 1 | 200 | [`pendulum`] |
+//! | `cartpole` | 5 | 1 | 200 | [`cartpole`] (swing-up from hanging) |
+//! | `point_mass_1d`, `point_mass_2d` | 2, 4 | 1, 2 | 100 | [`point_mass`] |
+//! | `reacher` | 10 | 2 | 50 | [`reacher`] (two-link planar arm) |
+//! | `three_bridges` | 10 | 2 | 80 | [`three_bridges`] (rapier3d, wind noise) |
+//! | `noisy_pick_place` | 21 | 4 | 50 | [`noisy_pick_place`] (rapier3d, grip noise, safety box) |
+//! | `warehouse` | 16 | 2 | 1600 | [`warehouse`] (CWYC, five task spaces) |
+//!
+//! In every environment the reward is computed from the `f32` observations (and the
+//! clipped action) with the same function that [`Env::cost_batch`] uses, so the batched cost
+//! is exactly −reward. Throughput: [`bench`].
 
 #![warn(missing_docs)]
 
