@@ -27,7 +27,7 @@
 //!
 //! In every environment the reward is computed from the `f32` observations (and the
 //! clipped action) with the same function that [`Env::cost_batch`] uses, so the batched cost
-//! is exactly −reward. Throughput: [`bench`].
+//! is exactly −reward. Throughput: [`mod@bench`].
 
 #![warn(missing_docs)]
 
