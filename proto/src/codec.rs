@@ -159,11 +159,17 @@ mod tests {
                 .code,
             ErrorCode::Decode
         );
-        assert_eq!(decode::<ActRequest>(&[1]).unwrap_err().code, ErrorCode::Decode);
+        assert_eq!(
+            decode::<ActRequest>(&[1]).unwrap_err().code,
+            ErrorCode::Decode
+        );
         // A huge declared vector length must not allocate: it fails as a decode error.
         let mut huge = encode(&req);
         let len_at = 2 + 8 + 4;
         huge[len_at..len_at + 8].copy_from_slice(&u64::MAX.to_le_bytes());
-        assert_eq!(decode::<ActRequest>(&huge).unwrap_err().code, ErrorCode::Decode);
+        assert_eq!(
+            decode::<ActRequest>(&huge).unwrap_err().code,
+            ErrorCode::Decode
+        );
     }
 }

@@ -110,7 +110,9 @@ impl Keys {
 
     /// Splits a concrete key `<p>/agents/<agent>/<leaf>` into `(agent, leaf)`.
     pub fn parse_agent_key<'a>(&self, key: &'a str) -> Option<(&'a str, &'a str)> {
-        let rest = key.strip_prefix(self.prefix.as_str())?.strip_prefix("/agents/")?;
+        let rest = key
+            .strip_prefix(self.prefix.as_str())?
+            .strip_prefix("/agents/")?;
         let (agent, leaf) = rest.split_once('/')?;
         (!agent.is_empty() && !leaf.contains('/')).then_some((agent, leaf))
     }

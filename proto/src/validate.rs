@@ -106,7 +106,10 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
             "obs_dim {od} and act_dim {ad} must be in 1..={MAX_DIM} (give them or an env)"
         )));
     }
-    for (what, b) in [("action_low", &s.action_low), ("action_high", &s.action_high)] {
+    for (what, b) in [
+        ("action_low", &s.action_low),
+        ("action_high", &s.action_high),
+    ] {
         if b.len() != ad {
             return Err(spec_err(format!(
                 "{what} has length {}, expected act_dim = {ad}",
@@ -145,19 +148,32 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
     in_range("planner.temperature", p.temperature, 1e-6, 1e6)?;
     if let ModelSpec::Ensemble(e) = &s.model {
         if e.members == 0 || e.members > 64 {
-            return Err(spec_err(format!("model.members is {}, must be 1..=64", e.members)));
+            return Err(spec_err(format!(
+                "model.members is {}, must be 1..=64",
+                e.members
+            )));
         }
-        if e.hidden_layers == 0 || e.hidden_layers > 16 || e.hidden_width == 0 || e.hidden_width > 4096 {
+        if e.hidden_layers == 0
+            || e.hidden_layers > 16
+            || e.hidden_width == 0
+            || e.hidden_width > 4096
+        {
             return Err(spec_err(format!(
                 "model has {} hidden layers of {} units; allowed 1..=16 layers of 1..=4096",
                 e.hidden_layers, e.hidden_width
             )));
         }
         if e.particles == 0 || e.particles > 1024 {
-            return Err(spec_err(format!("model.particles is {}, must be 1..=1024", e.particles)));
+            return Err(spec_err(format!(
+                "model.particles is {}, must be 1..=1024",
+                e.particles
+            )));
         }
-        if !(e.min_logvar < e.max_logvar) || !e.min_logvar.is_finite() || !e.max_logvar.is_finite() {
-            return Err(spec_err("model.min_logvar must be below model.max_logvar".into()));
+        if !(e.min_logvar < e.max_logvar) || !e.min_logvar.is_finite() || !e.max_logvar.is_finite()
+        {
+            return Err(spec_err(
+                "model.min_logvar must be below model.max_logvar".into(),
+            ));
         }
         in_range("model.learning_rate", e.learning_rate, 1e-8, 1.0)?;
         in_range("model.weight_decay", e.weight_decay, 0.0, 1.0)?;
@@ -187,7 +203,9 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
         for (j, &d) in sb.dims.iter().enumerate() {
             check_dim(&format!("cost.safety_boxes[{b}]"), d, od)?;
             if !(sb.low[j] < sb.high[j]) {
-                return Err(spec_err(format!("cost.safety_boxes[{b}]: low[{j}] >= high[{j}]")));
+                return Err(spec_err(format!(
+                    "cost.safety_boxes[{b}]: low[{j}] >= high[{j}]"
+                )));
             }
         }
     }
@@ -203,7 +221,8 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
             ModelSpec::Ensemble(e) if e.predict_reward => {}
             _ => {
                 return Err(spec_err(
-                    "cost.task = learned_reward needs an ensemble with predict_reward = true".into(),
+                    "cost.task = learned_reward needs an ensemble with predict_reward = true"
+                        .into(),
                 ))
             }
         },
@@ -215,7 +234,11 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
             for (i, t) in d.terms.iter().enumerate() {
                 let w = format!("cost.terms[{i}]");
                 match t {
-                    CostTerm::Goal { dims, weights, target } => {
+                    CostTerm::Goal {
+                        dims,
+                        weights,
+                        target,
+                    } => {
                         if dims.is_empty() || dims.len() != weights.len() {
                             return Err(spec_err(format!(
                                 "{w}: goal needs dims and as many weights"
@@ -238,11 +261,20 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
                         check_dim(&w, *dim, od)?;
                         finite(&w, &[*weight]).map_err(|e| spec_err(e.message))?;
                     }
-                    CostTerm::Quadratic { dim, weight, center } => {
+                    CostTerm::Quadratic {
+                        dim,
+                        weight,
+                        center,
+                    } => {
                         check_dim(&w, *dim, od)?;
                         finite(&w, &[*weight, *center]).map_err(|e| spec_err(e.message))?;
                     }
-                    CostTerm::Angle { cos_dim, sin_dim, weight, target } => {
+                    CostTerm::Angle {
+                        cos_dim,
+                        sin_dim,
+                        weight,
+                        target,
+                    } => {
                         check_dim(&w, *cos_dim, od)?;
                         check_dim(&w, *sin_dim, od)?;
                         finite(&w, &[*weight, *target]).map_err(|e| spec_err(e.message))?;
@@ -255,13 +287,23 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
         }
     }
     let t = &s.training;
-    in_range("training.validation_fraction", t.validation_fraction, 0.0, 0.5)?;
+    in_range(
+        "training.validation_fraction",
+        t.validation_fraction,
+        0.0,
+        0.5,
+    )?;
     in_range("training.every_seconds", t.every_seconds, 0.0, 1e7)?;
     if t.threads == 0 || t.threads > 256 {
-        return Err(spec_err(format!("training.threads is {}, must be 1..=256", t.threads)));
+        return Err(spec_err(format!(
+            "training.threads is {}, must be 1..=256",
+            t.threads
+        )));
     }
     if t.max_transitions == 0 {
-        return Err(spec_err("training.max_transitions must be at least 1".into()));
+        return Err(spec_err(
+            "training.max_transitions must be at least 1".into(),
+        ));
     }
     Ok(())
 }
@@ -312,12 +354,21 @@ mod tests {
         };
         let b = TransitionBatch::new(vec![t.clone(); 3]);
         assert!(transition_batch(&b, 3, 1).is_ok());
-        assert_eq!(transition_batch(&b, 3, 2).unwrap_err().code, ErrorCode::WrongLength);
+        assert_eq!(
+            transition_batch(&b, 3, 2).unwrap_err().code,
+            ErrorCode::WrongLength
+        );
         let big = TransitionBatch::new(vec![t.clone(); MAX_BATCH_TRANSITIONS + 1]);
-        assert_eq!(transition_batch(&big, 3, 1).unwrap_err().code, ErrorCode::TooLarge);
+        assert_eq!(
+            transition_batch(&big, 3, 1).unwrap_err().code,
+            ErrorCode::TooLarge
+        );
         let mut inf = b.clone();
         inf.transitions[2].reward = f32::INFINITY;
-        assert_eq!(transition_batch(&inf, 3, 1).unwrap_err().code, ErrorCode::NonFinite);
+        assert_eq!(
+            transition_batch(&inf, 3, 1).unwrap_err().code,
+            ErrorCode::NonFinite
+        );
     }
 
     #[test]
@@ -328,16 +379,32 @@ mod tests {
         assert_eq!(spec(&s).unwrap_err().code, ErrorCode::InvalidSpec);
         let mut s = resolved();
         s.cost.task = TaskCost::Declarative(DeclarativeCost {
-            terms: vec![CostTerm::Quadratic { dim: 7, weight: 1.0, center: 0.0 }],
+            terms: vec![CostTerm::Quadratic {
+                dim: 7,
+                weight: 1.0,
+                center: 0.0,
+            }],
             terminal_weight: 1.0,
         });
         assert!(spec(&s).unwrap_err().message.contains("coordinate 7"));
         let mut s = resolved();
         s.cost.task = TaskCost::LearnedReward;
         assert!(spec(&s).is_err());
-        let patch = ConfigPatch { budget: Some(0), ..Default::default() };
-        assert_eq!(config_patch(&resolved(), &patch).unwrap_err().code, ErrorCode::InvalidConfig);
-        let patch = ConfigPatch { budget: Some(1000), ..Default::default() };
-        assert_eq!(config_patch(&resolved(), &patch).unwrap().planner.budget, 1000);
+        let patch = ConfigPatch {
+            budget: Some(0),
+            ..Default::default()
+        };
+        assert_eq!(
+            config_patch(&resolved(), &patch).unwrap_err().code,
+            ErrorCode::InvalidConfig
+        );
+        let patch = ConfigPatch {
+            budget: Some(1000),
+            ..Default::default()
+        };
+        assert_eq!(
+            config_patch(&resolved(), &patch).unwrap().planner.budget,
+            1000
+        );
     }
 }

@@ -1,0 +1,293 @@
+//! Golden-byte tests: the wire layout of every message is pinned here. A change of any byte
+//! is a protocol change (bump `PROTOCOL_VERSION`). The same vectors are written to
+//! `tests/fixtures/golden.json`, which the Python client's tests decode and re-encode.
+//!
+//! Run with `FORESIGHT_BLESS=1` to rewrite the fixtures file after an intended change.
+
+use foresight_proto::*;
+use serde::Serialize;
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+struct Vector {
+    name: &'static str,
+    bytes: Vec<u8>,
+    value: serde_json::Value,
+}
+
+fn vector<M: Message + Serialize + PartialEq + std::fmt::Debug>(
+    name: &'static str,
+    m: &M,
+) -> Vector {
+    let bytes = encode(m);
+    let back: M = decode(&bytes).expect("golden message decodes");
+    assert_eq!(&back, m, "{name} round trip");
+    Vector {
+        name,
+        bytes,
+        value: serde_json::to_value(m).unwrap(),
+    }
+}
+
+fn transition(episode: u64, step: u32) -> Transition {
+    Transition {
+        episode,
+        step,
+        observation: vec![1.0, -0.5, 0.25],
+        action: vec![2.0],
+        reward: -1.5,
+        next_observation: vec![0.5, 0.5, -8.0],
+        terminated: false,
+        truncated: true,
+    }
+}
+
+fn full_spec() -> AgentSpec {
+    AgentSpec {
+        version: PROTOCOL_VERSION,
+        name: "gym-pendulum".into(),
+        env: None,
+        obs_dim: 3,
+        act_dim: 1,
+        action_low: vec![-2.0],
+        action_high: vec![2.0],
+        model: ModelSpec::Ensemble(EnsembleSpec {
+            members: 5,
+            hidden_layers: 3,
+            hidden_width: 128,
+            activation: Activation::Silu,
+            propagation: Propagation::Ts1,
+            particles: 5,
+            predict_reward: false,
+            min_logvar: -10.0,
+            max_logvar: 0.5,
+            learning_rate: 0.001,
+            weight_decay: 0.00005,
+            batch_size: 256,
+        }),
+        planner: PlannerSpec {
+            kind: PlannerKind::Icem,
+            budget: 200,
+            horizon: 25,
+            ..PlannerSpec::default()
+        },
+        cost: CostSpec {
+            task: TaskCost::Declarative(DeclarativeCost {
+                terms: vec![
+                    CostTerm::Angle {
+                        cos_dim: 0,
+                        sin_dim: 1,
+                        weight: 1.0,
+                        target: 0.0,
+                    },
+                    CostTerm::Quadratic {
+                        dim: 2,
+                        weight: 0.1,
+                        center: 0.0,
+                    },
+                    CostTerm::Action { weight: 0.001 },
+                    CostTerm::Goal {
+                        dims: vec![0, 1],
+                        weights: vec![1.0, 1.0],
+                        target: vec![],
+                    },
+                    CostTerm::Linear {
+                        dim: 2,
+                        weight: -0.5,
+                    },
+                ],
+                terminal_weight: 1.0,
+            }),
+            aleatoric_weight: 0.125,
+            epistemic_weight: 0.0,
+            safety_weight: 10.0,
+            safety_delta: 0.05,
+            safety_boxes: vec![SafetyBox {
+                dims: vec![2],
+                low: vec![6.0],
+                high: vec![8.0],
+            }],
+            env_safety_regions: false,
+        },
+        training: TrainingSpec::default(),
+        seed: 42,
+    }
+}
+
+fn vectors() -> Vec<Vector> {
+    let mut act = ActRequest::new(7, 3, vec![1.0, 0.0, -0.5]);
+    let mut act_goal = act.clone();
+    act_goal.goal = Some(Goal {
+        task: 1,
+        values: vec![0.5, 2.0],
+    });
+    act_goal.mode = ActMode::Plan;
+    act_goal.deadline_us = Some(5000);
+    act.mode = ActMode::Auto;
+    vec![
+        vector("ActRequest", &act),
+        vector("ActRequest_goal_deadline", &act_goal),
+        vector(
+            "ActReply",
+            &ActReply {
+                version: PROTOCOL_VERSION,
+                episode: 7,
+                step: 3,
+                action: vec![-2.0],
+                controller: Controller::Planner,
+                model_version: 4,
+                planning_us: 1234,
+                iterations: 3,
+                predicted_cost: 12.5,
+                aleatoric: 0.25,
+                epistemic: 0.0,
+            },
+        ),
+        vector(
+            "TransitionBatch",
+            &TransitionBatch::new(vec![transition(7, 0), transition(7, 1)]),
+        ),
+        vector(
+            "IngestAck",
+            &IngestAck {
+                version: PROTOCOL_VERSION,
+                accepted: 2,
+                duplicates: 1,
+                stored_total: 99,
+            },
+        ),
+        vector(
+            "AgentStatus",
+            &AgentStatus {
+                version: PROTOCOL_VERSION,
+                name: "pendulum".into(),
+                model_version: 2,
+                transitions: 400,
+                episodes: 2,
+                training: true,
+                trainings_done: 1,
+                last_train_loss: Some(-1.5),
+                last_validation: None,
+                last_error: Some("disk full".into()),
+                acts: 400,
+                act_p50_us: 900,
+                act_p99_us: 2500,
+                mean_iterations: 3.0,
+                live_episodes: 1,
+                uptime_s: 60,
+            },
+        ),
+        vector("AgentSpec_ground_truth", &{
+            let mut s = AgentSpec::for_env("pendulum", "pendulum");
+            s.planner.kind = PlannerKind::RandomShooting;
+            s.planner.budget = 1000;
+            s
+        }),
+        vector("AgentSpec_ensemble_declarative", &full_spec()),
+        vector(
+            "AgentList",
+            &AgentList {
+                version: PROTOCOL_VERSION,
+                agents: vec!["a".into(), "pendulum".into()],
+            },
+        ),
+        vector(
+            "ConfigPatch",
+            &ConfigPatch {
+                budget: Some(100),
+                aleatoric_weight: Some(0.5),
+                training_enabled: Some(false),
+                ..ConfigPatch::default()
+            },
+        ),
+        vector(
+            "Event",
+            &Event {
+                version: PROTOCOL_VERSION,
+                agent: "pendulum".into(),
+                seq: 5,
+                unix_ms: 1_700_000_000_000,
+                kind: EventKind::ModelUpdated,
+                model_version: 3,
+                message: "val 0.5".into(),
+            },
+        ),
+        vector(
+            "ErrorReply",
+            &ErrorReply::new(
+                ErrorCode::WrongLength,
+                "observation has length 2, expected 3",
+            ),
+        ),
+    ]
+}
+
+/// The layout of one message derived by hand from the crate docs, byte by byte.
+#[test]
+fn act_request_layout_from_the_docs() {
+    let bytes = encode(&ActRequest {
+        version: 1,
+        episode: 7,
+        step: 3,
+        observation: vec![1.0],
+        goal: None,
+        mode: ActMode::Policy,
+        deadline_us: Some(5000),
+    });
+    let mut want = Vec::new();
+    want.extend(1u16.to_le_bytes()); // version
+    want.extend(7u64.to_le_bytes()); // episode
+    want.extend(3u32.to_le_bytes()); // step
+    want.extend(1u64.to_le_bytes()); // observation length
+    want.extend(1.0f32.to_le_bytes()); // observation[0]
+    want.push(0); // goal: none
+    want.extend(1u32.to_le_bytes()); // mode: policy = variant 1
+    want.push(1); // deadline: some
+    want.extend(5000u64.to_le_bytes());
+    assert_eq!(hex(&bytes), hex(&want));
+}
+
+#[test]
+fn golden_bytes_are_pinned() {
+    let vs = vectors();
+    let pinned: std::collections::BTreeMap<_, _> = include_str!("fixtures/golden.json")
+        .parse::<serde_json::Value>()
+        .ok()
+        .and_then(|v| v.get("vectors").cloned())
+        .and_then(|v| v.as_array().cloned())
+        .unwrap_or_default()
+        .into_iter()
+        .filter_map(|v| {
+            Some((
+                v["name"].as_str()?.to_string(),
+                v["hex"].as_str()?.to_string(),
+            ))
+        })
+        .collect();
+    let bless = std::env::var_os("FORESIGHT_BLESS").is_some();
+    if bless {
+        let json = serde_json::json!({
+            "protocol_version": PROTOCOL_VERSION,
+            "error_codes": ErrorCode::ALL.iter().map(|c| serde_json::json!({"code": c.as_u16(), "name": c.name()})).collect::<Vec<_>>(),
+            "vectors": vs.iter().map(|v| serde_json::json!({"name": v.name, "hex": hex(&v.bytes), "value": v.value})).collect::<Vec<_>>(),
+        });
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/golden.json");
+        std::fs::write(path, serde_json::to_string_pretty(&json).unwrap() + "\n").unwrap();
+        return;
+    }
+    assert_eq!(
+        pinned.len(),
+        vs.len(),
+        "fixtures file out of date: run with FORESIGHT_BLESS=1"
+    );
+    for v in &vs {
+        assert_eq!(
+            pinned.get(v.name).map(String::as_str),
+            Some(hex(&v.bytes).as_str()),
+            "wire bytes of {} changed (a protocol change: bump PROTOCOL_VERSION, then bless)",
+            v.name
+        );
+    }
+}
