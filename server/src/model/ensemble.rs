@@ -264,10 +264,60 @@ impl Decode<'_> {
     #[inline(always)]
     pub fn decode_in_place(&self, row: &mut [f32]) {
         let (mu, lv) = row.split_at_mut(self.dim);
-        for d in 0..self.dim {
-            let s = self.target_std[d];
-            mu[d] = mu[d] * s + self.target_mean[d];
-            lv[d] = exp_approx(self.clamp_logvar(lv[d])) * (s * s);
+        for ((m, &s), &t) in mu.iter_mut().zip(self.target_std).zip(self.target_mean) {
+            *m = *m * s + t;
+        }
+        // Fixed-width blocks (padded at the end) so the transcendental part always runs in
+        // vector registers, also for the last `dim mod 16` values.
+        const W: usize = 16;
+        for (l, s) in lv.chunks_mut(W).zip(self.target_std.chunks(W)) {
+            let n = l.len();
+            let mut v = [0.0f32; W];
+            let mut s2 = [0.0f32; W];
+            v[..n].copy_from_slice(l);
+            for (a, &b) in s2.iter_mut().zip(s) {
+                *a = b * b;
+            }
+            for (x, &q) in v.iter_mut().zip(&s2) {
+                *x = exp_approx(self.clamp_logvar(*x)) * q;
+            }
+            l.copy_from_slice(&v[..n]);
+        }
+    }
+
+    /// [`Decode::decode_in_place`] on every `2·dim` row of `rows`, vectorised (AVX-512 /
+    /// AVX2 builds chosen at run time; bit-identical to the baseline build).
+    pub fn decode_rows(&self, rows: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports the enabled features.
+                return unsafe { self.decode_rows_avx512(rows) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports the enabled features.
+                return unsafe { self.decode_rows_avx2(rows) };
+            }
+        }
+        self.decode_rows_generic(rows)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn decode_rows_avx512(&self, rows: &mut [f32]) {
+        self.decode_rows_generic(rows)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn decode_rows_avx2(&self, rows: &mut [f32]) {
+        self.decode_rows_generic(rows)
+    }
+
+    #[inline(always)]
+    fn decode_rows_generic(&self, rows: &mut [f32]) {
+        for row in rows.chunks_exact_mut(2 * self.dim) {
+            self.decode_in_place(row);
         }
     }
 }
@@ -386,11 +436,12 @@ impl Ensemble {
     pub(crate) fn normalize_input(&self, obs: &[f32], act: &[f32], dst: &mut [f32]) {
         let (m, s) = (&self.norm.input_mean, &self.norm.input_std);
         let o = self.obs_dim;
-        for d in 0..o {
-            dst[d] = (obs[d] - m[d]) / s[d];
+        let (dst_o, dst_a) = dst.split_at_mut(o);
+        for (((y, &x), &m), &s) in dst_o.iter_mut().zip(obs).zip(&m[..o]).zip(&s[..o]) {
+            *y = (x - m) / s;
         }
-        for d in 0..self.act_dim {
-            dst[o + d] = (act[d] - m[o + d]) / s[o + d];
+        for (((y, &x), &m), &s) in dst_a.iter_mut().zip(act).zip(&m[o..]).zip(&s[o..]) {
+            *y = (x - m) / s;
         }
     }
 
@@ -450,11 +501,7 @@ impl Ensemble {
                     );
                 }
             },
-            |_, _, o| {
-                for row in o.chunks_exact_mut(2 * dim) {
-                    dec.decode_in_place(row);
-                }
-            },
+            |_, _, o| dec.decode_rows(o),
         );
         out.members = e;
         out.rows = n;

@@ -16,7 +16,7 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
 /// Rows of one parallel task of [`run_batched`]. Results do not depend on it.
-pub const ROW_CHUNK: usize = 128;
+pub const ROW_CHUNK: usize = 256;
 
 /// `c (m×n) = a (m×k) · b (k×n) + beta · c`, all row-major contiguous.
 #[inline]
@@ -199,38 +199,13 @@ fn bias_activation_generic(y: &mut [f32], bias: &[f32], act: Activation) {
     if n == 0 {
         return;
     }
-    match act {
-        Activation::Silu => {
-            for row in y.chunks_exact_mut(n) {
-                for (v, &b) in row.iter_mut().zip(bias) {
-                    let z = *v + b;
-                    *v = z / (1.0 + exp_approx(-z));
-                }
-            }
-        }
-        Activation::Relu => {
-            for row in y.chunks_exact_mut(n) {
-                for (v, &b) in row.iter_mut().zip(bias) {
-                    *v = (*v + b).max(0.0);
-                }
-            }
-        }
-        Activation::Tanh => {
-            for row in y.chunks_exact_mut(n) {
-                for (v, &b) in row.iter_mut().zip(bias) {
-                    let z = *v + b;
-                    *v = 2.0 / (1.0 + exp_approx(-2.0 * z)) - 1.0;
-                }
-            }
-        }
-        Activation::Identity => {
-            for row in y.chunks_exact_mut(n) {
-                for (v, &b) in row.iter_mut().zip(bias) {
-                    *v += b;
-                }
-            }
+    for row in y.chunks_exact_mut(n) {
+        for (v, &b) in row.iter_mut().zip(bias) {
+            *v += b;
         }
     }
+    // One flat pass, so that only the very end of the buffer misses the vector loop.
+    activate_generic(y, act);
 }
 
 /// One dense layer of one member.

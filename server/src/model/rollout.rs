@@ -283,8 +283,8 @@ impl Ensemble {
                     let mut rng = ChaCha8Rng::seed_from_u64(mix(
                         req.seed ^ mix((h as u64) << 40 ^ (k as u64) << 32 ^ r0 as u64)
                     ));
+                    dec.decode_rows(o);
                     for (j, row) in o.chunks_exact_mut(2 * dim).enumerate() {
-                        dec.decode_in_place(row);
                         let idx = rows_r[k * cap + r0 + j] as usize;
                         let (st, _) = state_of(k, idx);
                         if idx < n && sample {
