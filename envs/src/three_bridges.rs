@@ -518,5 +518,16 @@ mod tests {
         }
         assert_eq!(o, frozen);
         assert_eq!(*rewards.last().unwrap(), -1.0);
+        // Setting a live state from an observation revives the ball (velocity included).
+        let mut live = frozen.clone();
+        live[0..3].copy_from_slice(&[-2.5, 0.0, RADIUS]);
+        live[7..10].copy_from_slice(&[1.0, 0.5, 0.0]);
+        env.set_state_from_observation(&live).unwrap();
+        let i = env.step_into(&[0.0, 0.0], &mut o);
+        assert!(i.reward > -1.0 && o[2] > 0.0, "{o:?}");
+        assert!(
+            o[0] > -2.5 + 0.04 && o[1] > 0.02,
+            "velocity was not set: {o:?}"
+        );
     }
 }
