@@ -34,6 +34,8 @@ pub struct Episode {
     pub terminated: bool,
     /// Mean planner iterations.
     pub iterations: f64,
+    /// Observations visited (the start first).
+    pub trajectory: Vec<Vec<f32>>,
 }
 
 /// Runs one closed-loop episode of at most `steps` with the planner on `model`, in the
@@ -45,12 +47,25 @@ pub fn run_episode(
     seed: u64,
     steps: u32,
 ) -> Episode {
+    run_episode_until(planner, model, real, seed, steps, |_| false)
+}
+
+/// [`run_episode`] that also stops when `stop(observation)` says so.
+pub fn run_episode_until(
+    planner: &Planner,
+    model: &GroundTruthModel,
+    real: &mut dyn Env,
+    seed: u64,
+    steps: u32,
+    stop: impl Fn(&[f32]) -> bool,
+) -> Episode {
     let mut obs = real.reset(seed);
     let regions = real.safety_regions();
     let mut mem = EpisodeMemory::default();
     let mut ep = Episode::default();
     let mut next = vec![0.0f32; real.obs_dim()];
     let mut iters = 0u64;
+    ep.trajectory.push(obs.clone());
     for t in 0..steps {
         let input = PlanInput {
             observation: &obs,
@@ -67,6 +82,10 @@ pub fn run_episode(
             ep.unsafe_steps += 1;
         }
         std::mem::swap(&mut obs, &mut next);
+        ep.trajectory.push(obs.clone());
+        if stop(&obs) {
+            break;
+        }
         if info.terminated {
             ep.terminated = true;
             break;

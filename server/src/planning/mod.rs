@@ -25,8 +25,10 @@
 //! unfinished iteration is dropped. The reply carries the best sequence so far and the number
 //! of completed iterations.
 
+pub mod bench;
 pub mod budget;
 pub mod cost;
+pub mod ensemble;
 pub mod ground_truth;
 pub mod noise;
 pub mod optimizer;
@@ -38,6 +40,7 @@ use std::time::Instant;
 use foresight_proto::AgentSpec;
 
 pub use cost::{AuxiliaryCost, BoxConstraint, CandidateCost, CostFunction, SafetyMode};
+pub use ensemble::EnsembleModel;
 pub use ground_truth::GroundTruthModel;
 pub use noise::ColoredNoise;
 pub use optimizer::Settings;
@@ -313,5 +316,176 @@ impl Planner {
 
     pub(crate) fn noise(&self) -> &ColoredNoise {
         &self.noise
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foresight_proto::PlannerKind;
+
+    fn spec(kind: PlannerKind, budget: u32) -> AgentSpec {
+        let mut s = AgentSpec::for_env("t", "pendulum");
+        s.obs_dim = 3;
+        s.act_dim = 1;
+        s.action_low = vec![-2.0];
+        s.action_high = vec![2.0];
+        s.planner.kind = kind;
+        s.planner.budget = budget;
+        s
+    }
+
+    fn model() -> GroundTruthModel {
+        GroundTruthModel::new(foresight_envs::make("pendulum").unwrap()).unwrap()
+    }
+
+    fn steps(planner: &Planner, m: &dyn RolloutModel, n: u64) -> Vec<Vec<f32>> {
+        let mut mem = EpisodeMemory::default();
+        let mut env = foresight_envs::make("pendulum").unwrap();
+        let mut obs = env.reset(5);
+        (0..n)
+            .map(|t| {
+                let inp = PlanInput {
+                    observation: &obs,
+                    goal: None,
+                    deadline: None,
+                    seed: 42 + t,
+                };
+                let out = planner.plan(m, &inp, &mut mem).unwrap();
+                obs = env.step(&out.action).observation;
+                out.action
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_kind_plans_within_bounds() {
+        for kind in [
+            PlannerKind::RandomShooting,
+            PlannerKind::Cem,
+            PlannerKind::CemMpc,
+            PlannerKind::CemPets,
+            PlannerKind::Icem,
+            PlannerKind::Mppi,
+        ] {
+            let p = Planner::new(&spec(kind, 100)).unwrap();
+            let mut mem = EpisodeMemory::default();
+            let obs = [-1.0f32, 0.0, 0.0];
+            for t in 0..3 {
+                let inp = PlanInput {
+                    observation: &obs,
+                    goal: None,
+                    deadline: None,
+                    seed: t,
+                };
+                let out = p.plan(&model(), &inp, &mut mem).unwrap();
+                assert_eq!(out.iterations as usize, p.settings().iterations, "{kind:?}");
+                assert!(out.action[0].abs() <= 2.0 && out.predicted_cost.is_finite());
+            }
+            assert_eq!(mem.steps(), 3);
+        }
+    }
+
+    #[test]
+    fn deterministic_and_thread_independent() {
+        for kind in [PlannerKind::Icem, PlannerKind::CemPets, PlannerKind::Mppi] {
+            let p = Planner::new(&spec(kind, 200)).unwrap();
+            let m = model().with_particles(3);
+            let a = steps(&p, &m, 5);
+            let b = steps(&p, &m, 5);
+            assert_eq!(a, b, "{kind:?}");
+            let one = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap();
+            let c = one.install(|| steps(&p, &m, 5));
+            let three = rayon::ThreadPoolBuilder::new()
+                .num_threads(3)
+                .build()
+                .unwrap();
+            let d = three.install(|| steps(&p, &m, 5));
+            assert_eq!(a, c, "{kind:?}: 1 thread differs");
+            assert_eq!(a, d, "{kind:?}: 3 threads differ");
+        }
+    }
+
+    #[test]
+    fn past_deadline_returns_quickly_with_few_iterations() {
+        let p = Planner::new(&spec(PlannerKind::Icem, 4000)).unwrap();
+        let mut mem = EpisodeMemory::default();
+        let obs = [-1.0f32, 0.0, 0.0];
+        // Calibrate the time per candidate once.
+        let inp = PlanInput {
+            observation: &obs,
+            goal: None,
+            deadline: None,
+            seed: 1,
+        };
+        assert_eq!(p.plan(&model(), &inp, &mut mem).unwrap().iterations, 10);
+        let inp = PlanInput {
+            observation: &obs,
+            goal: None,
+            deadline: Some(Instant::now()),
+            seed: 2,
+        };
+        let t = Instant::now();
+        let out = p.plan(&model(), &inp, &mut mem).unwrap();
+        assert!(out.iterations <= 1, "{}", out.iterations);
+        assert!(t.elapsed().as_millis() < 50);
+        assert!(out.action[0].abs() <= 2.0);
+    }
+
+    struct PreferNegative;
+    impl AuxiliaryCost for PreferNegative {
+        fn scale(&self) -> f32 {
+            100.0
+        }
+        fn cost(&self, _obs: &[f32], actions: &[f32], _s: &[f32], _p: usize) -> f32 {
+            actions[0]
+        }
+    }
+
+    #[test]
+    fn auxiliary_cost_weight_adapts() {
+        // Hanging still: the task prefers some swing direction; a strong auxiliary term on
+        // the first action pushes it negative.
+        let mut p = Planner::new(&spec(PlannerKind::Icem, 300)).unwrap();
+        let obs = [-1.0f32, 0.01, 0.0];
+        let inp = PlanInput {
+            observation: &obs,
+            goal: None,
+            deadline: None,
+            seed: 3,
+        };
+        p.add_auxiliary(Arc::new(PreferNegative));
+        let out = p
+            .plan(&model(), &inp, &mut EpisodeMemory::default())
+            .unwrap();
+        assert!(out.action[0] < -1.0, "{:?}", out.action);
+    }
+
+    #[test]
+    fn ensemble_model_reports_uncertainty() {
+        let es = foresight_proto::EnsembleSpec {
+            members: 3,
+            hidden_layers: 1,
+            hidden_width: 16,
+            particles: 4,
+            ..Default::default()
+        };
+        let ens = crate::model::Ensemble::new(&es, 3, 1, 1).unwrap();
+        let m = EnsembleModel::new(Arc::new(ens), &es);
+        let p = Planner::new(&spec(PlannerKind::Icem, 50)).unwrap();
+        let obs = [1.0f32, 0.0, 0.0];
+        let inp = PlanInput {
+            observation: &obs,
+            goal: None,
+            deadline: None,
+            seed: 3,
+        };
+        let out = p.plan(&m, &inp, &mut EpisodeMemory::default()).unwrap();
+        assert!(out.aleatoric > 0.0 && out.epistemic > 0.0, "{out:?}");
+        let again = p.plan(&m, &inp, &mut EpisodeMemory::default()).unwrap();
+        assert_eq!(out, again);
     }
 }

@@ -1,0 +1,301 @@
+//! Planning benchmark (`foresight bench plan`): iCEM planning steps on the learned ensemble
+//! at HalfCheetah sizes (obs 18, act 6, 5 members × 4 × 200 SiLU, H = 30), budgets
+//! 100 / 300 / 1000 with 5 and 20 particles per candidate, against this machine's sgemm
+//! peak measured in the same run.
+//!
+//! The ensemble is freshly initialised (untrained weights cost the same to evaluate); the
+//! cost is a declarative HalfCheetah-like cost (−velocity coordinate plus an action
+//! penalty), so no simulator is needed. The PETSUS mean path is on (as for RAZER): each
+//! candidate costs `P + E` network rows per step. FLOPs count the network matrix products
+//! only (2 × multiply–adds per row).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use foresight_proto::{
+    AgentSpec, CostSpec, CostTerm, DeclarativeCost, EnsembleSpec, PlannerKind, TaskCost,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::{EnsembleModel, EpisodeMemory, PlanError, PlanInput, Planner};
+use crate::model::Ensemble;
+
+/// What to measure.
+#[derive(Debug, Clone, Serialize)]
+pub struct Options {
+    /// Observation dimension.
+    pub obs_dim: usize,
+    /// Action dimension.
+    pub act_dim: usize,
+    /// Ensemble members.
+    pub members: u32,
+    /// Hidden layers per member.
+    pub hidden_layers: u32,
+    /// Hidden width.
+    pub hidden_width: u32,
+    /// Planning horizon.
+    pub horizon: u32,
+    /// iCEM budgets (thesis Table 4.1).
+    pub budgets: Vec<u32>,
+    /// Particles per candidate.
+    pub particles: Vec<u32>,
+    /// Minimum measured time per row, seconds (at least 3 planning steps are timed).
+    pub min_seconds: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            obs_dim: 18,
+            act_dim: 6,
+            members: 5,
+            hidden_layers: 4,
+            hidden_width: 200,
+            horizon: 30,
+            budgets: vec![100, 300, 1000],
+            particles: vec![5, 20],
+            min_seconds: 1.0,
+        }
+    }
+}
+
+/// One measured configuration.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// iCEM budget.
+    pub budget: u32,
+    /// Particles per candidate.
+    pub particles: u32,
+    /// Iterations per step.
+    pub iterations: u32,
+    /// Candidate sequences simulated per step.
+    pub trajectories: usize,
+    /// Median milliseconds per planning step.
+    pub ms_per_step: f64,
+    /// Best milliseconds per planning step.
+    pub best_ms_per_step: f64,
+    /// Network rows (one member, one input) evaluated per second, at the median.
+    pub model_evals_per_s: f64,
+    /// Achieved GFLOP/s of the network products, at the median.
+    pub gflops: f64,
+    /// `gflops / peak_gflops`.
+    pub ratio_to_peak: f64,
+}
+
+/// Result of [`run`].
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// Rayon threads.
+    pub threads: usize,
+    /// sgemm peak (1500×200×200 split over all threads), GFLOP/s.
+    pub peak_gflops: f64,
+    /// The options measured.
+    pub options: Options,
+    /// One row per budget × particles.
+    pub rows: Vec<Row>,
+}
+
+impl Report {
+    /// A plain-text table.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "threads {}, sgemm peak {:.1} GFLOP/s\n{:>7} {:>9} {:>5} {:>6} {:>10} {:>14} {:>9} {:>7}\n",
+            self.threads,
+            self.peak_gflops,
+            "budget",
+            "particles",
+            "iters",
+            "trajs",
+            "ms/step",
+            "evals/s",
+            "GFLOP/s",
+            "%peak"
+        );
+        for r in &self.rows {
+            s += &format!(
+                "{:>7} {:>9} {:>5} {:>6} {:>10.2} {:>14.3e} {:>9.1} {:>6.1}%\n",
+                r.budget,
+                r.particles,
+                r.iterations,
+                r.trajectories,
+                r.ms_per_step,
+                r.model_evals_per_s,
+                r.gflops,
+                100.0 * r.ratio_to_peak
+            );
+        }
+        s
+    }
+}
+
+/// sgemm peak over all rayon threads, GFLOP/s (best of repeated 1500×200×200 products).
+pub fn sgemm_peak(min_seconds: f64) -> f64 {
+    let (m, k, n) = (1500usize, 200usize, 200usize);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut c = vec![0.0f32; m * n];
+    let per = m.div_ceil(rayon::current_num_threads());
+    let mut best = f64::INFINITY;
+    let start = Instant::now();
+    let mut reps = 0;
+    while reps < 5 || start.elapsed().as_secs_f64() < min_seconds {
+        let t = Instant::now();
+        c.par_chunks_mut(per * n)
+            .zip(a.par_chunks(per * k))
+            .for_each(|(c, a)| {
+                let rows = a.len() / k;
+                // SAFETY: `a` is rows×k, `b` is k×n and `c` is rows×n, row-major and
+                // contiguous; the slices are exactly that long.
+                unsafe {
+                    matrixmultiply::sgemm(
+                        rows,
+                        k,
+                        n,
+                        1.0,
+                        a.as_ptr(),
+                        k as isize,
+                        1,
+                        b.as_ptr(),
+                        n as isize,
+                        1,
+                        0.0,
+                        c.as_mut_ptr(),
+                        n as isize,
+                        1,
+                    )
+                }
+            });
+        best = best.min(t.elapsed().as_secs_f64());
+        reps += 1;
+    }
+    2.0 * (m * k * n) as f64 / best / 1e9
+}
+
+/// Runs the benchmark.
+pub fn run(opts: &Options) -> Result<Report, PlanError> {
+    let peak = sgemm_peak(opts.min_seconds.min(1.0));
+    let mut rows = Vec::new();
+    for &particles in &opts.particles {
+        let espec = EnsembleSpec {
+            members: opts.members,
+            hidden_layers: opts.hidden_layers,
+            hidden_width: opts.hidden_width,
+            particles,
+            ..Default::default()
+        };
+        let ens = Ensemble::new(&espec, opts.obs_dim, opts.act_dim, 7)
+            .map_err(|e| PlanError::Model(e.to_string()))?;
+        let macs = ens.macs_per_row() as f64;
+        let model = EnsembleModel::new(Arc::new(ens), &espec);
+        for &budget in &opts.budgets {
+            let mut spec = AgentSpec::for_env("bench", "none");
+            spec.env = None;
+            spec.obs_dim = opts.obs_dim as u32;
+            spec.act_dim = opts.act_dim as u32;
+            spec.action_low = vec![-1.0; opts.act_dim];
+            spec.action_high = vec![1.0; opts.act_dim];
+            spec.planner.kind = PlannerKind::Icem;
+            spec.planner.budget = budget;
+            spec.planner.horizon = opts.horizon;
+            spec.planner.beta = 0.25;
+            spec.cost = CostSpec {
+                task: TaskCost::Declarative(DeclarativeCost {
+                    terms: vec![
+                        CostTerm::Linear {
+                            dim: 0,
+                            weight: -1.0,
+                        },
+                        CostTerm::Action { weight: 0.1 },
+                    ],
+                    terminal_weight: 1.0,
+                }),
+                ..Default::default()
+            };
+            let planner = Planner::new(&spec)?;
+            let obs = vec![0.1f32; opts.obs_dim];
+            let mut mem = EpisodeMemory::default();
+            let mut times = Vec::new();
+            let start = Instant::now();
+            let mut step = 0u64;
+            // One warm-up step (grows the buffers), then timed steps.
+            while times.len() < 4 || start.elapsed().as_secs_f64() < opts.min_seconds {
+                let input = PlanInput {
+                    observation: &obs,
+                    goal: None,
+                    deadline: None,
+                    seed: step,
+                };
+                let t = Instant::now();
+                planner.plan(&model, &input, &mut mem)?;
+                times.push(t.elapsed().as_secs_f64());
+                step += 1;
+                if times.len() > 2000 {
+                    break;
+                }
+            }
+            times.remove(0);
+            // Candidates per step: the population of every iteration, the shifted elites
+            // (after the first step) and the mean on the last iteration.
+            let s = planner.settings();
+            let candidates = s.trajectories_per_step() + s.keep + 1;
+            times.sort_by(f64::total_cmp);
+            let med = times[times.len() / 2];
+            let evals = (candidates * model.rows_per_candidate_step() * s.horizon) as f64;
+            let gflops = evals * 2.0 * macs / med / 1e9;
+            rows.push(Row {
+                budget,
+                particles,
+                iterations: s.iterations as u32,
+                trajectories: candidates,
+                ms_per_step: med * 1e3,
+                best_ms_per_step: times[0] * 1e3,
+                model_evals_per_s: evals / med,
+                gflops,
+                ratio_to_peak: gflops / peak,
+            });
+        }
+    }
+    Ok(Report {
+        threads: rayon::current_num_threads(),
+        peak_gflops: peak,
+        options: opts.clone(),
+        rows,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_bench_runs() {
+        let r = run(&Options {
+            obs_dim: 4,
+            act_dim: 2,
+            members: 2,
+            hidden_layers: 1,
+            hidden_width: 16,
+            horizon: 5,
+            budgets: vec![50],
+            particles: vec![2],
+            min_seconds: 0.0,
+        })
+        .unwrap();
+        assert_eq!(r.rows.len(), 1);
+        assert!(r.rows[0].ms_per_step > 0.0 && r.rows[0].gflops > 0.0);
+        assert!(r.table().contains("budget"));
+    }
+
+    /// The full benchmark: `cargo test --release -p foresight-server planning::bench --
+    /// --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn halfcheetah_sizes() {
+        let r = run(&Options::default()).unwrap();
+        println!("{}", r.table());
+    }
+}

@@ -1,0 +1,154 @@
+//! The learned ensemble as a rollout model: [`crate::model::Ensemble::rollout`] with TS1,
+//! TSinf or expectation propagation and, optionally, the PETSUS mean path for RAZER's
+//! per-step aleatoric / epistemic uncertainty (thesis eq. 5.15–5.16, summed over
+//! observation coordinates).
+
+use std::sync::{Arc, Mutex};
+
+use foresight_proto::{EnsembleSpec, Propagation};
+
+use super::{PlanError, RolloutModel, RolloutOutput, RolloutRequest};
+use crate::model::{self, Ensemble, RolloutWorkspace};
+
+/// A shared ensemble snapshot with the propagation settings of an agent's spec. Rollout
+/// workspaces are pooled, so concurrent plans on the same snapshot do not allocate after
+/// warm-up.
+pub struct EnsembleModel {
+    ensemble: Arc<Ensemble>,
+    particles: usize,
+    propagation: Propagation,
+    uncertainty: bool,
+    pool: Mutex<Vec<RolloutWorkspace>>,
+}
+
+impl std::fmt::Debug for EnsembleModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EnsembleModel")
+            .field("version", &self.ensemble.version())
+            .field("particles", &self.particles)
+            .field("propagation", &self.propagation)
+            .field("uncertainty", &self.uncertainty)
+            .finish()
+    }
+}
+
+impl EnsembleModel {
+    /// Wraps an ensemble snapshot with the particle count and propagation of `spec`; the
+    /// mean path (uncertainties) is on.
+    pub fn new(ensemble: Arc<Ensemble>, spec: &EnsembleSpec) -> Self {
+        Self {
+            ensemble,
+            particles: spec.particles.max(1) as usize,
+            propagation: spec.propagation,
+            uncertainty: true,
+            pool: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Turns the PETSUS mean path on or off. Off, 𝔄 and 𝔈 are reported as 0 and RAZER's
+    /// uncertainty terms have no effect, but a step costs `E` fewer rows per candidate.
+    pub fn with_uncertainty(mut self, on: bool) -> Self {
+        self.uncertainty = on;
+        self
+    }
+
+    /// The wrapped snapshot.
+    pub fn ensemble(&self) -> &Arc<Ensemble> {
+        &self.ensemble
+    }
+
+    /// Network rows evaluated per candidate and step (particles plus mean-path members).
+    pub fn rows_per_candidate_step(&self) -> usize {
+        let mean = self.uncertainty || self.propagation == Propagation::Expectation;
+        self.particles + if mean { self.ensemble.members() } else { 0 }
+    }
+}
+
+impl RolloutModel for EnsembleModel {
+    fn obs_dim(&self) -> usize {
+        self.ensemble.obs_dim()
+    }
+    fn act_dim(&self) -> usize {
+        self.ensemble.act_dim()
+    }
+    fn version(&self) -> u64 {
+        self.ensemble.version()
+    }
+    fn particles(&self) -> usize {
+        self.particles
+    }
+    fn predicts_reward(&self) -> bool {
+        self.ensemble.predicts_reward()
+    }
+    fn rollout(
+        &self,
+        req: &RolloutRequest<'_>,
+        out: &mut RolloutOutput<'_>,
+    ) -> Result<bool, PlanError> {
+        let (d, a, p, h, n) = (
+            self.obs_dim(),
+            self.act_dim(),
+            self.particles,
+            req.horizon,
+            req.candidates,
+        );
+        req.check(d, a, p, out)?;
+        let mut ws = self
+            .pool
+            .lock()
+            .ok()
+            .and_then(|mut v| v.pop())
+            .unwrap_or_default();
+        let traj = (h + 1) * d;
+        for r in 0..n * p {
+            out.states[r * traj..r * traj + d].copy_from_slice(req.obs);
+        }
+        let mreq = model::RolloutRequest {
+            start_obs: req.obs,
+            actions: &req.actions[..n * h * a],
+            n_seq: n,
+            horizon: h,
+            particles: p,
+            propagation: self.propagation,
+            uncertainty: self.uncertainty,
+            seed: req.seed,
+        };
+        let RolloutOutput {
+            states,
+            rewards,
+            aleatoric,
+            epistemic,
+        } = out;
+        let res = self.ensemble.rollout(&mreq, &mut ws, |step| {
+            let t = step.h;
+            for r in 0..n * p {
+                let dst = r * traj + (t + 1) * d;
+                states[dst..dst + d].copy_from_slice(&step.next_states[r * d..(r + 1) * d]);
+            }
+            if let (Some(out_r), Some(r_in)) = (rewards.as_deref_mut(), step.reward) {
+                for r in 0..n * p {
+                    out_r[r * h + t] = r_in[r];
+                }
+            }
+            match step.uncertainty {
+                Some(u) => {
+                    for s in 0..n {
+                        aleatoric[s * h + t] = u.aleatoric_var[s];
+                        epistemic[s * h + t] = u.epistemic_var[s];
+                    }
+                }
+                None => {
+                    for s in 0..n {
+                        aleatoric[s * h + t] = 0.0;
+                        epistemic[s * h + t] = 0.0;
+                    }
+                }
+            }
+        });
+        if let Ok(mut v) = self.pool.lock() {
+            v.push(ws);
+        }
+        res.map_err(|e| PlanError::Model(e.to_string()))?;
+        Ok(true)
+    }
+}
