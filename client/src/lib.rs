@@ -1,34 +1,79 @@
 //! # foresight-client
 //!
 //! The Rust client of `foresightd`: connect over Zenoh, then query actions, stream
-//! transitions, read status and change configuration of hosted agents.
+//! transitions, read status and change the configuration of hosted agents.
 //!
 //! ```no_run
 //! # async fn demo() -> Result<(), foresight_client::ClientError> {
-//! use foresight_client::{Client, ClientConfig};
+//! use foresight_client::{Client, ClientConfig, EpisodeOptions};
 //! let client = Client::connect(&ClientConfig::default()).await?;
 //! let agent = client.agent("pendulum");
+//!
+//! // One query.
 //! let reply = agent.act(1, 0, vec![1.0, 0.0, 0.0]).await?;
 //! println!("torque {:?}", reply.action);
+//!
+//! // Episodes: numbered for you, transitions streamed in the background.
+//! let episodes = agent.episodes(EpisodeOptions::default());
+//! let mut ep = episodes.begin();
+//! let obs = vec![1.0, 0.0, 0.0];
+//! let action = ep.act(&obs).await?.action;
+//! let next = vec![0.99, 0.1, 0.5]; // from your simulator or robot
+//! ep.record(&obs, &action, -0.1, &next, false, false).await?;
+//! ep.end().await?;
+//! let stats = episodes.finish().await?; // every transition acknowledged
+//! println!("{} transitions stored", stats.acknowledged);
 //! # Ok(()) }
 //! ```
 //!
-//! Errors are typed ([`ClientError`]): no daemon answered (with the endpoints and the
-//! timeout), a rejection with the daemon's stable code and message, or a reply that did
-//! not decode.
+//! ## Errors
+//!
+//! Errors are typed ([`ClientError`]): no daemon answered (with the key, the endpoints and
+//! how long the client waited), a rejection with the daemon's stable code and message, a
+//! reply that did not decode, an invalid configuration, or a Zenoh session failure.
+//!
+//! ## Recovery
+//!
+//! Every query of an [`AgentHandle`] and of [`Client`] is retried with exponential backoff
+//! while its failure is transient ([`ClientError::is_transient`]: no reply, or the daemon
+//! said `unavailable` / `storage`). Before the client has heard from a daemon at all it
+//! retries for at most one [`ClientConfig::timeout`], so that a missing daemon is reported
+//! quickly; once a daemon has answered, it retries for up to [`ClientConfig::recovery`],
+//! which rides through a daemon restart: the Zenoh session reconnects by itself, and the
+//! query is answered by the restarted daemon. Retries are safe: `act` is a pure query,
+//! `ingest` is de-duplicated by the daemon on `(episode, step)`, a configuration patch is
+//! idempotent, and a repeated agent creation that finds the agent already there returns
+//! its spec.
 
 #![warn(missing_docs)]
 
+pub mod episode;
 pub mod runner;
 
-use std::time::Duration;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use foresight_proto::{
-    decode, encode, ActReply, ActRequest, AgentList, AgentSpec, AgentStatus, ConfigPatch,
-    ErrorCode, ErrorReply, IngestAck, Keys, Message, Transition, TransitionBatch,
+    decode, encode, ActMode, ActReply, ActRequest, AgentList, AgentSpec, AgentStatus, ConfigPatch,
+    ErrorCode, ErrorReply, Goal, IngestAck, Keys, Message, Transition, TransitionBatch,
+    MAX_BATCH_TRANSITIONS, MAX_PAYLOAD_BYTES, PROTOCOL_VERSION,
 };
 
+pub use episode::{Episode, EpisodeOptions, Episodes, IngestStats};
+
 /// Where and how to connect.
+///
+/// Can be read from a TOML file ([`ClientConfig::load`]):
+///
+/// ```toml
+/// connect = ["tcp/127.0.0.1:7447"]
+/// mode = "peer"          # or "client" (through a Zenoh router)
+/// prefix = "foresight"
+/// timeout_ms = 10000     # per query
+/// recovery_ms = 60000    # how long to ride through a daemon restart
+/// ```
 #[derive(Debug, Clone)]
 pub struct ClientConfig {
     /// Endpoints of the daemon (or a router) to connect to.
@@ -37,8 +82,11 @@ pub struct ClientConfig {
     pub mode: String,
     /// Key prefix the daemon serves under.
     pub prefix: String,
-    /// How long to wait for a reply.
+    /// How long one query waits for its reply.
     pub timeout: Duration,
+    /// How long a query keeps retrying transient failures once a daemon has answered this
+    /// client (the patience window for a daemon restart). Zero disables recovery.
+    pub recovery: Duration,
 }
 
 /// The default daemon endpoint.
@@ -51,21 +99,90 @@ impl Default for ClientConfig {
             mode: "peer".to_string(),
             prefix: foresight_proto::keys::DEFAULT_PREFIX.to_string(),
             timeout: Duration::from_secs(10),
+            recovery: Duration::from_secs(60),
         }
+    }
+}
+
+#[derive(serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct ConfigFile {
+    connect: Vec<String>,
+    mode: String,
+    prefix: String,
+    timeout_ms: u64,
+    recovery_ms: u64,
+}
+
+impl Default for ConfigFile {
+    fn default() -> Self {
+        let d = ClientConfig::default();
+        Self {
+            connect: d.connect,
+            mode: d.mode,
+            prefix: d.prefix,
+            timeout_ms: d.timeout.as_millis() as u64,
+            recovery_ms: d.recovery.as_millis() as u64,
+        }
+    }
+}
+
+impl ClientConfig {
+    /// Parses a TOML configuration (see the type's docs); missing keys take their defaults.
+    pub fn from_toml(text: &str) -> Result<Self, ClientError> {
+        let f: ConfigFile =
+            toml::from_str(text).map_err(|e| ClientError::Config(format!("client config: {e}")))?;
+        let cfg = Self {
+            connect: f.connect,
+            mode: f.mode,
+            prefix: f.prefix,
+            timeout: Duration::from_millis(f.timeout_ms),
+            recovery: Duration::from_millis(f.recovery_ms),
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads a TOML configuration file.
+    pub fn load(path: &Path) -> Result<Self, ClientError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ClientError::Config(format!("cannot read {}: {e}", path.display())))?;
+        Self::from_toml(&text)
+    }
+
+    /// Checks the mode, the prefix and the timeout.
+    pub fn validate(&self) -> Result<(), ClientError> {
+        if self.mode != "peer" && self.mode != "client" {
+            return Err(ClientError::Config(format!(
+                "mode {:?} is not one of peer, client",
+                self.mode
+            )));
+        }
+        if self.connect.is_empty() {
+            return Err(ClientError::Config(
+                "no endpoint to connect to (connect is empty)".into(),
+            ));
+        }
+        if self.timeout.is_zero() {
+            return Err(ClientError::Config("timeout must be positive".into()));
+        }
+        Keys::new(&self.prefix).map_err(|e| ClientError::Config(e.message))?;
+        Ok(())
     }
 }
 
 /// Errors of client calls.
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum ClientError {
-    /// Nothing answered within the timeout.
+    /// Nothing answered within the timeout (or, once recovering, within the patience
+    /// window).
     #[error("no daemon answered on {key} at {endpoints} within {timeout:?}")]
     NoReply {
         /// The queried key.
         key: String,
         /// The endpoints the client is connected to.
         endpoints: String,
-        /// The timeout.
+        /// How long the client waited.
         timeout: Duration,
     },
     /// The daemon rejected the request.
@@ -81,6 +198,9 @@ pub enum ClientError {
     /// A reply did not decode.
     #[error("reply does not decode: {0}")]
     Decode(String),
+    /// The client configuration (or a request built by the caller) is invalid.
+    #[error("invalid client configuration or request: {0}")]
+    Config(String),
     /// The Zenoh session failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
@@ -103,38 +223,85 @@ impl ClientError {
                 ErrorCode::from_u16(*code),
                 Some(ErrorCode::Unavailable | ErrorCode::Storage)
             ),
-            ClientError::Decode(_) => false,
+            ClientError::Decode(_) | ClientError::Config(_) => false,
+        }
+    }
+
+    fn rejected(e: ErrorReply) -> Self {
+        ClientError::Rejected {
+            code: e.code,
+            name: e.error_code().map(|c| c.name()).unwrap_or("unknown"),
+            message: e.message,
         }
     }
 }
 
-/// A connection to the Foresight network.
+/// Options of an `act` query beyond the observation.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ActOptions {
+    /// Goal for goal-conditioned agents.
+    pub goal: Option<Goal>,
+    /// Which controller answers (default: the daemon chooses).
+    pub mode: ActMode,
+    /// Planning budget in wall-clock time, counted from when the daemon receives the query.
+    pub deadline: Option<Duration>,
+}
+
+impl ActOptions {
+    /// The request these options make for one step.
+    pub fn request(&self, episode: u64, step: u32, observation: Vec<f32>) -> ActRequest {
+        ActRequest {
+            version: PROTOCOL_VERSION,
+            episode,
+            step,
+            observation,
+            goal: self.goal.clone(),
+            mode: self.mode,
+            deadline_us: self
+                .deadline
+                .map(|d| d.as_micros().min(u64::MAX as u128) as u64),
+        }
+    }
+}
+
+/// First delay of the retry backoff.
+const BACKOFF_START: Duration = Duration::from_millis(20);
+/// Longest delay of the retry backoff.
+const BACKOFF_MAX: Duration = Duration::from_secs(1);
+
+/// A connection to the Foresight network. Cheap to clone (clones share the session).
 #[derive(Clone)]
 pub struct Client {
     session: zenoh::Session,
     keys: Keys,
     timeout: Duration,
+    recovery: Duration,
     endpoints: String,
+    /// A daemon has answered this client at least once.
+    answered: Arc<AtomicBool>,
 }
 
 impl Client {
     /// Opens a Zenoh session connected to the configured endpoints (multicast scouting off,
-    /// listening on nothing).
+    /// listening on nothing, reconnecting quickly when the link drops).
     pub async fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
-        let keys = Keys::new(&cfg.prefix).map_err(|e| ClientError::Zenoh(e.message))?;
+        cfg.validate()?;
+        let keys = Keys::new(&cfg.prefix).map_err(|e| ClientError::Config(e.message))?;
         let mut zc = zenoh::Config::default();
         let set = |zc: &mut zenoh::Config, k: &str, v: String| {
             zc.insert_json5(k, &v)
-                .map_err(|e| ClientError::Zenoh(format!("config {k}: {e}")))
+                .map_err(|e| ClientError::Config(format!("zenoh config {k} = {v}: {e}")))
         };
         set(&mut zc, "mode", format!("{:?}", cfg.mode))?;
-        set(
-            &mut zc,
-            "connect/endpoints",
-            format!("{:?}", cfg.connect),
-        )?;
+        set(&mut zc, "connect/endpoints", format!("{:?}", cfg.connect))?;
         set(&mut zc, "listen/endpoints", "[]".to_string())?;
         set(&mut zc, "scouting/multicast/enabled", "false".to_string())?;
+        // Reconnect within a fraction of a second once a restarted daemon listens again.
+        set(
+            &mut zc,
+            "connect/retry",
+            "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 }".to_string(),
+        )?;
         let session = zenoh::open(zc)
             .await
             .map_err(|e| ClientError::Zenoh(format!("cannot open session: {e}")))?;
@@ -142,7 +309,9 @@ impl Client {
             session,
             keys,
             timeout: cfg.timeout,
+            recovery: cfg.recovery,
             endpoints: cfg.connect.join(","),
+            answered: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -154,27 +323,39 @@ impl Client {
         }
     }
 
+    /// The same connection with another recovery window (zero: no retries once a daemon
+    /// has answered).
+    pub fn with_recovery(&self, recovery: Duration) -> Client {
+        Client {
+            recovery,
+            ..self.clone()
+        }
+    }
+
+    /// The reply timeout of one query.
+    pub fn timeout(&self) -> Duration {
+        self.timeout
+    }
+
+    /// The recovery window.
+    pub fn recovery(&self) -> Duration {
+        self.recovery
+    }
+
+    /// The endpoints this client connects to, comma-separated.
+    pub fn endpoints(&self) -> &str {
+        &self.endpoints
+    }
+
     /// Waits until a daemon answers (polling `list_agents` with short timeouts), for at
     /// most `patience`. A fresh session needs a moment to learn the daemon's queryables.
     pub async fn wait_for_daemon(&self, patience: Duration) -> Result<(), ClientError> {
-        let until = std::time::Instant::now() + patience;
+        let key = self.keys.admin_agents();
         let quick = self.with_timeout(Duration::from_millis(250).min(self.timeout));
-        loop {
-            match quick.list_agents().await {
-                Ok(_) => return Ok(()),
-                Err(e) if e.is_transient() && std::time::Instant::now() < until => {
-                    tokio::time::sleep(Duration::from_millis(20)).await;
-                }
-                Err(ClientError::NoReply { key, endpoints, .. }) => {
-                    return Err(ClientError::NoReply {
-                        key,
-                        endpoints,
-                        timeout: patience,
-                    })
-                }
-                Err(e) => return Err(e),
-            }
-        }
+        quick
+            .call::<AgentList>(&key, Vec::new(), patience, false)
+            .await
+            .map(|_| ())
     }
 
     /// The key builder.
@@ -197,18 +378,52 @@ impl Client {
 
     /// Names of the agents the daemon hosts.
     pub async fn list_agents(&self) -> Result<Vec<String>, ClientError> {
-        let list: AgentList = self.query(&self.keys.admin_agents(), Vec::new()).await?;
+        let list: AgentList = self.request(&self.keys.admin_agents(), Vec::new()).await?;
         Ok(list.agents)
     }
 
-    /// Creates an agent; returns its effective spec.
+    /// Creates an agent; returns its effective spec (dimensions, bounds and defaults filled
+    /// in). If a retry after a lost reply finds the agent already created, its spec is
+    /// returned.
     pub async fn create_agent(&self, spec: &AgentSpec) -> Result<AgentSpec, ClientError> {
-        self.query(&self.keys.admin_agents(), encode(spec)).await
+        let key = self.keys.admin_agents();
+        let patience = self.patience();
+        let started = Instant::now();
+        let mut delay = BACKOFF_START;
+        let mut retried = false;
+        loop {
+            match self.query::<AgentSpec>(&key, encode(spec)).await {
+                Ok(s) => {
+                    self.mark_answered();
+                    return Ok(s);
+                }
+                Err(e) if retried && e.code() == Some(ErrorCode::AgentExists) => {
+                    return self.agent(&spec.name).spec().await;
+                }
+                Err(e) => {
+                    if matches!(e, ClientError::Rejected { .. }) {
+                        self.mark_answered();
+                    }
+                    if !e.is_transient() || started.elapsed() + delay >= patience {
+                        return Err(self.give_up(e, &key, started));
+                    }
+                }
+            }
+            retried = true;
+            tokio::time::sleep(delay).await;
+            delay = (delay * 2).min(BACKOFF_MAX);
+        }
     }
 
     /// Sends raw bytes to a key and returns the first reply: `Ok(bytes)` for a reply,
-    /// `Err(Rejected)` for an error reply.
+    /// `Err(Rejected)` for an error reply. One attempt, no retry.
     pub async fn query_raw(&self, key: &str, payload: Vec<u8>) -> Result<Vec<u8>, ClientError> {
+        if payload.len() > MAX_PAYLOAD_BYTES {
+            return Err(ClientError::Config(format!(
+                "payload of {} bytes exceeds the {MAX_PAYLOAD_BYTES}-byte limit",
+                payload.len()
+            )));
+        }
         let mut get = self.session.get(key).timeout(self.timeout);
         if !payload.is_empty() {
             get = get.payload(payload);
@@ -224,11 +439,7 @@ impl Client {
                     let e: ErrorReply = decode(&bytes).map_err(|e| {
                         ClientError::Decode(format!("error reply from {key}: {}", e.message))
                     })?;
-                    Err(ClientError::Rejected {
-                        code: e.code,
-                        name: e.error_code().map(|c| c.name()).unwrap_or("unknown"),
-                        message: e.message,
-                    })
+                    Err(ClientError::rejected(e))
                 }
             },
             Err(_) => Err(ClientError::NoReply {
@@ -239,10 +450,73 @@ impl Client {
         }
     }
 
-    /// Sends a payload and decodes the reply as `M`.
+    /// Sends a payload and decodes the reply as `M`. One attempt, no retry.
     pub async fn query<M: Message>(&self, key: &str, payload: Vec<u8>) -> Result<M, ClientError> {
         let bytes = self.query_raw(key, payload).await?;
         decode(&bytes).map_err(|e| ClientError::Decode(e.to_string()))
+    }
+
+    /// Sends a payload and decodes the reply as `M`, retrying transient failures with
+    /// backoff (see [recovery](crate#recovery)).
+    pub async fn request<M: Message>(&self, key: &str, payload: Vec<u8>) -> Result<M, ClientError> {
+        self.call(key, payload, self.patience(), true).await
+    }
+
+    /// How long a query retries now: one timeout before any daemon answered, the recovery
+    /// window after.
+    fn patience(&self) -> Duration {
+        if self.answered.load(Ordering::Acquire) {
+            self.recovery.max(self.timeout)
+        } else {
+            self.timeout
+        }
+    }
+
+    fn mark_answered(&self) {
+        self.answered.store(true, Ordering::Release);
+    }
+
+    fn give_up(&self, e: ClientError, key: &str, started: Instant) -> ClientError {
+        match e {
+            ClientError::NoReply { .. } => ClientError::NoReply {
+                key: key.to_string(),
+                endpoints: self.endpoints.clone(),
+                timeout: started.elapsed().max(self.timeout),
+            },
+            e => e,
+        }
+    }
+
+    async fn call<M: Message>(
+        &self,
+        key: &str,
+        payload: Vec<u8>,
+        patience: Duration,
+        mark: bool,
+    ) -> Result<M, ClientError> {
+        let started = Instant::now();
+        let mut delay = BACKOFF_START;
+        loop {
+            match self.query::<M>(key, payload.clone()).await {
+                Ok(m) => {
+                    if mark {
+                        self.mark_answered();
+                    }
+                    return Ok(m);
+                }
+                Err(e) => {
+                    if mark && matches!(e, ClientError::Rejected { .. }) {
+                        self.mark_answered();
+                    }
+                    if !e.is_transient() || started.elapsed() + delay >= patience {
+                        return Err(self.give_up(e, key, started));
+                    }
+                    tracing::debug!(key, error = %e, "retrying in {delay:?}");
+                }
+            }
+            tokio::time::sleep(delay).await;
+            delay = (delay * 2).min(BACKOFF_MAX);
+        }
     }
 
     /// Closes the session.
@@ -254,7 +528,7 @@ impl Client {
     }
 }
 
-/// A handle on one hosted agent.
+/// A handle on one hosted agent. Cheap to clone.
 #[derive(Clone)]
 pub struct AgentHandle {
     client: Client,
@@ -265,6 +539,11 @@ impl AgentHandle {
     /// The agent's name.
     pub fn name(&self) -> &str {
         &self.name
+    }
+
+    /// The client this handle queries through.
+    pub fn client(&self) -> &Client {
+        &self.client
     }
 
     /// Asks for the action at `step` of `episode` given `observation`.
@@ -278,58 +557,163 @@ impl AgentHandle {
             .await
     }
 
-    /// Sends a full [`ActRequest`] (goal, mode, deadline).
-    pub async fn act_with(&self, req: &ActRequest) -> Result<ActReply, ClientError> {
-        let key = self.client.keys.act(&self.name);
-        self.client.query(&key, encode(req)).await
-    }
-
-    /// Stores transitions durably; returns the daemon's acknowledgement.
-    pub async fn ingest(&self, transitions: Vec<Transition>) -> Result<IngestAck, ClientError> {
-        let key = self.client.keys.ingest(&self.name);
-        self.client
-            .query(&key, encode(&TransitionBatch::new(transitions)))
+    /// Asks for an action with a goal, a controller mode or a deadline.
+    pub async fn act_opts(
+        &self,
+        episode: u64,
+        step: u32,
+        observation: Vec<f32>,
+        opts: &ActOptions,
+    ) -> Result<ActReply, ClientError> {
+        self.act_with(&opts.request(episode, step, observation))
             .await
     }
 
-    /// [`AgentHandle::ingest`] retried with exponential backoff while the error is
-    /// transient (the daemon de-duplicates, so retries never store twice).
-    pub async fn ingest_retrying(
-        &self,
-        transitions: Vec<Transition>,
-        attempts: u32,
-    ) -> Result<IngestAck, ClientError> {
-        let mut delay = Duration::from_millis(50);
-        let mut last = None;
-        for _ in 0..attempts.max(1) {
-            match self.ingest(transitions.clone()).await {
-                Ok(ack) => return Ok(ack),
-                Err(e) if e.is_transient() => {
-                    last = Some(e);
-                    tokio::time::sleep(delay).await;
-                    delay = (delay * 2).min(Duration::from_secs(2));
-                }
-                Err(e) => return Err(e),
-            }
+    /// Sends a full [`ActRequest`].
+    pub async fn act_with(&self, req: &ActRequest) -> Result<ActReply, ClientError> {
+        let key = self.client.keys.act(&self.name);
+        self.client.request(&key, encode(req)).await
+    }
+
+    /// Stores transitions durably and returns the daemon's acknowledgement, summed over
+    /// the batches sent: the transitions are split into batches of at most
+    /// [`MAX_BATCH_TRANSITIONS`] (and under the payload limit), each acknowledged before
+    /// the next is sent and retried with backoff while the failure is transient. The
+    /// daemon de-duplicates by `(episode, step)`, so a retried batch is never stored twice.
+    pub async fn ingest(&self, transitions: &[Transition]) -> Result<IngestAck, ClientError> {
+        let mut total = IngestAck {
+            version: PROTOCOL_VERSION,
+            accepted: 0,
+            duplicates: 0,
+            stored_total: 0,
+        };
+        for chunk in split_batches(transitions, MAX_BATCH_TRANSITIONS) {
+            let ack = self.ingest_batch(chunk).await?;
+            total.accepted += ack.accepted;
+            total.duplicates += ack.duplicates;
+            total.stored_total = ack.stored_total;
         }
-        Err(last.expect("at least one attempt"))
+        Ok(total)
+    }
+
+    /// Sends one batch to `ingest` (retried like every query) and checks that the daemon
+    /// accounted for every transition of it.
+    pub async fn ingest_batch(&self, batch: &[Transition]) -> Result<IngestAck, ClientError> {
+        let key = self.client.keys.ingest(&self.name);
+        let payload = encode(&TransitionBatch::new(batch.to_vec()));
+        let ack: IngestAck = self.client.request(&key, payload).await?;
+        if (ack.accepted as usize + ack.duplicates as usize) != batch.len() {
+            return Err(ClientError::Decode(format!(
+                "ingest ack accounts for {} accepted + {} duplicates of a batch of {}",
+                ack.accepted,
+                ack.duplicates,
+                batch.len()
+            )));
+        }
+        Ok(ack)
+    }
+
+    /// Publishes transitions fire-and-forget on `<p>/agents/<agent>/transitions` (no
+    /// acknowledgement: use [`AgentHandle::ingest`] for data that must not be lost).
+    pub async fn publish(&self, transitions: &[Transition]) -> Result<(), ClientError> {
+        let key = self.client.keys.transitions(&self.name);
+        for chunk in split_batches(transitions, MAX_BATCH_TRANSITIONS) {
+            self.client
+                .session
+                .put(&key, encode(&TransitionBatch::new(chunk.to_vec())))
+                .await
+                .map_err(|e| ClientError::Zenoh(format!("put {key}: {e}")))?;
+        }
+        Ok(())
     }
 
     /// The agent's status.
     pub async fn status(&self) -> Result<AgentStatus, ClientError> {
         let key = self.client.keys.status(&self.name);
-        self.client.query(&key, Vec::new()).await
+        self.client.request(&key, Vec::new()).await
     }
 
     /// The agent's effective spec.
     pub async fn spec(&self) -> Result<AgentSpec, ClientError> {
         let key = self.client.keys.config(&self.name);
-        self.client.query(&key, Vec::new()).await
+        self.client.request(&key, Vec::new()).await
     }
 
     /// Applies a configuration patch; returns the new effective spec.
     pub async fn configure(&self, patch: &ConfigPatch) -> Result<AgentSpec, ClientError> {
         let key = self.client.keys.config(&self.name);
-        self.client.query(&key, encode(patch)).await
+        self.client.request(&key, encode(patch)).await
+    }
+
+    /// Starts numbering episodes of this agent and streaming their transitions (see
+    /// [`Episodes`]).
+    pub fn episodes(&self, opts: EpisodeOptions) -> Episodes {
+        Episodes::new(self.clone(), opts)
+    }
+}
+
+/// Splits transitions into batches of at most `max` that also stay well under the payload
+/// limit.
+fn split_batches(transitions: &[Transition], max: usize) -> Vec<&[Transition]> {
+    let per = transitions
+        .first()
+        .map(|t| 40 + 4 * (2 * t.observation.len() + t.action.len()))
+        .unwrap_or(1);
+    let by_size = (MAX_PAYLOAD_BYTES / 2 / per).max(1);
+    let n = max.min(by_size).max(1);
+    transitions.chunks(n).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_from_toml() {
+        let c = ClientConfig::from_toml(
+            "connect = [\"tcp/127.0.0.1:9000\"]\nmode = \"client\"\ntimeout_ms = 250\n",
+        )
+        .unwrap();
+        assert_eq!(c.connect, vec!["tcp/127.0.0.1:9000"]);
+        assert_eq!(c.mode, "client");
+        assert_eq!(c.timeout, Duration::from_millis(250));
+        assert_eq!(c.recovery, ClientConfig::default().recovery);
+        assert!(ClientConfig::from_toml("mode = \"router\"").is_err());
+        assert!(ClientConfig::from_toml("prefix = \"a/*\"").is_err());
+        assert!(ClientConfig::from_toml("colour = 1").is_err());
+    }
+
+    #[test]
+    fn act_options_make_requests() {
+        let o = ActOptions {
+            goal: Some(Goal {
+                task: 1,
+                values: vec![0.5],
+            }),
+            mode: ActMode::Plan,
+            deadline: Some(Duration::from_millis(5)),
+        };
+        let r = o.request(3, 4, vec![1.0]);
+        assert_eq!((r.episode, r.step, r.deadline_us), (3, 4, Some(5000)));
+        assert_eq!(r.mode, ActMode::Plan);
+        assert_eq!(r.goal.unwrap().task, 1);
+    }
+
+    #[test]
+    fn batches_split() {
+        let t = Transition {
+            episode: 0,
+            step: 0,
+            observation: vec![0.0; 3],
+            action: vec![0.0],
+            reward: 0.0,
+            next_observation: vec![0.0; 3],
+            terminated: false,
+            truncated: false,
+        };
+        let v = vec![t; 10];
+        let b = split_batches(&v, 4);
+        assert_eq!(b.iter().map(|b| b.len()).collect::<Vec<_>>(), vec![4, 4, 2]);
+        assert!(split_batches(&[], 4).is_empty());
     }
 }

@@ -1,14 +1,13 @@
 //! The simulator client: runs episodes of an `envs` environment against an agent, one
-//! `act` query per step, and streams the transitions to `ingest` in the background.
+//! `act` query per step, and streams the transitions to `ingest` in the background with
+//! backpressure (built on [`Episodes`](crate::Episodes)). Queries and the stream ride
+//! through a daemon restart within the client's recovery window.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use foresight_envs::Env;
-use foresight_proto::Transition;
-use tokio::sync::mpsc;
-use tokio::task::JoinHandle;
 
-use crate::{AgentHandle, ClientError};
+use crate::{ActOptions, AgentHandle, ClientError, EpisodeOptions, Episodes};
 
 /// How to run.
 #[derive(Debug, Clone)]
@@ -28,6 +27,8 @@ pub struct RunOptions {
     /// Episode id of the first episode (default: random high bits, so that clients never
     /// collide); episode `i` is `base + i`.
     pub episode_base: Option<u64>,
+    /// Transitions that may wait for the daemon before the simulator is held back.
+    pub queue: usize,
 }
 
 impl Default for RunOptions {
@@ -40,6 +41,7 @@ impl Default for RunOptions {
             batch: 64,
             deadline_us: None,
             episode_base: None,
+            queue: 1024,
         }
     }
 }
@@ -65,43 +67,9 @@ pub struct EpisodeReport {
     pub terminated: bool,
 }
 
-/// Background transition streamer with backpressure: at most a few batches wait.
-struct Streamer {
-    tx: mpsc::Sender<Vec<Transition>>,
-    task: JoinHandle<Result<u64, ClientError>>,
-}
-
-impl Streamer {
-    fn start(agent: AgentHandle) -> Self {
-        let (tx, mut rx) = mpsc::channel::<Vec<Transition>>(4);
-        let task = tokio::spawn(async move {
-            let mut stored = 0u64;
-            while let Some(batch) = rx.recv().await {
-                let ack = agent.ingest_retrying(batch, 8).await?;
-                stored = ack.stored_total;
-            }
-            Ok(stored)
-        });
-        Self { tx, task }
-    }
-
-    async fn send(&self, batch: Vec<Transition>) -> Result<(), ClientError> {
-        self.tx
-            .send(batch)
-            .await
-            .map_err(|_| ClientError::Zenoh("the ingest stream stopped".into()))
-    }
-
-    async fn finish(self) -> Result<u64, ClientError> {
-        drop(self.tx);
-        self.task
-            .await
-            .map_err(|e| ClientError::Zenoh(format!("ingest task: {e}")))?
-    }
-}
-
 /// Runs episodes; `on_step(episode_index, step)` is called after every step (for progress
-/// bars), `on_episode` after every episode.
+/// bars), `on_episode` after every episode. Returns once every streamed transition is
+/// acknowledged by the daemon.
 pub async fn run_episodes(
     agent: &AgentHandle,
     env: &mut dyn Env,
@@ -109,49 +77,48 @@ pub async fn run_episodes(
     mut on_step: impl FnMut(u32, u32),
     mut on_episode: impl FnMut(&EpisodeReport),
 ) -> Result<Vec<EpisodeReport>, ClientError> {
-    let base = opts
-        .episode_base
-        .unwrap_or_else(|| (rand::random::<u32>() as u64) << 32);
-    let streamer = opts.ingest.then(|| Streamer::start(agent.clone()));
+    let episodes = Episodes::new(
+        agent.clone(),
+        EpisodeOptions {
+            ingest: opts.ingest,
+            batch: opts.batch,
+            queue: opts.queue,
+            episode_base: opts.episode_base,
+            ..EpisodeOptions::default()
+        },
+    );
+    let act_opts = ActOptions {
+        deadline: opts.deadline_us.map(Duration::from_micros),
+        ..ActOptions::default()
+    };
     let max_steps = opts.max_steps.unwrap_or(env.max_episode_steps());
     let mut reports = Vec::new();
     let mut next = vec![0.0f32; env.obs_dim()];
     for index in 0..opts.episodes {
-        let episode = base + index as u64;
+        let mut ep = episodes.begin();
+        ep.set_options(act_opts.clone());
+        let episode = ep.id();
         let mut obs = env.reset(opts.seed + index as u64);
-        let mut pending = Vec::new();
         let (mut ret, mut act_s, mut iters, mut model_version) = (0.0f64, 0.0f64, 0u64, 0u64);
-        let mut steps = 0u32;
         let mut terminated = false;
         for step in 0..max_steps {
-            let mut req = foresight_proto::ActRequest::new(episode, step, obs.clone());
-            req.deadline_us = opts.deadline_us;
             let t = Instant::now();
-            let reply = agent.act_with(&req).await?;
+            let reply = ep.act(&obs).await?;
             act_s += t.elapsed().as_secs_f64();
             iters += reply.iterations as u64;
             model_version = reply.model_version;
             let info = env.step_into(&reply.action, &mut next);
             ret += info.reward as f64;
-            steps = step + 1;
-            let done = info.terminated || info.truncated || steps == max_steps;
-            if streamer.is_some() {
-                pending.push(Transition {
-                    episode,
-                    step,
-                    observation: obs.clone(),
-                    action: reply.action,
-                    reward: info.reward,
-                    next_observation: next.clone(),
-                    terminated: info.terminated,
-                    truncated: done && !info.terminated,
-                });
-                if pending.len() >= opts.batch || done {
-                    if let Some(s) = &streamer {
-                        s.send(std::mem::take(&mut pending)).await?;
-                    }
-                }
-            }
+            let done = info.terminated || info.truncated || step + 1 == max_steps;
+            ep.record(
+                &obs,
+                &reply.action,
+                info.reward,
+                &next,
+                info.terminated,
+                done && !info.terminated,
+            )
+            .await?;
             obs.copy_from_slice(&next);
             on_step(index, step);
             if done {
@@ -159,6 +126,8 @@ pub async fn run_episodes(
                 break;
             }
         }
+        let steps = ep.step();
+        ep.end().await?;
         let report = EpisodeReport {
             index,
             episode,
@@ -172,8 +141,6 @@ pub async fn run_episodes(
         on_episode(&report);
         reports.push(report);
     }
-    if let Some(s) = streamer {
-        s.finish().await?;
-    }
+    episodes.finish().await?;
     Ok(reports)
 }

@@ -1,0 +1,347 @@
+"""The Foresight client: a Zenoh session, queries, typed errors and retries.
+
+>>> from foresight_client import Client
+>>> client = Client.connect(["tcp/127.0.0.1:7447"])          # doctest: +SKIP
+>>> agent = client.agent("pendulum")                           # doctest: +SKIP
+>>> action = agent.act([1.0, 0.0, 0.0])                        # doctest: +SKIP
+
+Every query is retried with exponential backoff while its failure is transient (no reply,
+or the daemon said ``unavailable`` / ``storage``): for one ``timeout`` before any daemon has
+answered this client, for up to ``recovery`` seconds after, which rides through a daemon
+restart. Retries are safe: ``act`` is a query, ``ingest`` is de-duplicated by the daemon on
+``(episode, step)``.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from typing import Any, Iterable, Optional, Sequence, TypeVar
+
+import numpy as np
+import zenoh
+
+from . import codec
+from .codec import MAX_BATCH_TRANSITIONS, CodecError, Wire
+from .messages import (
+    ActMode,
+    ActReply,
+    ActRequest,
+    AgentList,
+    AgentSpec,
+    AgentStatus,
+    ConfigPatch,
+    ErrorCode,
+    ErrorReply,
+    Goal,
+    IngestAck,
+    Transition,
+    TransitionBatch,
+)
+
+M = TypeVar("M", bound=Wire)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where ``foresightd`` listens by default."""
+
+
+class ForesightError(Exception):
+    """Base of the client's errors."""
+
+
+class DaemonError(ForesightError):
+    """The daemon rejected a request: its stable ``code`` (an :class:`ErrorCode` value),
+    the code's ``name`` and the daemon's ``message``."""
+
+    def __init__(self, code: int, message: str, key: str = "") -> None:
+        self.code = code
+        try:
+            self.name = ErrorCode(code).wire_name
+        except ValueError:
+            self.name = "unknown"
+        self.message = message
+        self.key = key
+        super().__init__(f"rejected by the daemon: {self.name} ({code}): {message}")
+
+    @property
+    def error_code(self) -> Optional[ErrorCode]:
+        """The code as an :class:`ErrorCode`, if this client knows it."""
+        try:
+            return ErrorCode(self.code)
+        except ValueError:
+            return None
+
+    @property
+    def transient(self) -> bool:
+        """Retrying may succeed."""
+        return self.code in (ErrorCode.UNAVAILABLE, ErrorCode.STORAGE)
+
+
+class NoReplyError(ForesightError):
+    """No daemon answered ``key`` at ``endpoints`` within ``timeout`` seconds."""
+
+    def __init__(self, key: str, endpoints: str, timeout: float) -> None:
+        self.key = key
+        self.endpoints = endpoints
+        self.timeout = timeout
+        super().__init__(f"no daemon answered on {key} at {endpoints} within {timeout:.3g} s")
+
+
+class DecodeError(ForesightError):
+    """A reply did not decode."""
+
+
+def _keys(prefix: str) -> None:
+    bad = not prefix or any(not c for c in prefix.split("/")) or any(ch in prefix for ch in "*$?#")
+    if bad:
+        raise ValueError(f"invalid key prefix {prefix!r}")
+
+
+class Client:
+    """A connection to the Foresight network (thread-safe)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        endpoints: Sequence[str],
+        prefix: str = "foresight",
+        timeout: float = 10.0,
+        recovery: float = 60.0,
+    ) -> None:
+        _keys(prefix)
+        self.session = session
+        self.endpoints = list(endpoints)
+        self.prefix = prefix
+        self.timeout = float(timeout)
+        self.recovery = float(recovery)
+        self._answered = False
+
+    @classmethod
+    def connect(
+        cls,
+        endpoints: Sequence[str] | str = (DEFAULT_ENDPOINT,),
+        *,
+        mode: str = "peer",
+        prefix: str = "foresight",
+        timeout: float = 10.0,
+        recovery: float = 60.0,
+    ) -> "Client":
+        """Opens a Zenoh session to ``endpoints`` (``peer`` or ``client`` mode, multicast
+        scouting off, listening on nothing, quick reconnection)."""
+        if isinstance(endpoints, str):
+            endpoints = [endpoints]
+        if mode not in ("peer", "client"):
+            raise ValueError(f"mode {mode!r} is not one of peer, client")
+        if not endpoints:
+            raise ValueError("no endpoint to connect to")
+        conf = zenoh.Config()
+        conf.insert_json5("mode", f'"{mode}"')
+        conf.insert_json5("connect/endpoints", _json_list(endpoints))
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5(
+            "connect/retry",
+            "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 }",
+        )
+        session = zenoh.open(conf)
+        return cls(session, endpoints, prefix=prefix, timeout=timeout, recovery=recovery)
+
+    def close(self) -> None:
+        """Closes the session."""
+        self.session.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------------------------
+    # keys
+
+    def key(self, agent: str, leaf: str) -> str:
+        """``<prefix>/agents/<agent>/<leaf>``."""
+        return f"{self.prefix}/agents/{agent}/{leaf}"
+
+    @property
+    def admin_key(self) -> str:
+        """``<prefix>/admin/agents``."""
+        return f"{self.prefix}/admin/agents"
+
+    # ---------------------------------------------------------------------------------
+    # queries
+
+    def query_raw(self, key: str, payload: bytes = b"", timeout: Optional[float] = None) -> bytes:
+        """One query, no retry: the reply's bytes, or :class:`DaemonError` for an error
+        reply, or :class:`NoReplyError`."""
+        t = self.timeout if timeout is None else timeout
+        replies = self.session.get(key, payload=payload if payload else None, timeout=t)
+        for reply in replies:
+            ok = reply.ok
+            if ok is not None:
+                return bytes(ok.payload.to_bytes())
+            err = reply.err
+            assert err is not None
+            raw = bytes(err.payload.to_bytes())
+            try:
+                e = codec.decode(ErrorReply, raw)
+            except CodecError as ce:
+                raise DecodeError(f"error reply from {key} does not decode: {ce}") from None
+            raise DaemonError(e.code, e.message, key)
+        raise NoReplyError(key, ",".join(self.endpoints), t)
+
+    def query(self, key: str, payload: bytes, reply_type: type[M]) -> M:
+        """One query decoded as ``reply_type``, no retry."""
+        raw = self.query_raw(key, payload)
+        try:
+            return codec.decode(reply_type, raw)
+        except CodecError as e:
+            raise DecodeError(f"reply from {key}: {e}") from None
+
+    def request(self, key: str, payload: bytes, reply_type: type[M]) -> M:
+        """A query retried with backoff while its failure is transient (see the module
+        docs)."""
+        patience = max(self.recovery, self.timeout) if self._answered else self.timeout
+        started = time.monotonic()
+        delay = 0.02
+        while True:
+            try:
+                out = self.query(key, payload, reply_type)
+                self._answered = True
+                return out
+            except DaemonError as e:
+                self._answered = True
+                if not e.transient or time.monotonic() - started + delay >= patience:
+                    raise
+            except NoReplyError:
+                waited = time.monotonic() - started
+                if waited + delay >= patience:
+                    raise NoReplyError(key, ",".join(self.endpoints), max(waited, self.timeout))
+            time.sleep(delay)
+            delay = min(delay * 2, 1.0)
+
+    def wait_for_daemon(self, patience: float = 10.0) -> None:
+        """Waits until a daemon answers (a fresh session needs a moment to learn the
+        daemon's queryables); :class:`NoReplyError` after ``patience`` seconds."""
+        started = time.monotonic()
+        while True:
+            try:
+                self.query(self.admin_key, b"", AgentList)
+                self._answered = True
+                return
+            except NoReplyError:
+                if time.monotonic() - started > patience:
+                    raise NoReplyError(self.admin_key, ",".join(self.endpoints), patience)
+                time.sleep(0.05)
+
+    def list_agents(self) -> list[str]:
+        """Names of the hosted agents."""
+        return list(self.request(self.admin_key, b"", AgentList).agents)
+
+    def create_agent(self, spec: AgentSpec | dict[str, Any]) -> AgentSpec:
+        """Creates an agent from an :class:`AgentSpec` (or its dict form, as in a JSON
+        spec file); returns the effective spec with defaults filled in."""
+        if isinstance(spec, dict):
+            spec = codec.from_json(AgentSpec, spec)
+        return self.request(self.admin_key, codec.encode(spec), AgentSpec)
+
+    def agent(self, name: str) -> "Agent":
+        """A handle on one agent."""
+        return Agent(self, name)
+
+
+def _json_list(items: Iterable[str]) -> str:
+    return "[" + ", ".join('"' + i.replace('"', "") + '"' for i in items) + "]"
+
+
+class Agent:
+    """A handle on one hosted agent.
+
+    ``act`` numbers steps for you: call :meth:`new_episode` at every reset (or pass
+    ``episode`` and ``step`` explicitly).
+    """
+
+    def __init__(self, client: Client, name: str) -> None:
+        self.client = client
+        self.name = name
+        self._lock = threading.Lock()
+        self.episode = random.getrandbits(32) << 32
+        self.step = 0
+
+    def new_episode(self, episode: Optional[int] = None) -> int:
+        """Starts a new episode (the next id, or ``episode``) at step 0; returns its id."""
+        with self._lock:
+            self.episode = self.episode + 1 if episode is None else int(episode)
+            self.step = 0
+            return self.episode
+
+    def act_full(
+        self,
+        observation: Any,
+        *,
+        episode: Optional[int] = None,
+        step: Optional[int] = None,
+        goal: Optional[Goal] = None,
+        mode: ActMode | str = ActMode.AUTO,
+        deadline: Optional[float] = None,
+    ) -> ActReply:
+        """The full :class:`ActReply` for ``observation``. Without ``episode``/``step``
+        the handle's current episode and step are used and the step advances.
+        ``deadline`` is a planning budget in seconds."""
+        with self._lock:
+            if episode is None:
+                episode = self.episode
+                if step is None:
+                    step = self.step
+                    self.step += 1
+            elif step is None:
+                step = 0
+        req = ActRequest(
+            episode=int(episode),
+            step=int(step),
+            observation=np.asarray(observation, dtype=np.float64).ravel(),
+            goal=goal,
+            mode=ActMode.parse(mode),
+            deadline_us=None if deadline is None else int(deadline * 1e6),
+        )
+        return self.client.request(self.client.key(self.name, "act"), codec.encode(req), ActReply)
+
+    def act(self, observation: Any, **kw: Any) -> np.ndarray:
+        """The action for ``observation`` as a float32 array (options as
+        :meth:`act_full`)."""
+        return np.asarray(self.act_full(observation, **kw).action, dtype=np.float32)
+
+    def ingest(self, transitions: Sequence[Transition]) -> IngestAck:
+        """Stores transitions durably (batches of at most 4096, each acknowledged and
+        retried); returns the summed acknowledgement."""
+        total = IngestAck(accepted=0, duplicates=0, stored_total=0)
+        key = self.client.key(self.name, "ingest")
+        for i in range(0, len(transitions), MAX_BATCH_TRANSITIONS):
+            chunk = list(transitions[i : i + MAX_BATCH_TRANSITIONS])
+            ack = self.client.request(key, codec.encode(TransitionBatch(chunk)), IngestAck)
+            if ack.accepted + ack.duplicates != len(chunk):
+                raise DecodeError(
+                    f"ingest ack accounts for {ack.accepted}+{ack.duplicates} of {len(chunk)}"
+                )
+            total.accepted += ack.accepted
+            total.duplicates += ack.duplicates
+            total.stored_total = ack.stored_total
+        return total
+
+    def status(self) -> AgentStatus:
+        """The agent's status."""
+        return self.client.request(self.client.key(self.name, "status"), b"", AgentStatus)
+
+    def spec(self) -> AgentSpec:
+        """The agent's effective spec."""
+        return self.client.request(self.client.key(self.name, "config"), b"", AgentSpec)
+
+    def configure(self, patch: ConfigPatch | None = None, **fields: Any) -> AgentSpec:
+        """Applies a :class:`ConfigPatch` (or its fields as keywords); returns the new
+        effective spec."""
+        if patch is None:
+            patch = ConfigPatch(**fields)
+        return self.client.request(
+            self.client.key(self.name, "config"), codec.encode(patch), AgentSpec
+        )

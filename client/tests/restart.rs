@@ -1,0 +1,271 @@
+//! The client rides through a daemon restart: the real `foresightd` binary is SIGKILLed
+//! mid-episode and started again on the same port and data directory; the episode goes on,
+//! and the daemon's replay log holds exactly the episode's steps, none twice, none lost.
+//!
+//! Needs the daemon binary: `cargo build --release -p foresight-server --bin foresightd`.
+//! It is found through `$FORESIGHTD`, else next to this test's profile directory
+//! (`target/release/foresightd` for `cargo test --release`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use foresight_client::{Client, ClientConfig, EpisodeOptions};
+use foresight_proto::Transition;
+
+fn foresightd() -> PathBuf {
+    if let Some(p) = std::env::var_os("FORESIGHTD") {
+        return PathBuf::from(p);
+    }
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> → target/<profile>/foresightd
+    let profile = exe.parent().and_then(Path::parent).expect("profile dir");
+    let candidates = [
+        profile.join("foresightd"),
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/foresightd"),
+    ];
+    for c in &candidates {
+        if c.exists() {
+            return c.clone();
+        }
+    }
+    panic!(
+        "foresightd not found at {candidates:?}: build it with \
+         `cargo build --release -p foresight-server --bin foresightd` or set FORESIGHTD"
+    );
+}
+
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
+    l.local_addr().expect("local addr").port()
+}
+
+struct Daemon {
+    bin: PathBuf,
+    config: PathBuf,
+    data: PathBuf,
+    endpoint: String,
+    log: PathBuf,
+    child: Option<Child>,
+}
+
+impl Daemon {
+    fn spawn(&mut self) {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.log)
+            .expect("daemon log");
+        let child = Command::new(&self.bin)
+            .arg("--config")
+            .arg(&self.config)
+            .arg("--listen")
+            .arg(&self.endpoint)
+            .arg("--data-dir")
+            .arg(&self.data)
+            .arg("--log-level")
+            .arg("warn,foresight_server=info")
+            .arg("--compute-threads")
+            .arg("1")
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().expect("log fd"))
+            .stderr(log)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", self.bin.display()));
+        self.child = Some(child);
+    }
+
+    fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill().expect("SIGKILL the daemon");
+            c.wait().expect("reap the daemon");
+        }
+    }
+
+    fn terminate(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = Command::new("kill")
+                .arg("-TERM")
+                .arg(c.id().to_string())
+                .status();
+            let until = Instant::now() + Duration::from_secs(10);
+            while Instant::now() < until {
+                if c.try_wait().ok().flatten().is_some() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Reads every record of the replay log as written (duplicates included), from the
+/// documented format: `u32` length, `u32` CRC, then a transition in the wire encoding.
+fn read_log(path: &Path) -> Vec<Transition> {
+    fn take<'a>(b: &mut &'a [u8], n: usize) -> &'a [u8] {
+        let (h, t) = b.split_at(n);
+        *b = t;
+        h
+    }
+    fn u32_(b: &mut &[u8]) -> u32 {
+        u32::from_le_bytes(take(b, 4).try_into().unwrap())
+    }
+    fn u64_(b: &mut &[u8]) -> u64 {
+        u64::from_le_bytes(take(b, 8).try_into().unwrap())
+    }
+    fn f32_(b: &mut &[u8]) -> f32 {
+        f32::from_le_bytes(take(b, 4).try_into().unwrap())
+    }
+    fn vec_(b: &mut &[u8]) -> Vec<f32> {
+        let n = u64_(b) as usize;
+        (0..n).map(|_| f32_(b)).collect()
+    }
+    let bytes = std::fs::read(path).expect("read the replay log");
+    let mut rest = bytes.as_slice();
+    let mut out = Vec::new();
+    while !rest.is_empty() {
+        let len = u32_(&mut rest) as usize;
+        let _crc = u32_(&mut rest);
+        let mut rec = take(&mut rest, len);
+        let t = Transition {
+            episode: u64_(&mut rec),
+            step: u32_(&mut rec),
+            observation: vec_(&mut rec),
+            action: vec_(&mut rec),
+            reward: f32_(&mut rec),
+            next_observation: vec_(&mut rec),
+            terminated: take(&mut rec, 1)[0] == 1,
+            truncated: take(&mut rec, 1)[0] == 1,
+        };
+        assert!(rec.is_empty(), "record has trailing bytes");
+        out.push(t);
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn episode_survives_daemon_restart_without_duplicates_or_losses() {
+    let dir = std::env::temp_dir().join(format!(
+        "foresight-restart-{}-{}",
+        std::process::id(),
+        rand::random::<u32>()
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("foresightd.toml");
+    std::fs::write(
+        &config,
+        "[[agents]]\nname = \"pend\"\nenv = \"pendulum\"\n\
+         planner = { kind = \"random_shooting\", budget = 64, horizon = 10 }\n",
+    )
+    .unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let daemon = Arc::new(Mutex::new(Daemon {
+        bin: foresightd(),
+        config,
+        data: dir.join("data"),
+        endpoint: endpoint.clone(),
+        log: dir.join("foresightd.log"),
+        child: None,
+    }));
+    daemon.lock().unwrap().spawn();
+
+    let client = Client::connect(&ClientConfig {
+        connect: vec![endpoint.clone()],
+        timeout: Duration::from_secs(2),
+        recovery: Duration::from_secs(30),
+        ..ClientConfig::default()
+    })
+    .await
+    .unwrap();
+    client
+        .wait_for_daemon(Duration::from_secs(20))
+        .await
+        .expect("daemon up");
+    let agent = client.agent("pend");
+    let episodes = agent.episodes(EpisodeOptions {
+        batch: 16,
+        linger: Duration::from_millis(30),
+        episode_base: Some(7_000),
+        ..EpisodeOptions::default()
+    });
+
+    let mut env = foresight_envs::make("pendulum").unwrap();
+    let steps = 200u32;
+    // (episode index, step) at which the daemon is SIGKILLed; it comes back 1 s later.
+    let kills = [(0u32, 60u32), (1, 140)];
+    let mut recorded: Vec<Transition> = Vec::new();
+    let mut restarts = Vec::new();
+    let mut next = vec![0.0f32; env.obs_dim()];
+    for index in 0..2u32 {
+        let mut ep = episodes.begin();
+        let mut obs = env.reset(index as u64);
+        for step in 0..steps {
+            if kills.contains(&(index, step)) {
+                daemon.lock().unwrap().kill();
+                let d = daemon.clone();
+                restarts.push(std::thread::spawn(move || {
+                    std::thread::sleep(Duration::from_millis(1000));
+                    d.lock().unwrap().spawn();
+                }));
+            }
+            assert_eq!(ep.step(), step);
+            let reply = ep.act(&obs).await.unwrap_or_else(|e| {
+                panic!("act at episode {index} step {step} failed: {e}");
+            });
+            assert_eq!((reply.episode, reply.step), (ep.id(), step));
+            let info = env.step_into(&reply.action, &mut next);
+            let truncated = step + 1 == steps;
+            ep.record(&obs, &reply.action, info.reward, &next, false, truncated)
+                .await
+                .unwrap();
+            recorded.push(Transition {
+                episode: ep.id(),
+                step,
+                observation: obs.clone(),
+                action: reply.action.clone(),
+                reward: info.reward,
+                next_observation: next.clone(),
+                terminated: false,
+                truncated,
+            });
+            obs.copy_from_slice(&next);
+        }
+        ep.end().await.unwrap();
+    }
+    let stats = episodes
+        .finish()
+        .await
+        .expect("every transition acknowledged");
+    for r in restarts {
+        r.join().unwrap();
+    }
+    assert_eq!(stats.recorded, 400);
+    assert_eq!(stats.acknowledged, 400);
+    assert_eq!(stats.accepted + stats.duplicates, 400);
+    let status = agent.status().await.unwrap();
+    assert_eq!((status.transitions, status.episodes), (400, 2));
+    client.close().await.unwrap();
+    daemon.lock().unwrap().terminate();
+
+    // The log as written: every (episode, step) exactly once, equal to what was recorded.
+    let mut log = read_log(&dir.join("data/agents/pend/replay.log"));
+    assert_eq!(
+        log.len(),
+        recorded.len(),
+        "the log has {} records for {} recorded transitions",
+        log.len(),
+        recorded.len()
+    );
+    log.sort_by_key(|t| (t.episode, t.step));
+    assert_eq!(log, recorded);
+    let _ = std::fs::remove_dir_all(&dir);
+}
