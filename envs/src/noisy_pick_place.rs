@@ -61,7 +61,14 @@
 //!
 //! No Fetch arm (a Cartesian point end-effector), a scripted grasp rule instead of finger
 //! contacts, our own coordinates, and a full-state observation instead of Fetch's 25 + 3 + 3.
-//! Control period 0.04 s (as Fetch) simulated as 2 rapier steps of 0.02 s.
+//! Control period 0.04 s (as Fetch) simulated as one rapier step of 0.04 s with 8 solver
+//! iterations (soft CCD on the cube so that a dropped cube does not tunnel into the table).
+//!
+//! ## Speed
+//!
+//! Measured with [`crate::bench`] on the shared 2-core development machine under a load
+//! average of 8–14: 75k–110k steps/s on one thread (2 sub-steps of 0.02 s gave about half of
+//! that); one snapshot or restore takes ≈ 2–6 µs.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -73,7 +80,7 @@ use crate::{snapshot_as, Env, EnvError, Options, SafetyRegion, Snapshot, Space, 
 
 const OBS_DIM: usize = 21;
 const DT: f32 = 0.04;
-const SUBSTEPS: usize = 2;
+const SUBSTEPS: usize = 1;
 const HALF: f32 = 0.025;
 const STEP: f32 = 0.05;
 const CLOSED: f32 = 0.3;
@@ -163,7 +170,7 @@ fn v3(a: [f32; 3]) -> Vector {
 impl NoisyPickPlace {
     /// A new environment in its start state.
     pub fn new(cfg: Config) -> Self {
-        let mut physics = Physics::new(DT / SUBSTEPS as f32, 4);
+        let mut physics = Physics::new(DT / SUBSTEPS as f32, 8);
         physics.insert_static(
             ColliderBuilder::cuboid(0.5, 0.5, 0.1)
                 .translation(Vector::new(0.0, 0.0, -0.1))

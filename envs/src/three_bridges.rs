@@ -65,8 +65,9 @@
 //!
 //! ## Speed
 //!
-//! One rapier step with one dynamic ball and 10 static boxes; see [`crate::bench`] for the
-//! measured steps/s.
+//! One rapier step with one dynamic ball and 10 static boxes. Measured with [`crate::bench`]
+//! on the shared 2-core development machine under a load average of 8–14: 95k–190k steps/s
+//! on one thread; one snapshot or restore takes ≈ 2–10 µs.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
