@@ -18,10 +18,10 @@
 //! *closed* when `w ≤ 0.3`.
 //!
 //! **Attach-when-closed-and-touching**: the cube is grasped in the step in which the fingers
-//! close (`w > 0.3` before, `w' ≤ 0.3` after) while the end-effector is within 0.035 m of the
-//! cube's centre along each axis; the cube then snaps its centre to the end-effector (keeping
-//! its orientation) and moves with it as a kinematic body (its velocity is the end-effector's).
-//! It is released as soon as the gripper opens (`w' > 0.3`) and falls as a dynamic body with
+//! close (`w > 0.3` before, `w' ≤ 0.3` after) while the end-effector (its position before
+//! that step's move) is within 0.035 m of the cube's centre along each axis; the cube then
+//! snaps its centre to the end-effector (keeping its orientation) and moves with it as a
+//! kinematic body (its velocity is the end-effector's). It is released as soon as the gripper opens (`w' > 0.3`) and falls as a dynamic body with
 //! the end-effector's velocity. Closing before reaching the cube does not grasp it.
 //!
 //! ## Noise
@@ -31,8 +31,8 @@
 //! target, with the cube at −1.5 and the target at 2.0); σ is option `noise` (default 1.0,
 //! 0 disables). ε is drawn every step (the RNG advances identically wherever the gripper is)
 //! from a ChaCha8 RNG seeded by [`Env::reset`] / [`Env::reseed_noise`] and held in the
-//! snapshot. With σ = 1 a closed gripper opens enough to drop the cube in ≈ 5 % of the steps
-//! spent in the noisy zone.
+//! snapshot. With σ = 1 a gripper held closed with `g = 1` opens enough to drop the cube in
+//! ≈ 5 % of the steps spent in the noisy zone.
 //!
 //! ## Spaces
 //!
