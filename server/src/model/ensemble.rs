@@ -339,7 +339,10 @@ impl Ensemble {
         if obs_dim == 0 {
             return Err(ModelError::Config("obs_dim must be positive".into()));
         }
-        if !(spec.min_logvar < spec.max_logvar) || !spec.min_logvar.is_finite() {
+        if spec.min_logvar >= spec.max_logvar
+            || !spec.min_logvar.is_finite()
+            || spec.max_logvar.is_nan()
+        {
             return Err(ModelError::Config(format!(
                 "need finite min_logvar < max_logvar, got {} and {}",
                 spec.min_logvar, spec.max_logvar
@@ -599,16 +602,15 @@ impl Ensemble {
             target_mean: tm,
             target_std: ts,
         };
-        for row in x.chunks_exact_mut(ind) {
-            for d in 0..ind {
-                row[d] = (row[d] - self.norm.input_mean[d]) / self.norm.input_std[d];
+        let standardize = |data: &mut [f32], width: usize, mean: &[f32], std: &[f32]| {
+            for row in data.chunks_exact_mut(width) {
+                for ((v, &m), &s) in row.iter_mut().zip(mean).zip(std) {
+                    *v = (*v - m) / s;
+                }
             }
-        }
-        for row in y.chunks_exact_mut(dim) {
-            for d in 0..dim {
-                row[d] = (row[d] - self.norm.target_mean[d]) / self.norm.target_std[d];
-            }
-        }
+        };
+        standardize(&mut x, ind, &self.norm.input_mean, &self.norm.input_std);
+        standardize(&mut y, dim, &self.norm.target_mean, &self.norm.target_std);
 
         let e = self.members();
         let bs = cfg.batch_size.max(1).min(train_idx.len());

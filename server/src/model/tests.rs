@@ -24,6 +24,7 @@ fn small_spec(members: u32, layers: u32, width: u32) -> EnsembleSpec {
 /// normalised inputs, every member, SiLU layers, mean head and the soft-clamped
 /// log-variance head (bounds narrow enough that the clamp is active).
 #[test]
+#[allow(clippy::needless_range_loop)]
 fn nll_gradient_matches_finite_differences() {
     let spec = EnsembleSpec {
         members: 3,
