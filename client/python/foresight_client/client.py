@@ -92,10 +92,15 @@ class DecodeError(ForesightError):
     """A reply did not decode."""
 
 
+class ConfigError(ForesightError, ValueError):
+    """The client configuration is invalid (mode, endpoints, prefix)."""
+
+
 def _keys(prefix: str) -> None:
+    """Checks a key prefix: ``/``-separated chunks without wildcards."""
     bad = not prefix or any(not c for c in prefix.split("/")) or any(ch in prefix for ch in "*$?#")
     if bad:
-        raise ValueError(f"invalid key prefix {prefix!r}")
+        raise ConfigError(f"invalid key prefix {prefix!r}")
 
 
 class Client:
@@ -132,19 +137,26 @@ class Client:
         if isinstance(endpoints, str):
             endpoints = [endpoints]
         if mode not in ("peer", "client"):
-            raise ValueError(f"mode {mode!r} is not one of peer, client")
+            raise ConfigError(f"mode {mode!r} is not one of peer, client")
         if not endpoints:
-            raise ValueError("no endpoint to connect to")
+            raise ConfigError("no endpoint to connect to")
+        _keys(prefix)
         conf = zenoh.Config()
-        conf.insert_json5("mode", f'"{mode}"')
-        conf.insert_json5("connect/endpoints", _json_list(endpoints))
+        try:
+            conf.insert_json5("mode", f'"{mode}"')
+            conf.insert_json5("connect/endpoints", _json_list(endpoints))
+        except zenoh.ZError as e:
+            raise ConfigError(f"invalid endpoints {list(endpoints)}: {e}") from None
         conf.insert_json5("listen/endpoints", "[]")
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5(
             "connect/retry",
             "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 }",
         )
-        session = zenoh.open(conf)
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise ForesightError(f"cannot open a Zenoh session to {list(endpoints)}: {e}") from None
         return cls(session, endpoints, prefix=prefix, timeout=timeout, recovery=recovery)
 
     def close(self) -> None:

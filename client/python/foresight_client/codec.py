@@ -254,6 +254,9 @@ class Opt:
         return None if j is None else self.item.from_json(j)
 
 
+E = TypeVar("E", bound="WireEnum")
+
+
 class WireEnum(enum.IntEnum):
     """A field-less Rust enum: ``u32`` variant index on the wire, its snake_case name in
     JSON (``ActMode.AUTO`` ↔ ``"auto"``)."""
@@ -264,7 +267,7 @@ class WireEnum(enum.IntEnum):
         return self.name.lower()
 
     @classmethod
-    def parse(cls, v: Any) -> "WireEnum":
+    def parse(cls: type[E], v: Any) -> E:
         """From an instance, an index or a (case-insensitive) name."""
         if isinstance(v, cls):
             return v
@@ -388,6 +391,7 @@ class Union:
         return {name: Struct(cls).to_json(value)}
 
     def from_json(self, j: Any) -> Any:
+        body: dict[str, Any]
         if isinstance(j, str):
             name, body = j, {}
         elif isinstance(j, dict) and len(j) == 1:

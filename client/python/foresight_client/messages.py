@@ -32,7 +32,10 @@ from .codec import (
     WireEnum,
 )
 
-FloatVec = Sequence[float]
+import numpy as np
+
+FloatVec = TUnion[Sequence[float], np.ndarray]
+"""A vector of f32: any sequence of numbers or a 1-D numpy array."""
 
 
 class ErrorCode(WireEnum):
