@@ -21,8 +21,9 @@
 //! close (`w > 0.3` before, `w' ≤ 0.3` after) while the end-effector (its position before
 //! that step's move) is within 0.035 m of the cube's centre along each axis; the cube then
 //! snaps its centre to the end-effector (keeping its orientation) and moves with it as a
-//! kinematic body (its velocity is the end-effector's). It is released as soon as the gripper opens (`w' > 0.3`) and falls as a dynamic body with
-//! the end-effector's velocity. Closing before reaching the cube does not grasp it.
+//! kinematic body (its velocity is the end-effector's). It is released as soon as the gripper
+//! opens (`w' > 0.3`) and falls as a dynamic body with the end-effector's velocity. Closing
+//! before reaching the cube does not grasp it.
 //!
 //! ## Noise
 //!

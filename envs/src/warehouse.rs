@@ -5,9 +5,9 @@
 //! | task | entity | behaviour |
 //! | --- | --- | --- |
 //! | 0 | robot | 2-D double integrator with friction, driven by forces `(F_x, F_y)` |
-//! | 1 | forklift | picked up when the robot comes within 0.5 of it; then moves with the robot |
-//! | 2 | anvil | picked up only while the robot holds the forklift and the forklift comes within 0.5 of it; then moves with the robot |
-//! | 3 | cone | bolted to the floor (never moves) in a random half of the trials; otherwise picked up like the forklift |
+//! | 1 | forklift | picked up when the robot comes within 0.5 of it |
+//! | 2 | anvil | picked up when the *held* forklift comes within 0.5 of it |
+//! | 3 | cone | bolted (never moves) in a random half of the trials, else like the forklift |
 //! | 4 | drone | random walk (0.2 · U(−1, 1)² per step), never controllable |
 //!
 //! Held objects keep their offset to the robot: each step they move by the robot's
