@@ -281,3 +281,23 @@ fn every_env_respects_its_spaces_and_metadata() {
         }
     }
 }
+
+#[test]
+fn every_documented_option_string_is_accepted_and_is_the_default() {
+    for info in registry() {
+        let spec = format!("{}:{}", info.name, info.options);
+        let mut a = make(&spec).unwrap_or_else(|e| panic!("{spec}: {e}"));
+        let mut b = make(info.name).unwrap();
+        assert_eq!(a.max_episode_steps(), b.max_episode_steps(), "{spec}");
+        assert_eq!(bits(&a.reset(5)), bits(&b.reset(5)), "{spec}");
+        let acts = actions(&*a, 30, 6);
+        assert_eq!(rollout(&mut *a, &acts), rollout(&mut *b, &acts), "{spec}");
+        assert_eq!(a.safety_regions(), b.safety_regions());
+        assert!(!info.description.is_empty());
+        let unknown = format!("{}:definitely_not_an_option=1", info.name);
+        assert!(
+            matches!(make(&unknown), Err(EnvError::Option(_))),
+            "{unknown}"
+        );
+    }
+}
