@@ -218,7 +218,13 @@ def run_gym(
             if on_episode is not None:
                 on_episode(r)
             results.append(r)
-    finally:
+    except BaseException:
         if stream is not None:
-            stream.close()
+            try:
+                stream.close()
+            except ForesightError:
+                pass  # the episode's own error is the one to report
+        raise
+    if stream is not None:
+        stream.close()
     return results

@@ -43,29 +43,45 @@ class Daemon:
                 f"foresightd not found at {bin_path}: build it with "
                 "`cargo build --release -p foresight-server --bin foresightd` or set FORESIGHTD"
             )
+        self.bin = bin_path
+        self.compute_threads = compute_threads
         self.dir = Path(tempfile.mkdtemp(prefix="foresight-py-"))
+        self.data = self.dir / "data"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        cfg = self.dir / "foresightd.toml"
-        cfg.write_text(config_toml)
+        self.config = self.dir / "foresightd.toml"
+        self.config.write_text(config_toml)
         self.log = self.dir / "foresightd.log"
-        self.proc: Optional[subprocess.Popen[bytes]] = subprocess.Popen(
-            [
-                str(bin_path),
-                "--config",
-                str(cfg),
-                "--listen",
-                self.endpoint,
-                "--data-dir",
-                str(self.dir / "data"),
-                "--compute-threads",
-                str(compute_threads),
-                "--log-level",
-                "warn,foresight_server=info",
-            ],
-            stdin=subprocess.DEVNULL,
-            stdout=self.log.open("ab"),
-            stderr=subprocess.STDOUT,
-        )
+        self.proc: Optional[subprocess.Popen[bytes]] = None
+        self.start()
+
+    def start(self) -> None:
+        """Starts the daemon process (on the same port and data dir as before)."""
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [
+                    str(self.bin),
+                    "--config",
+                    str(self.config),
+                    "--listen",
+                    self.endpoint,
+                    "--data-dir",
+                    str(self.data),
+                    "--compute-threads",
+                    str(self.compute_threads),
+                    "--log-level",
+                    "warn,foresight_server=info",
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+
+    def kill(self) -> None:
+        """SIGKILLs the daemon (a crash: nothing is flushed beyond what was fsynced)."""
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.wait()
+            self.proc = None
 
     def client(self, timeout: float = 10.0) -> Client:
         """A client connected to this daemon, once the daemon answers."""
@@ -77,8 +93,8 @@ class Daemon:
             raise
         return c
 
-    def stop(self) -> None:
-        """SIGTERM, then SIGKILL after 10 s; removes the data dir."""
+    def stop_process(self) -> None:
+        """SIGTERM (clean shutdown), then SIGKILL after 10 s."""
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -87,6 +103,10 @@ class Daemon:
                 self.proc.kill()
                 self.proc.wait()
         self.proc = None
+
+    def stop(self) -> None:
+        """Stops the daemon and removes its directory."""
+        self.stop_process()
         shutil.rmtree(self.dir, ignore_errors=True)
 
 

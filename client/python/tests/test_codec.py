@@ -54,10 +54,10 @@ def test_protocol_version_and_error_codes_match() -> None:
 def test_golden_vector_round_trips_byte_for_byte(vector: dict[str, Any]) -> None:
     cls = _type_of(vector["name"])
     raw = bytes.fromhex(vector["hex"])
-    msg = codec.decode(cls, raw)
+    msg: Any = codec.decode(cls, raw)
     assert codec.encode(msg) == raw, "decode → encode changed the bytes"
     assert _same(codec.to_json(msg), vector["value"]), "decoded value differs from the fixture"
-    from_value = codec.from_json(cls, vector["value"])
+    from_value: Any = codec.from_json(cls, vector["value"])
     assert codec.encode(from_value) == raw, "the fixture's value encodes to other bytes"
 
 
