@@ -2,9 +2,11 @@
 //!
 //! [`run`] first measures the single-precision GEMM peak the kernel can reach here
 //! (`matrixmultiply::sgemm` on a 1500×200×200 problem, rows split over all rayon threads,
-//! each call single-threaded — exactly how the ensemble uses it), then times the ensemble
-//! forward pass on `rows_per_member` rows per member and reports its GFLOP/s and the ratio
-//! to that peak, a planning rollout, and one training epoch.
+//! each call single-threaded — exactly how the ensemble uses it), alternating with the
+//! ensemble forward pass on `rows_per_member` rows per member, and reports the forward
+//! pass's GFLOP/s and its ratio to that peak; then one-step prediction, a planning
+//! rollout, and one training epoch. GFLOP/s count 2 FLOPs per multiply-add of the matrix
+//! products only (activations, bias, normalisation are overhead).
 
 use std::time::Instant;
 
@@ -119,6 +121,34 @@ fn time<F: FnMut()>(min_seconds: f64, mut f: F) -> (f64, f64, usize) {
     (t[0], t[t.len() / 2], t.len())
 }
 
+/// Times `f` and `g` in alternation; returns (best, median, repetitions) of each.
+fn time_interleaved(
+    min_seconds: f64,
+    f: &mut dyn FnMut(),
+    g: &mut dyn FnMut(),
+) -> ((f64, f64, usize), (f64, f64, usize)) {
+    f();
+    g();
+    let (mut tf, mut tg) = (Vec::new(), Vec::new());
+    let start = Instant::now();
+    while tf.len() < 5 || start.elapsed().as_secs_f64() < 2.0 * min_seconds {
+        let s = Instant::now();
+        f();
+        tf.push(s.elapsed().as_secs_f64());
+        let s = Instant::now();
+        g();
+        tg.push(s.elapsed().as_secs_f64());
+        if tf.len() >= 10_000 {
+            break;
+        }
+    }
+    let stats = |mut t: Vec<f64>| {
+        t.sort_by(f64::total_cmp);
+        (t[0], t[t.len() / 2], t.len())
+    };
+    (stats(tf), stats(tg))
+}
+
 fn row(
     name: String,
     flops: Option<f64>,
@@ -168,36 +198,7 @@ pub fn run(opts: &BenchOptions) -> Report {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut rows = Vec::new();
 
-    // 1. sgemm peak: 1500×200×200.
-    let (m, k, n) = (1500usize, 200usize, 200usize);
-    let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let mut c = vec![0.0f32; m * n];
-    let flops = 2.0 * (m * k * n) as f64;
-    let per = m.div_ceil(threads);
-    let t_all = time(opts.min_seconds, || {
-        c.par_chunks_mut(per * n)
-            .zip(a.par_chunks(per * k))
-            .for_each(|(c, a)| sgemm_rows(a.len() / k, k, n, a, &b, c));
-    });
-    let peak = flops / t_all.0 / 1e9;
-    rows.push(row(
-        format!("sgemm peak {m}x{k}x{n} ({threads} threads)"),
-        Some(flops),
-        None,
-        Some(peak),
-        t_all,
-    ));
-    let t_one = time(opts.min_seconds, || sgemm_rows(m, k, n, &a, &b, &mut c));
-    rows.push(row(
-        format!("sgemm {m}x{k}x{n} (1 thread)"),
-        Some(flops),
-        None,
-        Some(peak),
-        t_one,
-    ));
-
-    // 2. Ensemble forward.
+    // The ensemble whose forward pass is compared with the peak.
     let spec = EnsembleSpec {
         members: opts.members,
         hidden_layers: opts.hidden_layers,
@@ -215,7 +216,7 @@ pub fn run(opts: &BenchOptions) -> Report {
     let mut ws = BatchWorkspace::default();
     ws.reserve(model.networks(), r);
     let counts = vec![r; e];
-    let t = time(opts.min_seconds, || {
+    let mut forward = || {
         run_batched(
             model.networks(),
             &counts,
@@ -223,7 +224,49 @@ pub fn run(opts: &BenchOptions) -> Report {
             |_, r0, inp| inp.copy_from_slice(&x[r0 * ind..r0 * ind + inp.len()]),
             |_, _, _| {},
         )
+    };
+
+    // 1. sgemm peak: 1500×200×200, rows split over all threads. One repetition runs as
+    //    many products as the ensemble forward pass has FLOPs, and repetitions alternate
+    //    with those of the forward pass, so that both see the same machine (other load,
+    //    clock boost) and the ratio compares like with like.
+    let (m, k, n) = (1500usize, 200usize, 200usize);
+    let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut c = vec![0.0f32; m * n];
+    let flops = 2.0 * (m * k * n) as f64;
+    let calls = (fwd_flops / flops).ceil().max(1.0) as usize;
+    let per = m.div_ceil(threads);
+    let mut peak_fn = || {
+        for _ in 0..calls {
+            c.par_chunks_mut(per * n)
+                .zip(a.par_chunks(per * k))
+                .for_each(|(c, a)| sgemm_rows(a.len() / k, k, n, a, &b, c));
+        }
+    };
+    let (t_all, t_fwd) = time_interleaved(opts.min_seconds, &mut peak_fn, &mut forward);
+    let peak = flops * calls as f64 / t_all.0 / 1e9;
+    rows.push(row(
+        format!("sgemm peak {m}x{k}x{n} ({threads} threads, {calls} per repetition)"),
+        Some(flops * calls as f64),
+        None,
+        Some(peak),
+        t_all,
+    ));
+    let t_one = time(opts.min_seconds, || {
+        for _ in 0..calls {
+            sgemm_rows(m, k, n, &a, &b, &mut c)
+        }
     });
+    rows.push(row(
+        format!("sgemm {m}x{k}x{n} (1 thread, {calls} per repetition)"),
+        Some(flops * calls as f64),
+        None,
+        Some(peak),
+        t_one,
+    ));
+
+    // 2. Ensemble forward (kernel only: inputs already normalised, raw outputs).
     rows.push(row(
         format!(
             "ensemble forward {}x{}x{} {:?}, {r} rows/member",
@@ -232,7 +275,7 @@ pub fn run(opts: &BenchOptions) -> Report {
         Some(fwd_flops),
         Some((r * e) as f64),
         Some(peak),
-        t,
+        t_fwd,
     ));
 
     // 3. One-step prediction (normalisation and decoding included).

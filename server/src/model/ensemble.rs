@@ -331,9 +331,12 @@ impl Ensemble {
         act_dim: usize,
         seed: u64,
     ) -> Result<Self, ModelError> {
-        if spec.members == 0 || spec.hidden_width == 0 && spec.hidden_layers > 0 {
+        if spec.members == 0
+            || spec.members > 64
+            || spec.hidden_width == 0 && spec.hidden_layers > 0
+        {
             return Err(ModelError::Config(
-                "members and hidden_width must be positive".into(),
+                "members must be in 1..=64 and hidden_width positive".into(),
             ));
         }
         if obs_dim == 0 {
@@ -484,9 +487,6 @@ impl Ensemble {
         let e = self.members();
         let dim = self.target_dim();
         let counts = [n; 64];
-        if e > counts.len() {
-            return Err(ModelError::Config("at most 64 members".into()));
-        }
         ws.reserve(&self.members, n);
         let dec = self.decoder();
         let (od, ad, ind) = (self.obs_dim, self.act_dim, self.obs_dim + self.act_dim);
