@@ -24,6 +24,9 @@ fn success_rate(
 ) -> (f64, f64) {
     let mut s = spec(&env_name(), PlannerKind::Icem, budget, 2.0);
     s.cost.aleatoric_weight = w_alea;
+    if let Some(h) = std::env::var("H").ok().and_then(|v| v.parse().ok()) {
+        s.planner.horizon = h;
+    }
     let planner = Planner::new(&s).unwrap();
     let model = GroundTruthModel::new(foresight_envs::make(&env_name()).unwrap())
         .unwrap()

@@ -316,6 +316,10 @@ pub(crate) fn optimize(
         if let Some(deadline) = input.deadline {
             let left = deadline.saturating_duration_since(started).as_secs_f64();
             let rate = *secs_per_candidate;
+            if rate <= 0.0 && i == 0 {
+                // Nothing measured yet: probe with a small first iteration.
+                n_new = n_new.min(4 * s.elites);
+            }
             if rate > 0.0 {
                 let extra = if i == 0 { s.keep } else { 0 } + usize::from(last);
                 let predicted = rate * (n_new + extra) as f64 * 1.15 + 50e-6;
