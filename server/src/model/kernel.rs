@@ -15,8 +15,26 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
-/// Rows of one parallel task of [`run_batched`]. Results do not depend on it.
+/// Largest number of rows of one parallel task of [`run_batched`].
 pub const ROW_CHUNK: usize = 256;
+/// Smallest number of rows of one parallel task; every task starts at a multiple of it.
+/// Results never depend on the task size.
+pub const MIN_ROW_CHUNK: usize = 64;
+
+/// Task size for `counts` rows per member: [`ROW_CHUNK`], halved (down to
+/// [`MIN_ROW_CHUNK`]) until there are at least four tasks per rayon thread.
+pub fn chunk_rows(counts: &[usize]) -> usize {
+    let total: usize = counts.iter().sum();
+    let want = 4 * rayon::current_num_threads();
+    let mut chunk = ROW_CHUNK;
+    while chunk > MIN_ROW_CHUNK
+        && counts.iter().map(|c| c.div_ceil(chunk)).sum::<usize>() < want
+        && total > 0
+    {
+        chunk /= 2;
+    }
+    chunk
+}
 
 /// `c (m×n) = a (m×k) · b (k×n) + beta · c`, all row-major contiguous.
 #[inline]
@@ -655,7 +673,8 @@ impl BatchWorkspace {
 }
 
 /// Evaluates `counts[k]` rows on member `k`, for all members at once, in parallel over
-/// members × chunks of [`ROW_CHUNK`] rows. For each chunk, `gather(k, row0, input)` fills
+/// members × chunks of [`chunk_rows`] rows (a power of two between [`MIN_ROW_CHUNK`] and
+/// [`ROW_CHUNK`], so chunks start at multiples of [`MIN_ROW_CHUNK`]). For each chunk, `gather(k, row0, input)` fills
 /// the chunk's input rows (`input.len() / in_dim` rows starting at member row `row0`), the
 /// chunk is pushed through the network, and `post(k, row0, out)` may transform the output
 /// rows in place. Afterwards [`BatchWorkspace::output`] holds the outputs. The result of a
@@ -681,7 +700,8 @@ pub fn run_batched<G, P>(
     let din = members[0].in_dim();
     let dout = members[0].out_dim();
     let dh = members[0].max_hidden().max(1);
-    let chunks_per_member = cap / ROW_CHUNK;
+    let chunk = chunk_rows(counts);
+    let chunks_per_member = cap / chunk;
     let BatchWorkspace {
         input,
         buf_a,
@@ -690,19 +710,19 @@ pub fn run_batched<G, P>(
         ..
     } = ws;
     input[..e * cap * din]
-        .par_chunks_mut(ROW_CHUNK * din)
-        .zip(buf_a[..e * cap * dh].par_chunks_mut(ROW_CHUNK * dh))
-        .zip(buf_b[..e * cap * dh].par_chunks_mut(ROW_CHUNK * dh))
-        .zip(out[..e * cap * dout].par_chunks_mut(ROW_CHUNK * dout))
+        .par_chunks_mut(chunk * din)
+        .zip(buf_a[..e * cap * dh].par_chunks_mut(chunk * dh))
+        .zip(buf_b[..e * cap * dh].par_chunks_mut(chunk * dh))
+        .zip(out[..e * cap * dout].par_chunks_mut(chunk * dout))
         .enumerate()
         .with_max_len(1)
         .for_each(|(t, (((inp, a), b), o))| {
             let k = t / chunks_per_member;
-            let row0 = (t % chunks_per_member) * ROW_CHUNK;
+            let row0 = (t % chunks_per_member) * chunk;
             if row0 >= counts[k] {
                 return;
             }
-            let rows = (counts[k] - row0).min(ROW_CHUNK);
+            let rows = (counts[k] - row0).min(chunk);
             let inp = &mut inp[..rows * din];
             gather(k, row0, inp);
             let o = &mut o[..rows * dout];

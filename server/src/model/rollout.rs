@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::ensemble::Ensemble;
-use super::kernel::{run_batched, BatchWorkspace};
+use super::kernel::{run_batched, BatchWorkspace, MIN_ROW_CHUNK};
 use super::ModelError;
 
 /// `0.5·ln(2πe)`: entropy of a unit Gaussian, per dimension.
@@ -280,11 +280,19 @@ impl Ensemble {
                     }
                 },
                 |k, r0, o| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(mix(
-                        req.seed ^ mix((h as u64) << 40 ^ (k as u64) << 32 ^ r0 as u64)
-                    ));
+                    // One noise stream per block of MIN_ROW_CHUNK member rows, so that the
+                    // noise does not depend on how rows were split into tasks.
+                    let noise = |r: usize| {
+                        let block = (r / MIN_ROW_CHUNK) as u64;
+                        let key = (h as u64) << 40 ^ (k as u64) << 32 ^ block;
+                        ChaCha8Rng::seed_from_u64(mix(req.seed ^ mix(key)))
+                    };
+                    let mut rng = noise(r0);
                     dec.decode_rows(o);
                     for (j, row) in o.chunks_exact_mut(2 * dim).enumerate() {
+                        if j > 0 && (r0 + j) % MIN_ROW_CHUNK == 0 {
+                            rng = noise(r0 + j);
+                        }
                         let idx = rows_r[k * cap + r0 + j] as usize;
                         let (st, _) = state_of(k, idx);
                         if idx < n && sample {

@@ -472,3 +472,42 @@ fn ts1_particles_follow_the_predictive_mixture() {
         );
     }
 }
+
+/// Rollouts and predictions do not depend on the number of threads (which changes how
+/// rows are split into tasks).
+#[test]
+fn results_do_not_depend_on_thread_count() {
+    let m = rollout_model();
+    let (ns, hz, p) = (40usize, 3usize, 10usize);
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let req = RolloutRequest {
+        start_obs: &start,
+        actions: &actions,
+        n_seq: ns,
+        horizon: hz,
+        particles: p,
+        propagation: Propagation::Ts1,
+        uncertainty: true,
+        seed: 5,
+    };
+    let obs: Vec<f32> = (0..900 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let act: Vec<f32> = (0..900 * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            (
+                m.rollout_collect(&req).unwrap(),
+                m.predict(&obs, &act).unwrap(),
+            )
+        })
+    };
+    let (t1, p1) = run(1);
+    let (t4, p4) = run(4);
+    assert_eq!(t1, t4);
+    assert_eq!(p1, p4);
+}
