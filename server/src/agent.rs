@@ -8,18 +8,27 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use arc_swap::ArcSwap;
 use foresight_proto::{
     validate, ActReply, ActRequest, AgentSpec, AgentStatus, ConfigPatch, Controller, ErrorCode,
-    IngestAck, ModelSpec, ProtoError, TransitionBatch, PROTOCOL_VERSION,
+    Event, EventKind, IngestAck, ModelSpec, ProtoError, TransitionBatch, PROTOCOL_VERSION,
 };
 use hdrhistogram::Histogram;
+use rand::{Rng, SeedableRng};
 
-use crate::planning::{EpisodeMemory, GroundTruthModel, PlanInput, Planner, RolloutModel};
+use crate::model::Ensemble;
+use crate::planning::{
+    EnsembleModel, EpisodeMemory, GroundTruthModel, PlanInput, Planner, RolloutModel,
+};
 use crate::store::{Recovery, ReplayStore};
+use crate::trainer::{Learned, TrainerOptions, TrainingData};
+
+/// Where an agent's events go (the service publishes them on the agent's events key).
+pub type EventSink = Arc<dyn Fn(Event) + Send + Sync>;
 
 /// Fills in an agent spec's dimensions and action bounds from its environment and
 /// validates the result.
@@ -66,7 +75,8 @@ pub fn resolve_spec(mut spec: AgentSpec) -> Result<AgentSpec, ProtoError> {
     Ok(spec)
 }
 
-/// Builds the rollout model a resolved spec asks for.
+/// Builds the rollout model a resolved spec asks for. For an ensemble spec this is an
+/// untrained ensemble (version 0); [`Agent::open`] loads the last checkpoint instead.
 pub fn build_model(spec: &AgentSpec) -> Result<Arc<dyn RolloutModel>, ProtoError> {
     let invalid = |m: String| ProtoError::new(ErrorCode::InvalidSpec, m);
     match &spec.model {
@@ -76,10 +86,24 @@ pub fn build_model(spec: &AgentSpec) -> Result<Arc<dyn RolloutModel>, ProtoError
             let model = GroundTruthModel::new(env).map_err(|e| invalid(e.to_string()))?;
             Ok(Arc::new(model))
         }
-        ModelSpec::Ensemble(_) => Err(invalid(
-            "learned ensemble models are not served by this build yet".to_string(),
-        )),
+        ModelSpec::Ensemble(e) => {
+            let ens = Ensemble::new(e, spec.obs_dim as usize, spec.act_dim as usize, spec.seed)
+                .map_err(|e| invalid(format!("ensemble: {e}")))?;
+            Ok(ensemble_model(Arc::new(ens), spec))
+        }
     }
+}
+
+/// Wraps an ensemble snapshot as the rollout model of `spec`. The PETSUS mean path (which
+/// costs `members` extra rows per candidate and step) runs only when the cost uses the
+/// uncertainties (a non-zero aleatoric or epistemic weight); otherwise the reply's
+/// `aleatoric` and `epistemic` are 0.
+pub fn ensemble_model(ensemble: Arc<Ensemble>, spec: &AgentSpec) -> Arc<dyn RolloutModel> {
+    let ModelSpec::Ensemble(e) = &spec.model else {
+        unreachable!("ensemble_model needs an ensemble spec")
+    };
+    let uncertainty = spec.cost.aleatoric_weight != 0.0 || spec.cost.epistemic_weight != 0.0;
+    Arc::new(EnsembleModel::new(ensemble, e).with_uncertainty(uncertainty))
 }
 
 /// Deterministic per-step seed: the same agent seed, episode and step give the same
@@ -108,26 +132,49 @@ struct Stats {
 }
 
 /// One hosted agent.
+///
+/// **Learned ensembles.** An ensemble agent starts with the last good checkpoint in its
+/// directory, or with an untrained ensemble at model version 0. Until the first training
+/// job has published a model, `act` answers with **uniform random actions** (seeded by
+/// [`step_seed`], `iterations = 0`, `model_version = 0`): an untrained ensemble predicts
+/// arbitrary dynamics, so planning on it would cost a full planning step per query for
+/// what is in effect a random action — and random exploration is how PETS collects its
+/// first data. The training worker ([`crate::trainer`]) runs on its own threads once
+/// [`Agent::start_training`] is called.
 pub struct Agent {
     spec: ArcSwap<AgentSpec>,
     planner: ArcSwap<Planner>,
     model: ArcSwap<Arc<dyn RolloutModel>>,
+    learned: Option<Learned>,
     episodes: Mutex<HashMap<u64, LiveEpisode>>,
     store: Mutex<ReplayStore>,
     stats: Mutex<Stats>,
     dir: PathBuf,
     started: Instant,
+    event_seq: AtomicU64,
+    sink: Mutex<Option<EventSink>>,
+    queued_events: Mutex<Vec<Event>>,
+    serve_lock: Mutex<()>,
 }
 
 /// Name of the persisted spec inside an agent's directory.
 pub const SPEC_FILE: &str = "spec.json";
 
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
 impl Agent {
     /// Opens an agent from a resolved spec, with its data in `dir` (created if needed; the
-    /// spec is persisted there). Returns what the replay store recovered.
+    /// spec is persisted there): the replay log (a torn or corrupt tail is cut and
+    /// quarantined) and, for an ensemble, the last good checkpoint (a corrupt one is
+    /// quarantined). Returns what the replay store recovered; every problem found is also
+    /// queued as an event, sent once [`Agent::set_event_sink`] is called.
     pub fn open(spec: AgentSpec, dir: &Path) -> Result<(Self, Recovery), ProtoError> {
         let spec = resolve_spec(spec)?;
-        let model = build_model(&spec)?;
         let planner = Planner::new(&spec)
             .map_err(|e| ProtoError::new(ErrorCode::InvalidSpec, e.to_string()))?;
         let storage = |e: std::io::Error| {
@@ -138,23 +185,95 @@ impl Agent {
         };
         let (store, recovery) =
             ReplayStore::open(dir, spec.training.max_transitions).map_err(storage)?;
+        let mut startup = Vec::new();
+        if let Some(problem) = &recovery.problem {
+            startup.push((
+                EventKind::StoreRecovered,
+                format!(
+                    "replay log repaired: {problem}; kept {} records, cut {} bytes{}",
+                    recovery.records,
+                    recovery.truncated_bytes,
+                    recovery
+                        .quarantined
+                        .as_ref()
+                        .map(|q| format!(", saved to {}", q.display()))
+                        .unwrap_or_default()
+                ),
+            ));
+        }
+        let (model, learned): (Arc<dyn RolloutModel>, _) = match &spec.model {
+            ModelSpec::GroundTruth => (build_model(&spec)?, None),
+            ModelSpec::Ensemble(e) => {
+                let (learned, events) = Learned::open(&spec, e, dir, store.len())
+                    .map_err(|m| ProtoError::new(ErrorCode::InvalidSpec, m))?;
+                startup.extend(events);
+                (ensemble_model(learned.ensemble(), &spec), Some(learned))
+            }
+        };
         write_spec(dir, &spec).map_err(storage)?;
+        let last_error = startup.last().map(|(_, m)| m.clone());
         let agent = Self {
             spec: ArcSwap::from_pointee(spec),
             planner: ArcSwap::from_pointee(planner),
             model: ArcSwap::from_pointee(model),
+            learned,
             episodes: Mutex::new(HashMap::new()),
             store: Mutex::new(store),
             stats: Mutex::new(Stats {
                 latency_us: Histogram::new_with_bounds(1, 600_000_000, 3).expect("bounds"),
                 acts: 0,
                 iterations: 0,
-                last_error: None,
+                last_error,
             }),
             dir: dir.to_path_buf(),
             started: Instant::now(),
+            event_seq: AtomicU64::new(0),
+            sink: Mutex::new(None),
+            queued_events: Mutex::new(Vec::new()),
+            serve_lock: Mutex::new(()),
         };
+        for (kind, msg) in startup {
+            tracing::error!(agent = %agent.name(), "{msg}");
+            agent.emit(kind, msg);
+        }
         Ok((agent, recovery))
+    }
+
+    /// Starts the training worker (ensemble agents only; a no-op otherwise).
+    pub fn start_training(self: &Arc<Self>, opts: TrainerOptions) {
+        let threads = self.spec.load().training.threads as usize;
+        Learned::start(self, threads, opts);
+    }
+
+    /// The learned-model state, for ensemble agents.
+    pub fn learned(&self) -> Option<&Learned> {
+        self.learned.as_ref()
+    }
+
+    /// Sets where events go from now on and returns the events queued until now (the
+    /// startup problems), for the caller to deliver.
+    pub fn set_event_sink(&self, sink: EventSink) -> Vec<Event> {
+        let mut queued = self.queued_events.lock().expect("events");
+        *self.sink.lock().expect("sink") = Some(sink);
+        std::mem::take(&mut *queued)
+    }
+
+    /// Publishes an event (numbered per agent) or queues it until a sink is set.
+    pub fn emit(&self, kind: EventKind, message: String) {
+        let ev = Event {
+            version: PROTOCOL_VERSION,
+            agent: self.name(),
+            seq: self.event_seq.fetch_add(1, Ordering::Relaxed),
+            unix_ms: unix_ms(),
+            kind,
+            model_version: self.model.load().version(),
+            message,
+        };
+        let sink = self.sink.lock().expect("sink").clone();
+        match sink {
+            Some(s) => s(ev),
+            None => self.queued_events.lock().expect("events").push(ev),
+        }
     }
 
     /// The current effective spec.
@@ -167,12 +286,20 @@ impl Agent {
         self.spec.load().name.clone()
     }
 
+    /// The version of the model served now.
+    pub fn model_version(&self) -> u64 {
+        self.model.load().version()
+    }
+
     /// Answers an `act` query. `received` is when the query arrived (the deadline and the
     /// latency statistics count from it).
     pub fn act(&self, req: &ActRequest, received: Instant) -> Result<ActReply, ProtoError> {
         let spec = self.spec.load_full();
         validate::act_request(req, spec.obs_dim as usize)?;
         let model = self.model.load_full();
+        if self.learned.is_some() && model.version() == 0 {
+            return Ok(self.random_act(&spec, req, received));
+        }
         let planner = self.planner.load_full();
         let mut live = self.take_episode(req.episode, req.step);
         let input = PlanInput {
@@ -208,12 +335,42 @@ impl Agent {
             aleatoric: out.aleatoric,
             epistemic: out.epistemic,
         };
-        let mut st = self.stats.lock().expect("stats lock");
+        self.record_act(received, out.iterations);
+        Ok(reply)
+    }
+
+    /// Uniform random action inside the bounds (the untrained-ensemble answer).
+    fn random_act(&self, spec: &AgentSpec, req: &ActRequest, received: Instant) -> ActReply {
+        let mut rng =
+            rand_chacha::ChaCha8Rng::seed_from_u64(step_seed(spec.seed, req.episode, req.step));
+        let action = spec
+            .action_low
+            .iter()
+            .zip(&spec.action_high)
+            .map(|(&lo, &hi)| lo + (hi - lo) * rng.random::<f32>())
+            .collect();
+        self.record_act(received, 0);
+        ActReply {
+            version: PROTOCOL_VERSION,
+            episode: req.episode,
+            step: req.step,
+            action,
+            controller: Controller::Planner,
+            model_version: 0,
+            planning_us: 0,
+            iterations: 0,
+            predicted_cost: 0.0,
+            aleatoric: 0.0,
+            epistemic: 0.0,
+        }
+    }
+
+    fn record_act(&self, received: Instant, iterations: u32) {
         let total = received.elapsed().as_micros() as u64;
+        let mut st = self.stats.lock().expect("stats lock");
         let _ = st.latency_us.record(total.max(1));
         st.acts += 1;
-        st.iterations += out.iterations as u64;
-        Ok(reply)
+        st.iterations += iterations as u64;
     }
 
     /// Takes the planner memory of an episode out of the map (a new one for step 0 or an
@@ -233,16 +390,22 @@ impl Agent {
         }
     }
 
-    /// Validates and durably stores a batch of transitions.
+    /// Validates and durably stores a batch of transitions (written and fsynced before
+    /// this returns), then tells the training worker how many are new.
     pub fn ingest(&self, batch: &TransitionBatch) -> Result<IngestAck, ProtoError> {
         let spec = self.spec.load();
         validate::transition_batch(batch, spec.obs_dim as usize, spec.act_dim as usize)?;
-        let mut store = self.store.lock().expect("store lock");
-        let out = store.append(&batch.transitions).map_err(|e| {
-            let msg = format!("could not store the batch durably: {e}");
-            self.stats.lock().expect("stats lock").last_error = Some(msg.clone());
-            ProtoError::new(ErrorCode::Storage, msg)
-        })?;
+        let out = {
+            let mut store = self.store.lock().expect("store lock");
+            store.append(&batch.transitions).map_err(|e| {
+                let msg = format!("could not store the batch durably: {e}");
+                self.stats.lock().expect("stats lock").last_error = Some(msg.clone());
+                ProtoError::new(ErrorCode::Storage, msg)
+            })?
+        };
+        if let Some(l) = &self.learned {
+            l.notify_new(out.accepted as u64);
+        }
         Ok(IngestAck {
             version: PROTOCOL_VERSION,
             accepted: out.accepted,
@@ -251,12 +414,56 @@ impl Agent {
         })
     }
 
+    /// Transitions stored.
+    pub fn stored(&self) -> u64 {
+        self.store.lock().expect("store lock").len()
+    }
+
+    /// Copies the retained transitions into training arrays.
+    pub fn training_data(&self, with_reward: bool) -> TrainingData {
+        let store = self.store.lock().expect("store lock");
+        let ts = store.transitions();
+        let n = ts.len();
+        let (od, ad) = ts
+            .first()
+            .map(|t| (t.observation.len(), t.action.len()))
+            .unwrap_or((0, 0));
+        let mut d = TrainingData {
+            rows: n,
+            obs: Vec::with_capacity(n * od),
+            act: Vec::with_capacity(n * ad),
+            next_obs: Vec::with_capacity(n * od),
+            reward: with_reward.then(|| Vec::with_capacity(n)),
+        };
+        for t in ts {
+            d.obs.extend_from_slice(&t.observation);
+            d.act.extend_from_slice(&t.action);
+            d.next_obs.extend_from_slice(&t.next_observation);
+            if let Some(r) = &mut d.reward {
+                r.push(t.reward);
+            }
+        }
+        d
+    }
+
+    /// Serves the learned ensemble's current snapshot with the current spec (the trainer
+    /// calls this after publishing a model, `reconfigure` after a cost change).
+    pub fn refresh_model(&self) {
+        if let Some(l) = &self.learned {
+            let _g = self.serve_lock.lock().expect("serve lock");
+            let spec = self.spec.load();
+            self.model
+                .store(Arc::new(ensemble_model(l.ensemble(), &spec)));
+        }
+    }
+
     /// The agent's status.
     pub fn status(&self) -> AgentStatus {
         let (transitions, episodes) = {
             let s = self.store.lock().expect("store lock");
             (s.len(), s.episodes())
         };
+        let train = self.learned.as_ref().map(|l| l.stats()).unwrap_or_default();
         let st = self.stats.lock().expect("stats lock");
         let live = self.episodes.lock().expect("episodes lock").len() as u32;
         AgentStatus {
@@ -265,11 +472,11 @@ impl Agent {
             model_version: self.model.load().version(),
             transitions,
             episodes,
-            training: false,
-            trainings_done: 0,
-            last_train_loss: None,
-            last_validation: None,
-            last_error: st.last_error.clone(),
+            training: train.training,
+            trainings_done: train.trainings_done,
+            last_train_loss: train.last_loss,
+            last_validation: train.last_validation,
+            last_error: train.last_error.or_else(|| st.last_error.clone()),
             acts: st.acts,
             act_p50_us: st.latency_us.value_at_quantile(0.5),
             act_p99_us: st.latency_us.value_at_quantile(0.99),
@@ -283,23 +490,63 @@ impl Agent {
         }
     }
 
-    /// Applies a config patch: validated, persisted with the spec, then served.
+    /// Applies a config patch: validated, persisted with the spec, then served (a new
+    /// training schedule takes effect at the worker's next look).
     pub fn reconfigure(&self, patch: &ConfigPatch) -> Result<AgentSpec, ProtoError> {
         let current = self.spec.load_full();
         let next = validate::config_patch(&current, patch)?;
         let planner = Planner::new(&next)
             .map_err(|e| ProtoError::new(ErrorCode::InvalidConfig, e.to_string()))?;
         write_spec(&self.dir, &next).map_err(|e| {
-            ProtoError::new(ErrorCode::Storage, format!("could not persist the spec: {e}"))
+            ProtoError::new(
+                ErrorCode::Storage,
+                format!("could not persist the spec: {e}"),
+            )
         })?;
         self.planner.store(Arc::new(planner));
         self.spec.store(Arc::new(next.clone()));
+        if let Some(l) = &self.learned {
+            // The cost weights decide whether the mean path runs.
+            self.refresh_model();
+            l.poke();
+        }
         Ok(next)
     }
 
     /// Flushes the replay log.
     pub fn flush(&self) -> std::io::Result<()> {
         self.store.lock().expect("store lock").sync()
+    }
+
+    /// Graceful stop: stops the training worker (a running job may finish within
+    /// `grace`), flushes the replay log and writes a checkpoint of the served model if it
+    /// has none yet. Problems are logged and returned as text.
+    pub fn shutdown(&self, grace: Duration) -> Vec<String> {
+        let mut problems = Vec::new();
+        let name = self.name();
+        if let Some(l) = &self.learned {
+            if !l.stop(grace) {
+                problems.push(format!(
+                    "agent {name}: a training job was still running after {grace:?}; its result is discarded"
+                ));
+            }
+        }
+        if let Err(e) = self.flush() {
+            problems.push(format!("agent {name}: flushing the replay log: {e}"));
+        }
+        if let Some(l) = &self.learned {
+            match l.checkpoint_if_needed() {
+                Ok(Some(v)) => {
+                    tracing::info!(agent = %name, version = v, "checkpoint written at shutdown")
+                }
+                Ok(None) => {}
+                Err(e) => problems.push(format!("agent {name}: checkpoint at shutdown: {e}")),
+            }
+        }
+        for p in &problems {
+            tracing::error!("{p}");
+        }
+        problems
     }
 }
 
@@ -343,7 +590,10 @@ mod tests {
         bad.obs_dim = 4;
         assert_eq!(resolve_spec(bad).unwrap_err().code, ErrorCode::InvalidSpec);
         let unknown = AgentSpec::for_env("p", "no_such_env");
-        assert!(resolve_spec(unknown).unwrap_err().message.contains("no_such_env"));
+        assert!(resolve_spec(unknown)
+            .unwrap_err()
+            .message
+            .contains("no_such_env"));
     }
 
     #[test]

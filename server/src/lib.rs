@@ -7,6 +7,7 @@
 //! - [`agent`]: one hosted controller — its resolved spec, model slot, planner memory per
 //!   episode, replay store and statistics. Knows nothing of Zenoh.
 //! - [`store`]: the durable replay log. Knows nothing of the mathematics.
+//! - [`trainer`]: the training worker of ensemble agents and their checkpoints.
 //! - [`service`] (feature `service`): the Zenoh queryables, the compute pool, the daemon's
 //!   configuration and its lifecycle.
 
@@ -16,6 +17,7 @@ pub mod agent;
 pub mod model;
 pub mod planning;
 pub mod store;
+pub mod trainer;
 
 #[cfg(feature = "service")]
 pub mod service;

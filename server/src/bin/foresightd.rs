@@ -38,6 +38,9 @@ struct Args {
     /// Planning threads (0 = all cores).
     #[arg(long)]
     compute_threads: Option<usize>,
+    /// `nice` increment of the training threads (0 = same priority as acting).
+    #[arg(long)]
+    trainer_nice: Option<i32>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -66,6 +69,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(t) = args.compute_threads {
         cfg.compute_threads = t;
+    }
+    if let Some(n) = args.trainer_nice {
+        cfg.trainer_nice = n;
     }
     cfg.log_json |= args.log_json;
     init_logging(&cfg.log_level, cfg.log_json)?;

@@ -55,6 +55,7 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// prefix = "foresight"
 /// data_dir = "foresight-data"
 /// compute_threads = 0        # 0 = all cores
+/// trainer_nice = 10          # training threads run at lower priority than acting
 ///
 /// [[agents]]
 /// name = "pendulum"
@@ -83,6 +84,9 @@ pub struct DaemonConfig {
     /// Largest number of `act` queries queued or running before new ones are refused with
     /// `unavailable`.
     pub max_inflight_acts: usize,
+    /// `nice` increment of the training threads (0–19): training runs at a lower priority
+    /// than acting so that `act` latency does not depend on whether a job is running.
+    pub trainer_nice: i32,
     /// Log filter (`tracing` env-filter syntax).
     pub log_level: String,
     /// Logs as JSON lines.
@@ -103,6 +107,7 @@ impl Default for DaemonConfig {
             compute_threads: 0,
             io_threads: 2,
             max_inflight_acts: 1024,
+            trainer_nice: 10,
             log_level: "info".to_string(),
             log_json: false,
             agents: Vec::new(),
@@ -134,8 +139,16 @@ impl DaemonConfig {
                 .map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
         };
         set(&mut c, "mode", format!("{:?}", self.mode.as_str()))?;
-        set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
-        set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        set(
+            &mut c,
+            "listen/endpoints",
+            serde_json::to_string(&self.listen)?,
+        )?;
+        set(
+            &mut c,
+            "connect/endpoints",
+            serde_json::to_string(&self.connect)?,
+        )?;
         set(
             &mut c,
             "scouting/multicast/enabled",

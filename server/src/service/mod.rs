@@ -11,7 +11,7 @@ pub mod config;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
@@ -21,8 +21,13 @@ use foresight_proto::{
 };
 use zenoh::Wait;
 
-use crate::agent::{read_spec, Agent};
+use crate::agent::{read_spec, Agent, SPEC_FILE};
+use crate::trainer::TrainerOptions;
 pub use config::{DaemonConfig, Mode};
+
+/// How long a problem found at start waits for a subscriber of the agent's events before
+/// it is published anyway.
+pub const STARTUP_EVENT_PATIENCE: Duration = Duration::from_secs(10);
 
 /// A running daemon.
 pub struct Daemon {
@@ -43,14 +48,7 @@ struct Inner {
     inflight: AtomicUsize,
     max_inflight_acts: usize,
     closing: AtomicBool,
-    event_seq: AtomicU64,
-}
-
-fn unix_ms() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as u64)
-        .unwrap_or(0)
+    trainer: TrainerOptions,
 }
 
 impl Inner {
@@ -72,23 +70,61 @@ impl Inner {
         self.data_dir.join("agents").join(name)
     }
 
-    fn publish(&self, agent: &str, kind: EventKind, model_version: u64, message: String) {
-        let ev = Event {
-            version: PROTOCOL_VERSION,
-            agent: agent.to_string(),
-            seq: self.event_seq.fetch_add(1, Ordering::Relaxed),
-            unix_ms: unix_ms(),
-            kind,
-            model_version,
-            message,
-        };
-        if let Err(e) = self.session.put(self.keys.events(agent), encode(&ev)).wait() {
+    fn publish(&self, ev: Event) {
+        let agent = ev.agent.clone();
+        if let Err(e) = self
+            .session
+            .put(self.keys.events(&agent), encode(&ev))
+            .wait()
+        {
             tracing::warn!(agent, error = %e, "could not publish event");
         }
     }
 
+    /// Publishes an event produced before anyone could subscribe (a problem found while
+    /// loading an agent at start): a background thread waits up to
+    /// [`STARTUP_EVENT_PATIENCE`] for a matching subscriber, then publishes.
+    fn publish_patiently(&self, ev: Event) {
+        let session = self.session.clone();
+        let key = self.keys.events(&ev.agent);
+        let spawned = std::thread::Builder::new()
+            .name("foresight-startup-event".into())
+            .spawn(move || {
+                let Ok(publisher) = session.declare_publisher(key.clone()).wait() else {
+                    return;
+                };
+                let until = Instant::now() + STARTUP_EVENT_PATIENCE;
+                while Instant::now() < until
+                    && !publisher
+                        .matching_status()
+                        .wait()
+                        .map(|m| m.matching())
+                        .unwrap_or(false)
+                {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                if let Err(e) = publisher.put(encode(&ev)).wait() {
+                    tracing::warn!(key, error = %e, "could not publish startup event");
+                }
+                let _ = publisher.undeclare().wait();
+            });
+        if let Err(e) = spawned {
+            tracing::warn!(error = %e, "could not start the startup-event thread");
+        }
+    }
+
+    /// The event sink of an agent: publishes on its events key.
+    fn sink(self: &Arc<Self>) -> crate::agent::EventSink {
+        let weak = Arc::downgrade(self);
+        Arc::new(move |ev: Event| {
+            if let Some(inner) = weak.upgrade() {
+                inner.publish(ev);
+            }
+        })
+    }
+
     /// Opens an agent and registers it. Fails if the name is taken.
-    fn add_agent(&self, spec: AgentSpec) -> Result<Arc<Agent>, ProtoError> {
+    fn add_agent(self: &Arc<Self>, spec: AgentSpec) -> Result<Arc<Agent>, ProtoError> {
         check_agent_name(&spec.name)?;
         let name = spec.name.clone();
         if self.agents.read().expect("agents lock").contains_key(&name) {
@@ -109,25 +145,22 @@ impl Inner {
             }
             map.insert(name.clone(), agent.clone());
         }
-        if let Some(problem) = &recovery.problem {
-            let msg = format!(
-                "replay log repaired: {problem}; kept {} records, cut {} bytes{}",
-                recovery.records,
-                recovery.truncated_bytes,
-                recovery
-                    .quarantined
-                    .as_ref()
-                    .map(|q| format!(", saved to {}", q.display()))
-                    .unwrap_or_default()
-            );
-            tracing::error!(agent = %name, "{msg}");
-            self.publish(&name, EventKind::StoreRecovered, 0, msg);
+        let _ = recovery;
+        // Startup problems (repaired log, quarantined checkpoint) were queued as events.
+        for ev in agent.set_event_sink(self.sink()) {
+            self.publish_patiently(ev);
         }
+        agent.start_training(self.trainer);
         tracing::info!(agent = %name, transitions = agent.status().transitions, "agent loaded");
         Ok(agent)
     }
 
-    fn handle_act(&self, agent: &str, payload: &[u8], received: Instant) -> Result<Vec<u8>, ProtoError> {
+    fn handle_act(
+        &self,
+        agent: &str,
+        payload: &[u8],
+        received: Instant,
+    ) -> Result<Vec<u8>, ProtoError> {
         let agent = self.agent(agent)?;
         let req = decode(payload)?;
         Ok(encode(&agent.act(&req, received)?))
@@ -150,13 +183,19 @@ impl Inner {
         }
         let patch: ConfigPatch = decode(payload)?;
         let spec = a.reconfigure(&patch)?;
-        self.publish(agent, EventKind::ConfigChanged, a.status().model_version, format!("{patch:?}"));
+        a.emit(EventKind::ConfigChanged, format!("{patch:?}"));
         Ok(encode(&spec))
     }
 
-    fn handle_admin(&self, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
+    fn handle_admin(self: &Arc<Self>, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
         if payload.is_empty() {
-            let agents = self.agents.read().expect("agents lock").keys().cloned().collect();
+            let agents = self
+                .agents
+                .read()
+                .expect("agents lock")
+                .keys()
+                .cloned()
+                .collect();
             return Ok(encode(&AgentList {
                 version: PROTOCOL_VERSION,
                 agents,
@@ -165,15 +204,21 @@ impl Inner {
         let spec: AgentSpec = decode(payload)?;
         let agent = self.add_agent(spec)?;
         let spec = agent.spec();
-        self.publish(&spec.name, EventKind::AgentCreated, 0, "created through admin".into());
+        agent.emit(EventKind::AgentCreated, "created through admin".into());
         Ok(encode(spec.as_ref()))
     }
 
-    fn dispatch(&self, query: zenoh::query::Query, received: Instant) {
+    fn dispatch(self: &Arc<Self>, query: zenoh::query::Query, received: Instant) {
         let key = query.key_expr().as_str().to_string();
-        let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let payload = query
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
         let result = if self.closing.load(Ordering::Acquire) {
-            Err(ProtoError::new(ErrorCode::Unavailable, "the daemon is shutting down"))
+            Err(ProtoError::new(
+                ErrorCode::Unavailable,
+                "the daemon is shutting down",
+            ))
         } else if key == self.keys.admin_agents() {
             self.handle_admin(&payload)
         } else {
@@ -182,7 +227,10 @@ impl Inner {
                 Some((agent, "ingest")) => self.handle_ingest(agent, &payload),
                 Some((agent, "status")) => self.handle_status(agent),
                 Some((agent, "config")) => self.handle_config(agent, &payload),
-                _ => Err(ProtoError::new(ErrorCode::Decode, format!("no such key {key}"))),
+                _ => Err(ProtoError::new(
+                    ErrorCode::Decode,
+                    format!("no such key {key}"),
+                )),
             }
         };
         let sent = match result {
@@ -212,7 +260,9 @@ impl Daemon {
     pub async fn start(cfg: DaemonConfig) -> anyhow::Result<Self> {
         let keys = Keys::new(&cfg.prefix)?;
         let threads = if cfg.compute_threads == 0 {
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
         } else {
             cfg.compute_threads
         };
@@ -239,13 +289,32 @@ impl Daemon {
             inflight: AtomicUsize::new(0),
             max_inflight_acts: cfg.max_inflight_acts.max(1),
             closing: AtomicBool::new(false),
-            event_seq: AtomicU64::new(0),
+            trainer: TrainerOptions {
+                nice: cfg.trainer_nice,
+            },
         });
-        for spec in startup_specs(&cfg)? {
+        let (specs, quarantined) = startup_specs(&cfg)?;
+        for spec in specs {
             let name = spec.name.clone();
             inner
                 .add_agent(spec)
                 .map_err(|e| anyhow::anyhow!("agent {name}: {e}"))?;
+        }
+
+        for (agent, msg) in quarantined {
+            let model_version = inner.agent(&agent).map(|a| a.model_version()).unwrap_or(0);
+            inner.publish_patiently(Event {
+                version: PROTOCOL_VERSION,
+                agent,
+                seq: 0,
+                unix_ms: std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_millis() as u64)
+                    .unwrap_or(0),
+                kind: EventKind::StoreQuarantined,
+                model_version,
+                message: msg,
+            });
         }
 
         let mut queryables = Vec::new();
@@ -301,7 +370,12 @@ impl Daemon {
                         return;
                     };
                     if let Err(e) = job_inner.handle_ingest(agent, &payload) {
-                        tracing::warn!(agent, code = e.code.name(), "dropped published transitions: {}", e.message);
+                        tracing::warn!(
+                            agent,
+                            code = e.code.name(),
+                            "dropped published transitions: {}",
+                            e.message
+                        );
                     }
                 });
             })
@@ -322,18 +396,37 @@ impl Daemon {
         })
     }
 
+    /// The daemon's Zenoh session (for in-process tools such as `foresight bench serve`,
+    /// which measures a raw Zenoh round trip on the same session as the daemon's queries).
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
     /// Names of the hosted agents.
     pub fn agent_names(&self) -> Vec<String> {
-        self.inner.agents.read().expect("agents lock").keys().cloned().collect()
+        self.inner
+            .agents
+            .read()
+            .expect("agents lock")
+            .keys()
+            .cloned()
+            .collect()
     }
 
     /// A hosted agent.
     pub fn agent(&self, name: &str) -> Option<Arc<Agent>> {
-        self.inner.agents.read().expect("agents lock").get(name).cloned()
+        self.inner
+            .agents
+            .read()
+            .expect("agents lock")
+            .get(name)
+            .cloned()
     }
 
     /// Stops serving: new queries are refused, the queryables are undeclared, queries in
-    /// flight finish (up to `grace`), the replay logs are flushed and the session closed.
+    /// flight finish (up to `grace`), the training workers stop (a running job may finish
+    /// within what is left of `grace`), the replay logs are flushed, a checkpoint of every
+    /// served model that has none yet is written, and the session is closed.
     pub async fn shutdown(mut self, grace: Duration) -> anyhow::Result<()> {
         self.inner.closing.store(true, Ordering::Release);
         for q in self.queryables.drain(..) {
@@ -346,10 +439,23 @@ impl Daemon {
         while self.inner.inflight.load(Ordering::Acquire) > 0 && Instant::now() < until {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
-        for (name, agent) in self.inner.agents.read().expect("agents lock").iter() {
-            if let Err(e) = agent.flush() {
-                tracing::error!(agent = %name, error = %e, "flush at shutdown failed");
-            }
+        let agents: Vec<Arc<Agent>> = self
+            .inner
+            .agents
+            .read()
+            .expect("agents lock")
+            .values()
+            .cloned()
+            .collect();
+        let left = until
+            .saturating_duration_since(Instant::now())
+            .max(Duration::from_secs(1));
+        let stops: Vec<_> = agents
+            .into_iter()
+            .map(|a| std::thread::spawn(move || a.shutdown(left)))
+            .collect();
+        for s in stops {
+            let _ = s.join();
         }
         self.session
             .close()
@@ -362,8 +468,12 @@ impl Daemon {
 
 /// The specs to load at start: every agent persisted in the data directory (its spec there
 /// includes run-time changes and wins), then the config's agents that are not persisted.
-fn startup_specs(cfg: &DaemonConfig) -> anyhow::Result<Vec<AgentSpec>> {
+/// An unreadable `spec.json` is moved aside (`spec.json.quarantine-<unix ms>`) and reported
+/// in the second list (agent directory name, message) instead of stopping the daemon.
+#[allow(clippy::type_complexity)]
+fn startup_specs(cfg: &DaemonConfig) -> anyhow::Result<(Vec<AgentSpec>, Vec<(String, String)>)> {
     let mut specs: BTreeMap<String, AgentSpec> = BTreeMap::new();
+    let mut quarantined = Vec::new();
     let dir = cfg.data_dir.join("agents");
     let mut entries: Vec<_> = std::fs::read_dir(&dir)?.filter_map(Result::ok).collect();
     entries.sort_by_key(|e| e.file_name());
@@ -377,11 +487,34 @@ fn startup_specs(cfg: &DaemonConfig) -> anyhow::Result<Vec<AgentSpec>> {
                 specs.insert(spec.name.clone(), spec);
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => tracing::error!(dir = %path.display(), error = %e, "unreadable agent spec, skipped"),
+            Err(e) => {
+                let ms = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_millis())
+                    .unwrap_or(0);
+                let from = path.join(SPEC_FILE);
+                let to = path.join(format!("{SPEC_FILE}.quarantine-{ms}"));
+                let moved = std::fs::rename(&from, &to);
+                let msg = match moved {
+                    Ok(()) => format!(
+                        "unreadable agent spec {} ({e}), moved to {}",
+                        from.display(),
+                        to.display()
+                    ),
+                    Err(m) => format!(
+                        "unreadable agent spec {} ({e}), could not move it: {m}",
+                        from.display()
+                    ),
+                };
+                tracing::error!("{msg}");
+                quarantined.push((entry.file_name().to_string_lossy().into_owned(), msg));
+            }
         }
     }
     for spec in &cfg.agents {
-        specs.entry(spec.name.clone()).or_insert_with(|| spec.clone());
+        specs
+            .entry(spec.name.clone())
+            .or_insert_with(|| spec.clone());
     }
-    Ok(specs.into_values().collect())
+    Ok((specs.into_values().collect(), quarantined))
 }

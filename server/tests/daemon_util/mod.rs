@@ -1,0 +1,258 @@
+//! Shared helpers of the `daemon_*` tests: spawn the real `foresightd` binary on a free
+//! loopback port (multicast scouting off), talk to it over a plain Zenoh peer session,
+//! collect its events, and generate deterministic transitions.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use foresight_proto::{decode, encode, ErrorReply, Event, Keys, Message, Transition};
+use zenoh::Wait;
+
+/// Path of the `foresightd` binary cargo built for these tests.
+pub fn foresightd() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_foresightd"))
+}
+
+/// A free TCP port on 127.0.0.1.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("free port")
+}
+
+/// A `foresightd` child process, SIGKILLed on drop.
+pub struct Daemon {
+    child: Option<Child>,
+    /// `tcp/127.0.0.1:PORT`.
+    pub endpoint: String,
+}
+
+impl Daemon {
+    /// Starts `foresightd` with `config` (TOML, written next to `data_dir`) on a free port.
+    pub fn start(data_dir: &Path, config: &str) -> Self {
+        let port = free_port();
+        let cfg = data_dir.with_extension("toml");
+        std::fs::write(&cfg, config).expect("write config");
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let child = Command::new(foresightd())
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--listen")
+            .arg(&endpoint)
+            .arg("--data-dir")
+            .arg(data_dir)
+            .arg("--log-level")
+            .arg(std::env::var("FORESIGHT_TEST_LOG").unwrap_or_else(|_| "warn".into()))
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn foresightd");
+        Self {
+            child: Some(child),
+            endpoint,
+        }
+    }
+
+    /// The process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().expect("running").id()
+    }
+
+    /// `kill -9`.
+    pub fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// SIGTERM, then wait (SIGKILL after `grace`). Returns whether it exited by itself with
+    /// status 0.
+    pub fn terminate(&mut self, grace: Duration) -> bool {
+        let Some(mut c) = self.child.take() else {
+            return false;
+        };
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(c.id().to_string())
+            .status();
+        let until = Instant::now() + grace;
+        while Instant::now() < until {
+            if let Ok(Some(st)) = c.try_wait() {
+                return st.success();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = c.kill();
+        let _ = c.wait();
+        false
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// A Zenoh peer connected to one daemon.
+pub struct Peer {
+    /// The session.
+    pub session: zenoh::Session,
+    /// Keys under the default prefix.
+    pub keys: Keys,
+}
+
+impl Peer {
+    /// Connects (multicast scouting off, listening on nothing) and waits until the daemon
+    /// answers its admin queryable.
+    pub fn connect(endpoint: &str) -> Self {
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", "\"peer\"").unwrap();
+        c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
+            .unwrap();
+        c.insert_json5("listen/endpoints", "[]").unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        let session = zenoh::open(c).wait().expect("zenoh session");
+        let peer = Self {
+            session,
+            keys: Keys::new("foresight").unwrap(),
+        };
+        let until = Instant::now() + Duration::from_secs(30);
+        loop {
+            let key = peer.keys.admin_agents();
+            if peer
+                .raw(&key, Vec::new(), Duration::from_millis(300))
+                .is_some()
+            {
+                return peer;
+            }
+            assert!(
+                Instant::now() < until,
+                "daemon at {endpoint} never answered"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// One query: `Some(Ok(bytes))`, `Some(Err(error reply))` or `None` (no answer).
+    pub fn raw(
+        &self,
+        key: &str,
+        payload: Vec<u8>,
+        timeout: Duration,
+    ) -> Option<Result<Vec<u8>, ErrorReply>> {
+        let mut get = self.session.get(key).timeout(timeout);
+        if !payload.is_empty() {
+            get = get.payload(payload);
+        }
+        let replies = get.wait().ok()?;
+        let reply = replies.recv().ok()?;
+        Some(match reply.result() {
+            Ok(s) => Ok(s.payload().to_bytes().into_owned()),
+            Err(e) => Err(decode(&e.payload().to_bytes()).expect("error reply decodes")),
+        })
+    }
+
+    /// A query decoded as `M`; `None` without an answer.
+    pub fn query<M: Message>(
+        &self,
+        key: &str,
+        payload: Vec<u8>,
+        timeout: Duration,
+    ) -> Option<Result<M, ErrorReply>> {
+        self.raw(key, payload, timeout)
+            .map(|r| r.map(|b| decode(&b).expect("reply decodes")))
+    }
+
+    /// The status of an agent (panics without an answer).
+    pub fn status(&self, agent: &str) -> foresight_proto::AgentStatus {
+        self.query(
+            &self.keys.status(agent),
+            Vec::new(),
+            Duration::from_secs(10),
+        )
+        .expect("status answered")
+        .expect("status ok")
+    }
+
+    /// Collects the events of `agent` from now on.
+    pub fn events(&self, agent: &str) -> Events {
+        let store = Arc::new(Mutex::new(Vec::new()));
+        let s2 = store.clone();
+        let sub = self
+            .session
+            .declare_subscriber(self.keys.events(agent))
+            .callback(move |sample| {
+                if let Ok(ev) = decode::<Event>(&sample.payload().to_bytes()) {
+                    s2.lock().unwrap().push(ev);
+                }
+            })
+            .wait()
+            .expect("subscriber");
+        Events { store, _sub: sub }
+    }
+
+    /// Closes the session.
+    pub fn close(self) {
+        let _ = self.session.close().wait();
+    }
+}
+
+/// Events received so far.
+pub struct Events {
+    store: Arc<Mutex<Vec<Event>>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Events {
+    /// A copy of the events received.
+    pub fn all(&self) -> Vec<Event> {
+        self.store.lock().unwrap().clone()
+    }
+
+    /// Waits until an event satisfies `pred`, for at most `patience`.
+    pub fn wait_for(&self, patience: Duration, pred: impl Fn(&Event) -> bool) -> Option<Event> {
+        let until = Instant::now() + patience;
+        loop {
+            if let Some(e) = self.all().into_iter().find(|e| pred(e)) {
+                return Some(e);
+            }
+            if Instant::now() >= until {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// A deterministic pendulum-shaped transition (obs 3, act 1) for `(episode, step)`.
+pub fn transition(episode: u64, step: u32) -> Transition {
+    let th = (episode as f32 * 0.37 + step as f32 * 0.05).sin() * 3.0;
+    let thdot = ((episode * 31 + step as u64) % 17) as f32 * 0.5 - 4.0;
+    let u = ((episode * 7 + step as u64 * 3) % 11) as f32 / 2.5 - 2.0;
+    let th2 = th + 0.05 * thdot;
+    let thdot2 = thdot + 0.05 * (3.0 * th.sin() * 5.0 + 3.0 * u);
+    Transition {
+        episode,
+        step,
+        observation: vec![th.cos(), th.sin(), thdot],
+        action: vec![u],
+        reward: -(th * th + 0.1 * thdot * thdot),
+        next_observation: vec![th2.cos(), th2.sin(), thdot2],
+        terminated: false,
+        truncated: false,
+    }
+}
+
+/// Encodes a batch.
+pub fn batch(ts: Vec<Transition>) -> Vec<u8> {
+    encode(&foresight_proto::TransitionBatch::new(ts))
+}
