@@ -316,8 +316,38 @@ impl Decode<'_> {
 
     #[inline(always)]
     fn decode_rows_generic(&self, rows: &mut [f32]) {
-        for row in rows.chunks_exact_mut(2 * self.dim) {
-            self.decode_in_place(row);
+        // The log-variances of several rows are gathered into one fixed-size block, so
+        // that the transcendental part runs on full vectors whatever `dim` is. Same
+        // arithmetic per value as `decode_in_place`.
+        const B: usize = 256;
+        let dim = self.dim;
+        if dim == 0 || dim > B {
+            for row in rows.chunks_exact_mut(2 * dim.max(1)) {
+                self.decode_in_place(row);
+            }
+            return;
+        }
+        let per = B / dim;
+        let mut s2 = [0.0f32; B];
+        for (i, q) in s2[..per * dim].iter_mut().enumerate() {
+            let s = self.target_std[i % dim];
+            *q = s * s;
+        }
+        let mut buf = [0.0f32; B];
+        for group in rows.chunks_mut(per * 2 * dim) {
+            for (r, row) in group.chunks_exact_mut(2 * dim).enumerate() {
+                let (mu, lv) = row.split_at_mut(dim);
+                for ((m, &s), &t) in mu.iter_mut().zip(self.target_std).zip(self.target_mean) {
+                    *m = *m * s + t;
+                }
+                buf[r * dim..(r + 1) * dim].copy_from_slice(lv);
+            }
+            for (x, &q) in buf.iter_mut().zip(&s2) {
+                *x = exp_approx(self.clamp_logvar(*x)) * q;
+            }
+            for (r, row) in group.chunks_exact_mut(2 * dim).enumerate() {
+                row[dim..].copy_from_slice(&buf[r * dim..(r + 1) * dim]);
+            }
         }
     }
 }

@@ -481,7 +481,9 @@ fn results_do_not_depend_on_thread_count() {
     let (ns, hz, p) = (40usize, 3usize, 10usize);
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     let start = [0.3f32, -0.2, 0.5];
-    let actions: Vec<f32> = (0..ns * hz * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let actions: Vec<f32> = (0..ns * hz * 2)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
     let req = RolloutRequest {
         start_obs: &start,
         actions: &actions,
@@ -510,4 +512,35 @@ fn results_do_not_depend_on_thread_count() {
     let (t4, p4) = run(4);
     assert_eq!(t1, t4);
     assert_eq!(p1, p4);
+}
+
+/// The blocked, vectorised decoding equals the row-by-row reference bit for bit.
+#[test]
+fn blocked_decode_matches_row_decode() {
+    for dim in [1usize, 3, 18, 19, 40] {
+        let tm: Vec<f32> = (0..dim).map(|d| d as f32 * 0.1 - 0.3).collect();
+        let ts: Vec<f32> = (0..dim).map(|d| 0.5 + d as f32 * 0.07).collect();
+        let dec = ensemble::Decode {
+            dim,
+            lo: -10.0,
+            hi: 0.5,
+            target_mean: &tm,
+            target_std: &ts,
+        };
+        let rows = 37;
+        let raw: Vec<f32> = (0..rows * 2 * dim)
+            .map(|i| ((i * 7919 % 1000) as f32 / 50.0) - 10.0)
+            .collect();
+        let mut a = raw.clone();
+        dec.decode_rows(&mut a);
+        let mut b = raw.clone();
+        for row in b.chunks_exact_mut(2 * dim) {
+            dec.decode_in_place(row);
+        }
+        assert_eq!(
+            a.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            b.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            "dim {dim}"
+        );
+    }
 }
