@@ -122,10 +122,9 @@ impl Stream {
                     None => {}
                 }
                 let flush = closing || !waiters.is_empty();
-                if pending.len() >= batch_max || (flush && !pending.is_empty()) {
-                    if !send(&agent, &sh, &mut pending).await {
-                        return;
-                    }
+                let due = pending.len() >= batch_max || (flush && !pending.is_empty());
+                if due && !send(&agent, &sh, &mut pending).await {
+                    return;
                 }
                 if pending.is_empty() {
                     for w in waiters.drain(..) {

@@ -6,107 +6,16 @@
 //! It is found through `$FORESIGHTD`, else next to this test's profile directory
 //! (`target/release/foresightd` for `cargo test --release`).
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+mod common;
+
+use std::path::Path;
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use common::{foresightd, free_port, Daemon};
 
 use foresight_client::{Client, ClientConfig, EpisodeOptions};
 use foresight_proto::Transition;
-
-fn foresightd() -> PathBuf {
-    if let Some(p) = std::env::var_os("FORESIGHTD") {
-        return PathBuf::from(p);
-    }
-    let exe = std::env::current_exe().expect("test executable path");
-    // target/<profile>/deps/<test> → target/<profile>/foresightd
-    let profile = exe.parent().and_then(Path::parent).expect("profile dir");
-    let candidates = [
-        profile.join("foresightd"),
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/foresightd"),
-    ];
-    for c in &candidates {
-        if c.exists() {
-            return c.clone();
-        }
-    }
-    panic!(
-        "foresightd not found at {candidates:?}: build it with \
-         `cargo build --release -p foresight-server --bin foresightd` or set FORESIGHTD"
-    );
-}
-
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
-    l.local_addr().expect("local addr").port()
-}
-
-struct Daemon {
-    bin: PathBuf,
-    config: PathBuf,
-    data: PathBuf,
-    endpoint: String,
-    log: PathBuf,
-    child: Option<Child>,
-}
-
-impl Daemon {
-    fn spawn(&mut self) {
-        let log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.log)
-            .expect("daemon log");
-        let child = Command::new(&self.bin)
-            .arg("--config")
-            .arg(&self.config)
-            .arg("--listen")
-            .arg(&self.endpoint)
-            .arg("--data-dir")
-            .arg(&self.data)
-            .arg("--log-level")
-            .arg("warn,foresight_server=info")
-            .arg("--compute-threads")
-            .arg("1")
-            .stdin(Stdio::null())
-            .stdout(log.try_clone().expect("log fd"))
-            .stderr(log)
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {}: {e}", self.bin.display()));
-        self.child = Some(child);
-    }
-
-    fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            c.kill().expect("SIGKILL the daemon");
-            c.wait().expect("reap the daemon");
-        }
-    }
-
-    fn terminate(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = Command::new("kill")
-                .arg("-TERM")
-                .arg(c.id().to_string())
-                .status();
-            let until = Instant::now() + Duration::from_secs(10);
-            while Instant::now() < until {
-                if c.try_wait().ok().flatten().is_some() {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
 
 /// Reads every record of the replay log as written (duplicates included), from the
 /// documented format: `u32` length, `u32` CRC, then a transition in the wire encoding.
