@@ -862,7 +862,7 @@ struct MemberTrainer {
 
 /// Mean Gaussian NLL over `rows` of raw outputs `out` (`rows × 2·dim`: mean, raw
 /// log-variance) against `y` (`rows × dim`), with the soft clamp between `lo` and `hi`;
-/// writes ∂NLL/∂out into `d`.
+/// writes ∂NLL/∂out into `d`. Dispatched to AVX-512 / AVX2 builds at run time.
 fn nll_grad(
     out: &[f32],
     y: &[f32],
@@ -872,23 +872,119 @@ fn nll_grad(
     hi: f32,
     d: &mut [f32],
 ) -> f64 {
-    let inv = 1.0 / rows as f32;
-    let mut total = 0.0f64;
-    for r in 0..rows {
-        let o = &out[r * 2 * dim..(r + 1) * 2 * dim];
-        let g = &mut d[r * 2 * dim..(r + 1) * 2 * dim];
-        for j in 0..dim {
-            let raw = o[dim + j];
-            let a = hi - softplus(hi - raw);
-            let da = sigmoid(hi - raw);
-            let lv = lo + softplus(a - lo);
-            let dlv = sigmoid(a - lo) * da;
-            let err = o[j] - y[r * dim + j];
-            let iv = exp_approx(-lv);
-            total += 0.5 * (err * err * iv + lv) as f64;
-            g[j] = err * iv * inv;
-            g[dim + j] = 0.5 * (1.0 - err * err * iv) * dlv * inv;
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { nll_grad_avx512(out, y, rows, dim, lo, hi, d) };
         }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { nll_grad_avx2(out, y, rows, dim, lo, hi, d) };
+        }
+    }
+    nll_grad_generic(out, y, rows, dim, lo, hi, d)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn nll_grad_avx512(
+    out: &[f32],
+    y: &[f32],
+    rows: usize,
+    dim: usize,
+    lo: f32,
+    hi: f32,
+    d: &mut [f32],
+) -> f64 {
+    nll_grad_generic(out, y, rows, dim, lo, hi, d)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn nll_grad_avx2(
+    out: &[f32],
+    y: &[f32],
+    rows: usize,
+    dim: usize,
+    lo: f32,
+    hi: f32,
+    d: &mut [f32],
+) -> f64 {
+    nll_grad_generic(out, y, rows, dim, lo, hi, d)
+}
+
+/// Per-value NLL term and gradients: `(term, ∂/∂mean, ∂/∂raw)`, the gradients scaled by
+/// `inv`.
+#[inline(always)]
+fn nll_value(err: f32, raw: f32, lo: f32, hi: f32, inv: f32) -> (f32, f32, f32) {
+    let a = hi - softplus(hi - raw);
+    let da = sigmoid(hi - raw);
+    let lv = lo + softplus(a - lo);
+    let dlv = sigmoid(a - lo) * da;
+    let iv = exp_approx(-lv);
+    (
+        0.5 * (err * err * iv + lv),
+        err * iv * inv,
+        0.5 * (1.0 - err * err * iv) * dlv * inv,
+    )
+}
+
+#[inline(always)]
+fn nll_grad_generic(
+    out: &[f32],
+    y: &[f32],
+    rows: usize,
+    dim: usize,
+    lo: f32,
+    hi: f32,
+    d: &mut [f32],
+) -> f64 {
+    let inv = 1.0 / rows as f32;
+    // Values of several rows are processed as one fixed-size block, so the
+    // transcendental part runs on full vectors whatever `dim` is.
+    const B: usize = 256;
+    if dim == 0 || dim > B {
+        let mut total = 0.0f64;
+        for r in 0..rows {
+            for j in 0..dim {
+                let o = &out[r * 2 * dim..(r + 1) * 2 * dim];
+                let (t, gm, gl) = nll_value(o[j] - y[r * dim + j], o[dim + j], lo, hi, inv);
+                total += t as f64;
+                d[r * 2 * dim + j] = gm;
+                d[r * 2 * dim + dim + j] = gl;
+            }
+        }
+        return total / rows.max(1) as f64;
+    }
+    let per = B / dim;
+    let mut total = 0.0f64;
+    let (mut err, mut raw) = ([0.0f32; B], [0.0f32; B]);
+    let (mut term, mut gmu, mut glv) = ([0.0f32; B], [0.0f32; B], [0.0f32; B]);
+    let mut r0 = 0;
+    while r0 < rows {
+        let nr = per.min(rows - r0);
+        for r in 0..nr {
+            let o = &out[(r0 + r) * 2 * dim..(r0 + r + 1) * 2 * dim];
+            let t = &y[(r0 + r) * dim..(r0 + r + 1) * dim];
+            for ((e, &m), &t) in err[r * dim..(r + 1) * dim].iter_mut().zip(&o[..dim]).zip(t) {
+                *e = m - t;
+            }
+            raw[r * dim..(r + 1) * dim].copy_from_slice(&o[dim..]);
+        }
+        for i in 0..B {
+            let (t, gm, gl) = nll_value(err[i], raw[i], lo, hi, inv);
+            term[i] = t;
+            gmu[i] = gm;
+            glv[i] = gl;
+        }
+        total += term[..nr * dim].iter().map(|&t| t as f64).sum::<f64>();
+        for r in 0..nr {
+            let g = &mut d[(r0 + r) * 2 * dim..(r0 + r + 1) * 2 * dim];
+            g[..dim].copy_from_slice(&gmu[r * dim..(r + 1) * dim]);
+            g[dim..].copy_from_slice(&glv[r * dim..(r + 1) * dim]);
+        }
+        r0 += nr;
     }
     total / rows as f64
 }

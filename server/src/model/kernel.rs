@@ -287,14 +287,20 @@ impl MlpBuffers {
 
     /// Euclidean norm of all entries.
     pub fn norm(&self) -> f32 {
-        let s: f64 = self
-            .weight
-            .iter()
-            .chain(self.bias.iter())
-            .flat_map(|v| v.iter())
-            .map(|&x| (x as f64) * (x as f64))
-            .sum();
-        s.sqrt() as f32
+        let mut total = 0.0f64;
+        for v in self.weight.iter().chain(self.bias.iter()) {
+            // Sixteen partial sums so the loop vectorises.
+            let mut acc = [0.0f32; 16];
+            let mut it = v.chunks_exact(16);
+            for c in &mut it {
+                for (a, &x) in acc.iter_mut().zip(c) {
+                    *a += x * x;
+                }
+            }
+            let tail: f32 = it.remainder().iter().map(|x| x * x).sum();
+            total += acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64;
+        }
+        total.sqrt() as f32
     }
 
     /// Multiplies every entry by `s`.
@@ -470,29 +476,7 @@ impl Mlp {
             let l = &self.layers[i];
             // Activation derivative (the last layer is linear).
             if l.activation != Activation::Identity {
-                let z = &pre[i];
-                let a = &inputs[i + 1];
-                match l.activation {
-                    Activation::Silu => {
-                        for (g, &zz) in cur.iter_mut().zip(z.iter()) {
-                            let s = sigmoid(zz);
-                            *g *= s * (1.0 + zz * (1.0 - s));
-                        }
-                    }
-                    Activation::Relu => {
-                        for (g, &zz) in cur.iter_mut().zip(z.iter()) {
-                            if zz <= 0.0 {
-                                *g = 0.0;
-                            }
-                        }
-                    }
-                    Activation::Tanh => {
-                        for (g, &aa) in cur.iter_mut().zip(a.iter()) {
-                            *g *= 1.0 - aa * aa;
-                        }
-                    }
-                    Activation::Identity => {}
-                }
+                activation_grad(cur, &pre[i], &inputs[i + 1], l.activation);
             }
             gemm_at_b(
                 rows,
@@ -555,6 +539,58 @@ fn activate_generic(y: &mut [f32], act: Activation) {
         Activation::Tanh => y
             .iter_mut()
             .for_each(|v| *v = 2.0 / (1.0 + exp_approx(-2.0 * *v)) - 1.0),
+        Activation::Identity => {}
+    }
+}
+
+/// Multiplies `g` (∂loss/∂activation) by the activation's derivative, in place: `z` is
+/// the pre-activation and `a = act(z)`. Dispatched like [`bias_activation`].
+pub fn activation_grad(g: &mut [f32], z: &[f32], a: &[f32], act: Activation) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { activation_grad_avx512(g, z, a, act) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { activation_grad_avx2(g, z, a, act) };
+        }
+    }
+    activation_grad_generic(g, z, a, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn activation_grad_avx512(g: &mut [f32], z: &[f32], a: &[f32], act: Activation) {
+    activation_grad_generic(g, z, a, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn activation_grad_avx2(g: &mut [f32], z: &[f32], a: &[f32], act: Activation) {
+    activation_grad_generic(g, z, a, act)
+}
+
+#[inline(always)]
+fn activation_grad_generic(g: &mut [f32], z: &[f32], a: &[f32], act: Activation) {
+    match act {
+        Activation::Silu => {
+            for (g, &zz) in g.iter_mut().zip(z.iter()) {
+                let s = sigmoid(zz);
+                *g *= s * (1.0 + zz * (1.0 - s));
+            }
+        }
+        Activation::Relu => {
+            for (g, &zz) in g.iter_mut().zip(z.iter()) {
+                *g = if zz > 0.0 { *g } else { 0.0 };
+            }
+        }
+        Activation::Tanh => {
+            for (g, &aa) in g.iter_mut().zip(a.iter()) {
+                *g *= 1.0 - aa * aa;
+            }
+        }
         Activation::Identity => {}
     }
 }
