@@ -229,8 +229,9 @@ impl MemberPredictions {
 /// soft-clamped log-variance of a diagonal Gaussian over the normalised
 /// `[next_obs − obs, reward?]`.
 ///
-/// Cheap to clone (weights are copied; use `Arc<Ensemble>` to share). Immutable during
-/// prediction and rollout, so one instance serves many threads.
+/// `clone` copies the weights (about 0.7 MB at the default size): share a published model
+/// as `Arc<Ensemble>` and train a clone. Prediction and rollout take `&self`, so one
+/// instance serves many threads, each with its own workspace.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ensemble {
     pub(crate) spec: EnsembleSpec,

@@ -66,6 +66,34 @@
 //! (weights and normaliser) and `model.json` (architecture, version); see [`checkpoint`]
 //! for the tensor names. Loading gives bit-identical predictions.
 //!
+//! # Uncertainties
+//!
+//! Per planning step `h` and per sequence (its particle set), on the PETSUS mean path
+//! (member `k` is fed its own previous mean, members in fixed order), summed over the
+//! observation dimensions, variances over members being population variances:
+//!
+//! | field of [`StepUncertainty`] | thesis | formula |
+//! | --- | --- | --- |
+//! | `aleatoric_var` | eq. 5.15 | `Σ_d mean_k Σᵏ_d` |
+//! | `epistemic_var` | eq. 5.16 | `Σ_d Var_k[μᵏ_d] + Var_k[Σᵏ_d]` |
+//! | `aleatoric_entropy` | eq. 5.13 | `mean_k Σ_d ½ ln(2πe Σᵏ_d)` |
+//! | `epistemic_entropy` | eq. 5.14 | `Σ_d ½ ln(2πe (Var_k[μᵏ_d] + ε)) + ½ ln(2πe (Var_k[Σᵏ_d] + ε))` |
+//!
+//! The entropy form of 𝔈 is the entropy of a diagonal Gaussian fitted to the members'
+//! parameters (ε = [`rollout::ENTROPY_VAR_FLOOR`] keeps it finite when members agree).
+//!
+//! # Performance
+//!
+//! Each layer of each member is one `matrixmultiply::sgemm` call on a chunk of up to 256
+//! rows (row-major `[rows, in] · [in, out]`), followed by a fused bias + activation pass
+//! whose `exp` is a branch-free polynomial that LLVM vectorises (AVX-512 / AVX2 builds are
+//! selected at run time and give bit-identical results to the baseline build). sgemm is
+//! single-threaded — the workspace depends on `matrixmultiply` **without** its
+//! `threading` feature, which is the `MATMUL_NUM_THREADS=1` behaviour; do not enable it —
+//! and rayon parallelises over members × row chunks. Task sizes adapt to the batch (64 to
+//! 256 rows), results never depend on them or on the thread count. The only allocation on
+//! the hot path is matrixmultiply's own packing buffer inside each sgemm call.
+//!
 //! # Benchmark
 //!
 //! [`bench::run`] measures this machine's sgemm peak and the ensemble forward pass,
