@@ -21,6 +21,25 @@
 //!   the CRC-32 of the weights file (so a torn pair of files is detected on load).
 //!
 //! Loading reproduces the weights bit for bit, hence bit-identical predictions.
+//!
+//! Reproducing member `k`'s prediction in NumPy (checked against [`Ensemble::predict`]):
+//!
+//! ```text
+//! import json, numpy as np
+//! from safetensors.numpy import load_file
+//! t = load_file("model.safetensors"); h = json.load(open("model.json"))
+//! D, lo, hi = h["target_dim"], h["spec"]["min_logvar"], h["spec"]["max_logvar"]
+//! sp = lambda v: np.logaddexp(0, v)
+//! a = (np.concatenate([obs, act], 1) - t["normalizer.input_mean"]) / t["normalizer.input_std"]
+//! for i, layer in enumerate(h["layers"]):
+//!     a = a @ t[f"layer{i}.weight"][k] + t[f"layer{i}.bias"][k]
+//!     if layer["activation"] == "silu": a = a / (1 + np.exp(-a))   # relu, tanh likewise
+//! mu, lv = a[:, :D], a[:, D:]
+//! lv = hi - sp(hi - lv); lv = lo + sp(lv - lo)
+//! y = mu * t["normalizer.target_std"] + t["normalizer.target_mean"]
+//! var = np.exp(lv) * t["normalizer.target_std"] ** 2        # [next_obs..., reward?]
+//! next_obs_mean = obs + y[:, :h["obs_dim"]]                  # y[:, obs_dim] = reward
+//! ```
 
 use std::collections::HashMap;
 use std::fs::{self, File};
