@@ -12,7 +12,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 #[derive(Debug, Parser)]
-#[command(name = "foresight", version, about = "Query and drive foresightd planning agents")]
+#[command(
+    name = "foresight",
+    version,
+    about = "Query and drive foresightd planning agents"
+)]
 struct Cli {
     /// Daemon endpoint to connect to (repeatable).
     #[arg(long, global = true)]
@@ -96,6 +100,37 @@ enum Command {
     },
     /// List the environments with their observation and action specs.
     Envs,
+    /// Benchmarks (tables, or JSON lines with --json); figures are ratios against baselines
+    /// measured in the same run.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Environment steps per second, single-threaded and on all cores.
+    Envs {
+        /// Steps per measurement.
+        #[arg(long, default_value_t = 200_000)]
+        steps: u64,
+        /// Threads of the multi-threaded measurement (0 = all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// Ensemble forward / rollout / training throughput against this machine's sgemm peak.
+    Model {
+        /// Minimum measuring time per row, seconds.
+        #[arg(long, default_value_t = 1.0)]
+        min_seconds: f64,
+    },
+    /// iCEM planning steps on the learned ensemble at HalfCheetah sizes.
+    Plan {
+        /// Minimum measuring time per row, seconds.
+        #[arg(long, default_value_t = 1.0)]
+        min_seconds: f64,
+    },
 }
 
 fn client_config(cli: &Cli) -> ClientConfig {
@@ -168,7 +203,10 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let observation = parse_vector(obs)?;
             let client = Client::connect(&client_config(&cli)).await?;
-            let reply = client.agent(agent).act(*episode, *step, observation).await?;
+            let reply = client
+                .agent(agent)
+                .act(*episode, *step, observation)
+                .await?;
             if cli.json {
                 println!(
                     "{}",
@@ -226,6 +264,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             client.close().await?;
             Ok(())
         }
+        Command::Bench { which } => bench(which, cli.json),
         Command::Envs => {
             for info in foresight_envs::registry() {
                 let env = (info.make)(Default::default())
@@ -252,13 +291,94 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                         a.low,
                         a.high,
                         env.max_episode_steps(),
-                        if info.options.is_empty() { "none" } else { info.options }
+                        if info.options.is_empty() {
+                            "none"
+                        } else {
+                            info.options
+                        }
                     );
                 }
             }
             Ok(())
         }
     }
+}
+
+fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
+    match which {
+        BenchCommand::Envs { steps, threads } => {
+            if !json_out {
+                println!("{}", foresight_envs::bench::BenchRow::HEADER);
+            }
+            for info in foresight_envs::registry() {
+                let r = foresight_envs::bench::try_run(info.name, *steps, *threads)?;
+                if json_out {
+                    println!(
+                        "{}",
+                        json!({
+                            "env": r.name, "obs_dim": r.obs_dim, "act_dim": r.act_dim, "steps": r.steps,
+                            "steps_per_s_1_thread": r.single_steps_per_s, "threads": r.threads,
+                            "steps_per_s_all_threads": r.multi_steps_per_s,
+                            "scaling": r.multi_steps_per_s / r.single_steps_per_s,
+                            "snapshot_us": r.snapshot_us, "restore_us": r.restore_us,
+                        })
+                    );
+                } else {
+                    println!("{r}");
+                }
+            }
+        }
+        BenchCommand::Model { min_seconds } => {
+            use foresight_server::model::bench::{run, BenchOptions};
+            let report = run(&BenchOptions {
+                min_seconds: *min_seconds,
+                ..BenchOptions::default()
+            });
+            if json_out {
+                for r in &report.rows {
+                    println!("{}", serde_json::to_string(r)?);
+                }
+            } else {
+                println!(
+                    "threads {} · sgemm peak (1500x200x200, all threads) {:.1} GFLOP/s",
+                    report.threads, report.peak_gflops
+                );
+                println!(
+                    "{:<48} {:>9} {:>7} {:>12} {:>10} {:>10}",
+                    "measurement", "GFLOP/s", "%peak", "evals/s", "best ms", "median ms"
+                );
+                for r in &report.rows {
+                    let opt = |v: Option<f64>, f: &dyn Fn(f64) -> String| {
+                        v.map(f).unwrap_or_else(|| "-".into())
+                    };
+                    println!(
+                        "{:<48} {:>9} {:>7} {:>12} {:>10.3} {:>10.3}",
+                        r.name,
+                        opt(r.gflops, &|g| format!("{g:.1}")),
+                        opt(r.ratio_to_peak, &|x| format!("{:.1}%", 100.0 * x)),
+                        opt(r.evals_per_s, &|e| format!("{e:.3e}")),
+                        r.best_ms,
+                        r.median_ms
+                    );
+                }
+            }
+        }
+        BenchCommand::Plan { min_seconds } => {
+            use foresight_server::planning::bench::{run, Options};
+            let report = run(&Options {
+                min_seconds: *min_seconds,
+                ..Options::default()
+            })?;
+            if json_out {
+                for r in &report.rows {
+                    println!("{}", serde_json::to_string(r)?);
+                }
+            } else {
+                print!("{}", report.table());
+            }
+        }
+    }
+    Ok(())
 }
 
 fn parse_vector(s: &str) -> anyhow::Result<Vec<f32>> {
