@@ -125,20 +125,39 @@ fn gemm_a_bt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) 
 /// auto-vectorise.
 #[inline(always)]
 pub fn exp_approx(x: f32) -> f32 {
+    exp_approx_with::<false>(x)
+}
+
+/// `a·b + c`, fused (one rounding) when `FMA` — only instantiated with `FMA = true` inside
+/// functions compiled with the `fma` target feature, where it is a single instruction.
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// [`exp_approx`] with fused multiply-adds when `FMA` (slightly more accurate, and about
+/// a third faster in the activation loops).
+#[inline(always)]
+pub fn exp_approx_with<const FMA: bool>(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     // Round x·log2(e) to the nearest integer with the 1.5·2²³ trick; the low mantissa bits
     // of `y` are then the integer itself.
-    let y = x * std::f32::consts::LOG2_E + 12_582_912.0;
+    let y = madd::<FMA>(x, std::f32::consts::LOG2_E, 12_582_912.0);
     let k = (y.to_bits() as i32).wrapping_sub(0x4B40_0000);
     let kf = y - 12_582_912.0;
-    let r = x - kf * 0.693_359_4 - kf * -2.121_944_4e-4;
+    let r = madd::<FMA>(kf, -0.693_359_4, x);
+    let r = madd::<FMA>(kf, 2.121_944_4e-4, r);
     let mut p = 1.987_569_1e-4f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 0.5;
-    let e = p * r * r + r + 1.0;
+    p = madd::<FMA>(p, r, 1.398_199_9e-3);
+    p = madd::<FMA>(p, r, 8.333_452e-3);
+    p = madd::<FMA>(p, r, 4.166_579_6e-2);
+    p = madd::<FMA>(p, r, 1.666_666_5e-1);
+    p = madd::<FMA>(p, r, 0.5);
+    let e = madd::<FMA>(p, r * r, r) + 1.0;
     e * f32::from_bits(((k + 127) as u32) << 23)
 }
 
@@ -181,38 +200,48 @@ pub fn softplus(x: f32) -> f32 {
 
 /// Applies `y = act(y + bias)` row by row, in place; `y` is `rows × bias.len()`.
 ///
-/// Dispatches at run time to an AVX-512 or AVX2 build of the same loop where the CPU has
-/// them (the same IEEE operations lane by lane, so results are bit-identical to the
-/// baseline build).
+/// Dispatches at run time to an AVX-512+FMA or AVX2+FMA build of the same loop where the
+/// CPU has them (those use fused multiply-adds in `exp`, so their results differ from the
+/// baseline build in the last bits; on one machine results are always reproducible).
 pub fn bias_activation(y: &mut [f32], bias: &[f32], act: Activation) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if has_avx512_fma() {
             // SAFETY: the CPU supports the enabled features.
             return unsafe { bias_activation_avx512(y, bias, act) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if has_avx2_fma() {
             // SAFETY: the CPU supports the enabled features.
             return unsafe { bias_activation_avx2(y, bias, act) };
         }
     }
-    bias_activation_generic(y, bias, act)
+    bias_activation_generic::<false>(y, bias, act)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+fn has_avx512_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma")
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
 unsafe fn bias_activation_avx512(y: &mut [f32], bias: &[f32], act: Activation) {
-    bias_activation_generic(y, bias, act)
+    bias_activation_generic::<true>(y, bias, act)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn bias_activation_avx2(y: &mut [f32], bias: &[f32], act: Activation) {
-    bias_activation_generic(y, bias, act)
+    bias_activation_generic::<true>(y, bias, act)
 }
 
 #[inline(always)]
-fn bias_activation_generic(y: &mut [f32], bias: &[f32], act: Activation) {
+fn bias_activation_generic<const FMA: bool>(y: &mut [f32], bias: &[f32], act: Activation) {
     let n = bias.len();
     if n == 0 {
         return;
@@ -223,7 +252,7 @@ fn bias_activation_generic(y: &mut [f32], bias: &[f32], act: Activation) {
         }
     }
     // One flat pass, so that only the very end of the buffer misses the vector loop.
-    activate_generic(y, act);
+    activate_generic::<FMA>(y, act);
 }
 
 /// One dense layer of one member.
@@ -507,38 +536,40 @@ impl Mlp {
 pub fn activate(y: &mut [f32], act: Activation) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if has_avx512_fma() {
             // SAFETY: the CPU supports the enabled features.
             return unsafe { activate_avx512(y, act) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if has_avx2_fma() {
             // SAFETY: the CPU supports the enabled features.
             return unsafe { activate_avx2(y, act) };
         }
     }
-    activate_generic(y, act)
+    activate_generic::<false>(y, act)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,fma")]
 unsafe fn activate_avx512(y: &mut [f32], act: Activation) {
-    activate_generic(y, act)
+    activate_generic::<true>(y, act)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn activate_avx2(y: &mut [f32], act: Activation) {
-    activate_generic(y, act)
+    activate_generic::<true>(y, act)
 }
 
 #[inline(always)]
-fn activate_generic(y: &mut [f32], act: Activation) {
+fn activate_generic<const FMA: bool>(y: &mut [f32], act: Activation) {
     match act {
-        Activation::Silu => y.iter_mut().for_each(|v| *v /= 1.0 + exp_approx(-*v)),
+        Activation::Silu => y
+            .iter_mut()
+            .for_each(|v| *v /= 1.0 + exp_approx_with::<FMA>(-*v)),
         Activation::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
         Activation::Tanh => y
             .iter_mut()
-            .for_each(|v| *v = 2.0 / (1.0 + exp_approx(-2.0 * *v)) - 1.0),
+            .for_each(|v| *v = 2.0 / (1.0 + exp_approx_with::<FMA>(-2.0 * *v)) - 1.0),
         Activation::Identity => {}
     }
 }
@@ -784,6 +815,13 @@ mod tests {
             x += 0.0137;
         }
         assert!(worst < 5e-7, "relative error {worst}");
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let t = (x as f64).exp();
+            let e = exp_approx_with::<true>(x) as f64;
+            assert!(((e - t) / t).abs() < 5e-7, "fma variant at {x}");
+            x += 0.0137;
+        }
         assert_eq!(exp_approx(-1000.0), exp_approx(-87.0));
         assert!(exp_approx(1000.0).is_finite());
     }
@@ -814,9 +852,13 @@ mod tests {
             let mut y = xs.clone();
             bias_activation(&mut y, &[0.25], act);
             let mut g = xs.clone();
-            bias_activation_generic(&mut g, &[0.25], act);
-            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&y), bits(&g), "dispatched and baseline builds agree");
+            bias_activation_generic::<false>(&mut g, &[0.25], act);
+            for (&a, &b) in y.iter().zip(&g) {
+                assert!(
+                    (a - b).abs() <= 1e-6 * (1.0 + b.abs()),
+                    "dispatched and baseline builds agree"
+                );
+            }
             for (&x, &y) in xs.iter().zip(&y) {
                 let z = (x + 0.25) as f64;
                 let r = match act {

@@ -86,8 +86,9 @@
 //!
 //! Each layer of each member is one `matrixmultiply::sgemm` call on a chunk of up to 256
 //! rows (row-major `[rows, in] · [in, out]`), followed by a fused bias + activation pass
-//! whose `exp` is a branch-free polynomial that LLVM vectorises (AVX-512 / AVX2 builds are
-//! selected at run time and give bit-identical results to the baseline build). sgemm is
+//! whose `exp` is a branch-free polynomial that LLVM vectorises (AVX-512+FMA / AVX2+FMA
+//! builds are selected at run time; results are reproducible on a given machine, and,
+//! as with any BLAS, may differ in the last bits between CPU generations). sgemm is
 //! single-threaded — the workspace depends on `matrixmultiply` **without** its
 //! `threading` feature, which is the `MATMUL_NUM_THREADS=1` behaviour; do not enable it —
 //! and rayon parallelises over members × row chunks. Task sizes adapt to the batch (64 to
