@@ -80,7 +80,8 @@ pub struct BenchRow {
     /// Achieved GFLOP/s (from the fastest repetition), counting 2 FLOPs per multiply-add
     /// of the matrix products only.
     pub gflops: Option<f64>,
-    /// `gflops` over the measured sgemm peak.
+    /// `gflops` over the sgemm peak measured in alternation with this row (forward,
+    /// predict, rollout) or over [`Report::peak_gflops`] (the others).
     pub ratio_to_peak: Option<f64>,
     /// Single-member network evaluations (rows) per second.
     pub evals_per_s: Option<f64>,
@@ -253,9 +254,10 @@ pub fn run(opts: &BenchOptions) -> Report {
         Some(peak),
         t_all,
     ));
+    let mut c1 = vec![0.0f32; m * n];
     let t_one = time(opts.min_seconds, || {
         for _ in 0..calls {
-            sgemm_rows(m, k, n, &a, &b, &mut c)
+            sgemm_rows(m, k, n, &a, &b, &mut c1)
         }
     });
     rows.push(row(
@@ -282,16 +284,17 @@ pub fn run(opts: &BenchOptions) -> Report {
     let obs: Vec<f32> = (0..r * od).map(|_| rng.random_range(-1.0..1.0)).collect();
     let act: Vec<f32> = (0..r * ad).map(|_| rng.random_range(-1.0..1.0)).collect();
     let mut pred = MemberPredictions::default();
-    let t = time(opts.min_seconds, || {
+    let (tp, t) = time_interleaved(opts.min_seconds, &mut peak_fn, &mut || {
         model
             .predict_into(&obs, &act, &mut ws, &mut pred)
             .expect("shapes match")
     });
+    let local_peak = flops * calls as f64 / tp.0 / 1e9;
     rows.push(row(
         format!("ensemble predict, {r} rows x {e} members"),
         Some(fwd_flops),
         Some((r * e) as f64),
-        Some(peak),
+        Some(local_peak),
         t,
     ));
 
@@ -317,17 +320,18 @@ pub fn run(opts: &BenchOptions) -> Report {
         seed: 9,
     };
     let mut sink = 0.0f32;
-    let t = time(opts.min_seconds, || {
+    let (tp, t) = time_interleaved(opts.min_seconds, &mut peak_fn, &mut || {
         model
             .rollout(&req, &mut rws, |s| sink += s.next_states[0])
             .expect("shapes match")
     });
+    let rollout_peak = flops * calls as f64 / tp.0 / 1e9;
     let evals = ((ns * p + ns * e) * hz) as f64;
     rows.push(row(
         format!("rollout TS1+mean path, {ns} seq x {p} particles x {hz} steps"),
         Some(2.0 * macs * evals),
         Some(evals),
-        Some(peak),
+        Some(rollout_peak),
         t,
     ));
 
