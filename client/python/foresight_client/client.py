@@ -345,6 +345,17 @@ class Agent:
         """The agent's status."""
         return self.client.request(self.client.key(self.name, "status"), b"", AgentStatus)
 
+    def wait_for_training(self, trainings_done: int, timeout: float = 60.0) -> AgentStatus:
+        """Waits until the daemon has finished a training job beyond ``trainings_done``
+        and none is running (``AgentStatus.trainings_done``), or ``timeout`` seconds pass;
+        returns the last status either way."""
+        until = time.monotonic() + timeout
+        while True:
+            s = self.status()
+            if (s.trainings_done > trainings_done and not s.training) or time.monotonic() > until:
+                return s
+            time.sleep(0.05)
+
     def spec(self) -> AgentSpec:
         """The agent's effective spec."""
         return self.client.request(self.client.key(self.name, "config"), b"", AgentSpec)

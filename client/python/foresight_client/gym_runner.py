@@ -156,20 +156,29 @@ def run_gym(
     ingest: bool = True,
     batch: int = 64,
     deadline: Optional[float] = None,
+    train_between_episodes: Optional[float] = None,
     on_episode: Optional[Callable[[EpisodeResult], None]] = None,
 ) -> list[EpisodeResult]:
     """Runs ``episodes`` episodes of the gymnasium environment ``env`` with actions from
     ``agent`` and returns one :class:`EpisodeResult` each.
 
-    Episode ``i`` is reset with ``seed + i`` (``seed=None``: unseeded); transitions are
-    streamed to the daemon unless ``ingest`` is false, and every one is acknowledged
-    before this returns. ``deadline`` is the planning budget per step in seconds.
+    Episode ``i`` is reset with ``seed + i`` (``seed=None``: unseeded). Transitions are
+    streamed to the daemon unless ``ingest`` is false; an episode's transitions are all
+    acknowledged before ``on_episode`` is called for it. ``deadline`` is the planning
+    budget per step in seconds.
+
+    ``train_between_episodes`` (seconds) makes the loop episodic model-based RL: after each
+    episode, wait up to that long for the daemon to finish a training job on the new data
+    (:meth:`Agent.wait_for_training`) before the next episode starts. Useful when the
+    simulator runs much faster than real time and would otherwise outrun the trainer.
     """
     stream = TransitionStream(agent, batch=batch) if ingest else None
     results: list[EpisodeResult] = []
     try:
         for index in range(episodes):
             episode = agent.new_episode()
+            if train_between_episodes is not None:
+                trainings_before = agent.status().trainings_done
             obs, _ = env.reset(seed=None if seed is None else seed + index)
             obs = np.asarray(obs, dtype=np.float32).ravel()
             ret, act_s, model_version, terminated = 0.0, 0.0, 0, False
@@ -206,6 +215,10 @@ def run_gym(
                 if done:
                     terminated = bool(term)
                     break
+            if stream is not None:
+                stream.flush()
+                if train_between_episodes is not None and index + 1 < episodes:
+                    agent.wait_for_training(trainings_before, train_between_episodes)
             r = EpisodeResult(
                 index=index,
                 episode=episode,

@@ -2,8 +2,9 @@
 Pendulum-v1's reward learns to swing up gymnasium's pendulum through the daemon, which
 never sees the environment's code.
 
-Needs the daemon's training worker (issue 6). While the daemon rejects ensemble models
-as not served, the test is skipped with that reason.
+The loop is episodic model-based RL: after each episode the client waits (at most 60 s)
+for the daemon's training worker to refit the ensemble on everything stored, so that the
+simulator, much faster than real time, does not outrun the trainer. About 75 s on 2 cores.
 """
 
 from __future__ import annotations
@@ -11,14 +12,11 @@ from __future__ import annotations
 import time
 
 import gymnasium as gym
-import pytest
 
 from foresight_client import (
     AgentSpec,
     CostSpec,
-    DaemonError,
     EnsembleSpec,
-    ErrorCode,
     PlannerKind,
     PlannerSpec,
     TrainingSpec,
@@ -54,15 +52,7 @@ def test_learned_ensemble_swings_up_gymnasium_pendulum() -> None:
     try:
         client = daemon.client(timeout=30.0)
         try:
-            try:
-                created = client.create_agent(learned_pendulum_spec("pendulum-learned"))
-            except DaemonError as e:
-                if e.code == ErrorCode.INVALID_SPEC and "not served" in e.message:
-                    pytest.skip(
-                        "foresightd does not serve learned ensembles yet (daemon training "
-                        f"worker, issue 6, not landed): {e.message}"
-                    )
-                raise
+            created = client.create_agent(learned_pendulum_spec("pendulum-learned"))
             assert (created.obs_dim, created.act_dim) == (3, 1)
             agent = client.agent("pendulum-learned")
             env = gym.make("Pendulum-v1")
@@ -77,7 +67,17 @@ def test_learned_ensemble_swings_up_gymnasium_pendulum() -> None:
                     flush=True,
                 )
 
-            run_gym(env, agent, EPISODES, seed=0, deadline=0.15, on_episode=log)
+            # Episodic model-based RL: after each episode the daemon refits its ensemble on
+            # everything stored (every 200 transitions = every episode) before the next one.
+            run_gym(
+                env,
+                agent,
+                EPISODES,
+                seed=0,
+                deadline=0.15,
+                train_between_episodes=60.0,
+                on_episode=log,
+            )
             env.close()
             status = agent.status()
             assert status.transitions == 200 * EPISODES
