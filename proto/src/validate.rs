@@ -169,8 +169,9 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
                 e.particles
             )));
         }
-        if !(e.min_logvar < e.max_logvar) || !e.min_logvar.is_finite() || !e.max_logvar.is_finite()
-        {
+        let bounds_ok =
+            e.min_logvar.is_finite() && e.max_logvar.is_finite() && e.min_logvar < e.max_logvar;
+        if !bounds_ok {
             return Err(spec_err(
                 "model.min_logvar must be below model.max_logvar".into(),
             ));
@@ -202,7 +203,8 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
         }
         for (j, &d) in sb.dims.iter().enumerate() {
             check_dim(&format!("cost.safety_boxes[{b}]"), d, od)?;
-            if !(sb.low[j] < sb.high[j]) {
+            let ok = sb.low[j].is_finite() && sb.high[j].is_finite() && sb.low[j] < sb.high[j];
+            if !ok {
                 return Err(spec_err(format!(
                     "cost.safety_boxes[{b}]: low[{j}] >= high[{j}]"
                 )));
