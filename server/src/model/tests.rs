@@ -544,3 +544,129 @@ fn blocked_decode_matches_row_decode() {
         );
     }
 }
+
+/// TSinf keeps particle j with member j mod E for the whole horizon, TS1 reassigns: with
+/// (almost) no aleatoric noise, TSinf particles coincide with their member's mean path,
+/// TS1 particles leave it.
+#[test]
+fn tsinf_keeps_members_ts1_reassigns() {
+    let spec = EnsembleSpec {
+        members: 4,
+        hidden_layers: 2,
+        hidden_width: 24,
+        min_logvar: -30.0,
+        max_logvar: -29.0,
+        ..Default::default()
+    };
+    let mut m = Ensemble::new(&spec, 3, 2, 9).unwrap();
+    for net in m.networks_mut() {
+        for l in &mut net.layers {
+            l.weight.iter_mut().for_each(|w| *w *= 3.0);
+        }
+    }
+    let (ns, hz, p) = (3usize, 6usize, 8usize);
+    let e = m.members();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let run = |prop| {
+        m.rollout_collect(&RolloutRequest {
+            start_obs: &start,
+            actions: &actions,
+            n_seq: ns,
+            horizon: hz,
+            particles: p,
+            propagation: prop,
+            uncertainty: true,
+            seed: 1,
+        })
+        .unwrap()
+    };
+    let max_dev = |t: &Trajectories| {
+        let mut worst = 0.0f32;
+        for h in 0..hz {
+            for s in 0..ns {
+                for j in 0..p {
+                    for d in 0..3 {
+                        let x = t.states[((h * ns + s) * p + j) * 3 + d];
+                        let mp = t.mean_path[((h * ns + s) * e + j % e) * 3 + d];
+                        worst = worst.max((x - mp).abs());
+                    }
+                }
+            }
+        }
+        worst
+    };
+    let (inf, ts1) = (
+        max_dev(&run(Propagation::TsInf)),
+        max_dev(&run(Propagation::Ts1)),
+    );
+    assert!(
+        inf < 1e-3,
+        "TSinf particles leave their member's mean path by {inf}"
+    );
+    assert!(
+        ts1 > 1e-2,
+        "TS1 particles stay on one member's mean path ({ts1})"
+    );
+}
+
+/// The reward head learns Pendulum's reward (one-step normalised MSE < 0.05).
+#[test]
+fn pendulum_reward_head_learns_reward() {
+    let mut env = foresight_envs::make("pendulum").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (mut obs, mut act, mut next, mut rew) = (vec![], vec![], vec![], vec![]);
+    let mut o2 = vec![0.0; 3];
+    for ep in 0..30 {
+        let mut o = env.reset(ep);
+        for _ in 0..100 {
+            let a = [rng.random_range(-2.0f32..=2.0)];
+            let info = env.step_into(&a, &mut o2);
+            obs.extend_from_slice(&o);
+            act.extend_from_slice(&a);
+            next.extend_from_slice(&o2);
+            rew.push(info.reward);
+            o.copy_from_slice(&o2);
+        }
+    }
+    let n = rew.len();
+    let split = n * 5 / 6;
+    let spec = EnsembleSpec {
+        predict_reward: true,
+        ..small_spec(3, 3, 64)
+    };
+    let mut m = Ensemble::new(&spec, 3, 1, 2).unwrap();
+    let cfg = TrainConfig {
+        max_epochs: 60,
+        batch_size: 128,
+        learning_rate: 2e-3,
+        patience: 8,
+        ..Default::default()
+    };
+    m.fit(
+        &Transitions {
+            obs: &obs[..split * 3],
+            act: &act[..split],
+            next_obs: &next[..split * 3],
+            reward: Some(&rew[..split]),
+        },
+        &cfg,
+    )
+    .unwrap();
+    let p = m.predict(&obs[split * 3..], &act[split..]).unwrap();
+    let mean = p.ensemble_mean();
+    let held = &rew[split..];
+    let mu = held.iter().sum::<f32>() / held.len() as f32;
+    let var = held.iter().map(|r| (r - mu).powi(2)).sum::<f32>() / held.len() as f32;
+    let mse = held
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (mean[i * 4 + 3] - r).powi(2))
+        .sum::<f32>()
+        / held.len() as f32;
+    eprintln!("pendulum reward NMSE {:.5}", mse / var);
+    assert!(mse / var < 0.05, "reward NMSE {}", mse / var);
+}
