@@ -670,3 +670,39 @@ fn pendulum_reward_head_learns_reward() {
     eprintln!("pendulum reward NMSE {:.5}", mse / var);
     assert!(mse / var < 0.05, "reward NMSE {}", mse / var);
 }
+
+/// Training is reproducible from its seeds (also across thread counts), and a different
+/// seed gives a different model.
+#[test]
+fn training_is_reproducible() {
+    let (x, next) = regression_data(600, -2.0, 2.0, homo_sigma, 7);
+    let data = Transitions {
+        obs: &x,
+        act: &[],
+        next_obs: &next,
+        reward: None,
+    };
+    let train = |seed: u64, threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut m = Ensemble::new(&small_spec(3, 2, 16), 1, 0, 1).unwrap();
+            let cfg = TrainConfig {
+                max_epochs: 4,
+                batch_size: 64,
+                seed,
+                ..Default::default()
+            };
+            let rep = m.fit(&data, &cfg).unwrap();
+            (m, rep)
+        })
+    };
+    let (a, ra) = train(3, 1);
+    let (b, rb) = train(3, 3);
+    assert_eq!(a, b);
+    assert_eq!(ra, rb);
+    let (c, _) = train(4, 2);
+    assert_ne!(a, c);
+}
