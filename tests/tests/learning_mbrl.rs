@@ -1,0 +1,162 @@
+//! The model-based RL loop end to end with the real binaries: a fresh `foresightd` hosting
+//! a learned-ensemble iCEM agent (PETS: the agent acts randomly until its first model,
+//! then plans on the ensemble the trainer refits after every episode) and
+//! `foresight run --env <env> --episodes 15` streaming the transitions.
+//!
+//! Budgets are small so that both runs fit the CI budget on two cores (measured numbers
+//! in the test output and in ARCHITECTURE.md).
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use foresight_e2e::{foresight_cli, free_port, DaemonProcess};
+
+struct Run {
+    returns: Vec<f64>,
+    model_versions: Vec<u64>,
+    iterations: Vec<f64>,
+}
+
+fn run_cli(daemon: &DaemonProcess, env: &str, agent: &str, episodes: u32) -> Run {
+    let out = Command::new(foresight_cli())
+        .args([
+            "--connect",
+            &daemon.endpoint,
+            "--timeout-ms",
+            "60000",
+            "--json",
+            "run",
+        ])
+        .args([
+            "--env",
+            env,
+            "--agent",
+            agent,
+            "--episodes",
+            &episodes.to_string(),
+        ])
+        .args(["--seed", "100"])
+        .output()
+        .expect("run foresight");
+    assert!(
+        out.status.success(),
+        "foresight run failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut run = Run {
+        returns: Vec::new(),
+        model_versions: Vec::new(),
+        iterations: Vec::new(),
+    };
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        let v: serde_json::Value = serde_json::from_str(line).expect("json line");
+        if v["type"] == "episode" {
+            run.returns.push(v["return"].as_f64().unwrap());
+            run.model_versions
+                .push(v["model_version"].as_u64().unwrap());
+            run.iterations.push(v["mean_iterations"].as_f64().unwrap());
+        }
+    }
+    assert_eq!(run.returns.len(), episodes as usize);
+    run
+}
+
+/// The two runs take turns: each measures its own episodes, not the other's load.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn mbrl(env: &str, config: &str, random_below: f64, goal: f64) {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let mut daemon = DaemonProcess::start(config, &tmp.path().join("data"), free_port());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        daemon.client().await.close().await.ok();
+    });
+    let started = Instant::now();
+    let run = run_cli(&daemon, env, "pets", 15);
+    let secs = started.elapsed().as_secs_f64();
+    let last5 = run.returns[10..].iter().sum::<f64>() / 5.0;
+    eprintln!(
+        "{env}: returns {:?}\nmodel versions {:?}\nmean iterations {:?}\nmean of episodes 11-15: {last5:.1} ({secs:.0} s)",
+        run.returns.iter().map(|r| r.round()).collect::<Vec<_>>(),
+        run.model_versions,
+        run.iterations
+    );
+    // Episode 1 is random exploration: no model yet, no planning.
+    assert_eq!(run.model_versions[0], 0);
+    assert_eq!(run.iterations[0], 0.0);
+    assert!(
+        run.returns[0] < random_below,
+        "{env}: the first episode ({:.1}) should be near random",
+        run.returns[0]
+    );
+    assert!(
+        last5 > goal,
+        "{env}: mean return of episodes 11-15 is {last5:.1}, want > {goal}"
+    );
+    let status = rt.block_on(async {
+        let c = daemon.client().await;
+        let st = c.agent("pets").status().await.expect("status");
+        c.close().await.ok();
+        st
+    });
+    eprintln!("{env}: final status {status:?}");
+    assert!(
+        status.trainings_done >= 10,
+        "trained after (almost) every episode"
+    );
+    assert!(status.model_version >= 10);
+    assert!(status.last_train_loss.is_some() && status.last_validation.is_some());
+    assert_eq!(status.transitions, 15 * 200);
+    assert!(daemon
+        .terminate(Duration::from_secs(60))
+        .is_some_and(|s| s.success()));
+}
+
+/// Pendulum swing-up. Random actions score about −1200; PETS gets below −300 within a
+/// handful of episodes.
+#[test]
+fn pets_learns_pendulum_in_15_episodes() {
+    mbrl(
+        "pendulum",
+        r#"
+trainer_nice = 0
+[[agents]]
+name = "pets"
+env = "pendulum"
+seed = 7
+model = { ensemble = { members = 5, hidden_layers = 3, hidden_width = 64, particles = 5 } }
+planner = { kind = "icem", budget = 100, horizon = 25 }
+training = { every_transitions = 200, epochs = 50, patience = 5 }
+"#,
+        -600.0,
+        -300.0,
+    );
+}
+
+/// CartPole swing-up. Random actions score about 5 (the pole hangs down: reward ≈ 0.02 per
+/// step); the same planner (iCEM, budget 100, horizon 25) on the ground-truth simulator
+/// scores about 178 (three episodes: 177.8, 177.2, 181.7). With this small ensemble
+/// (5 × 3 × 64, 5 TS1 particles) and 15 episodes, measured runs reach 64–120 over
+/// episodes 11–15 (e.g. 78, 86, 99, 156, 182 and 78, 64, 66, 66, 44): the pole is swung up
+/// and held for part of each episode, but not yet as long as with the true dynamics. The
+/// threshold, 50 (10× random, 28 % of ground truth), cannot be reached without swinging
+/// the pole up and is below every measured run.
+#[test]
+fn pets_learns_cartpole_swing_up_in_15_episodes() {
+    mbrl(
+        "cartpole",
+        r#"
+trainer_nice = 0
+[[agents]]
+name = "pets"
+env = "cartpole"
+seed = 7
+model = { ensemble = { members = 5, hidden_layers = 3, hidden_width = 64, particles = 5 } }
+planner = { kind = "icem", budget = 100, horizon = 25 }
+training = { every_transitions = 200, epochs = 50, patience = 5 }
+"#,
+        30.0,
+        50.0,
+    );
+}
