@@ -53,6 +53,7 @@ def main() -> None:
             env,
             agent,
             episodes,
+            train_between_episodes=60.0,  # let the daemon refit after every episode
             on_episode=lambda r: print(
                 f"episode {r.index}: return {r.episode_return:.1f} (model v{r.model_version})"
             ),

@@ -3,6 +3,7 @@
 Commands::
 
     run     --gym-env ENV --agent NAME [--episodes N] [--seed S] [--max-steps N] [--no-ingest]
+            [--deadline-ms MS] [--wait-training SECONDS]
     create  SPEC.json          create an agent from a JSON spec (the AgentSpec fields)
     status  [--agent NAME]     print agent status (all agents without --agent)
 
@@ -41,6 +42,13 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--max-steps", type=int, default=None)
     run.add_argument("--deadline-ms", type=float, default=None, help="planning deadline per step")
     run.add_argument("--no-ingest", action="store_true", help="do not stream transitions")
+    run.add_argument(
+        "--wait-training",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="after each episode, wait up to SECONDS for the daemon to retrain on it",
+    )
     create = sub.add_parser("create", parents=[common], help="create an agent from a JSON spec")
     create.add_argument("spec", help="JSON file with AgentSpec fields")
     status = sub.add_parser("status", parents=[common], help="print agent status")
@@ -94,6 +102,7 @@ def _run(client: Client, args: Any) -> int:
             max_steps=args.max_steps,
             ingest=not args.no_ingest,
             deadline=None if args.deadline_ms is None else args.deadline_ms / 1e3,
+            train_between_episodes=args.wait_training,
             on_episode=report,
         )
         env.close()
