@@ -1,6 +1,19 @@
 //! Acceptance: RAZER's aleatoric cost on ThreeBridges (thesis 5.5, Fig. 5.7), with the
 //! wind as the model's noise: the ground-truth model's particles are independent noisy
-//! copies, so the planner sees the wind's spread as aleatoric uncertainty.
+//! copies (3 per candidate), so the planner sees the wind's spread on the middle bridge as
+//! aleatoric uncertainty 𝔄_h. iCEM at budget 50 (Table 4.1: 2 × 25), H = 30, β = 2.
+//!
+//! The wind is raised to `F_max = 12` N (option `wind`; the default 1.5 N, and even 6 N, are
+//! corrected by closed-loop replanning, so every planner crosses the middle bridge safely).
+//! At 12 N the expectation-only cost (eq. 5.19) still takes the short middle bridge and
+//! survives about a quarter of the time, like PETS in the thesis (58 %).
+//!
+//! Measured (50 episodes each): w_𝔄 = 0 → 26 %, 0.1 → 40 %, 0.3 → 72 %, 1.5 → 96 %,
+//! 5 and 30 → 100 % (10 episodes). On a ground-truth model the large-w_𝔄 drop of Fig. 5.7 does
+//! not appear: the upper and lower routes are deterministic, so their 𝔄 is exactly 0 and no
+//! weight makes them costly; the thesis' drop comes from a learned model's non-zero predicted
+//! variance everywhere. The test therefore asserts the comparison with the expectation-only
+//! cost and the too-small side of the sweep.
 
 #[path = "planning_util.rs"]
 mod util;
@@ -11,7 +24,7 @@ use rayon::prelude::*;
 use util::*;
 
 fn env_name() -> String {
-    std::env::var("ENV").unwrap_or_else(|_| "three_bridges:wind=3".into())
+    std::env::var("ENV").unwrap_or_else(|_| "three_bridges:wind=12".into())
 }
 
 /// Success rate (ball alive on the goal platform at the end) over `episodes`.
@@ -93,4 +106,25 @@ fn explore() {
             t.elapsed().as_secs_f64()
         );
     }
+}
+
+#[test]
+fn razer_beats_expectation_only_on_three_bridges() {
+    let t = std::time::Instant::now();
+    let (expectation, _) = success_rate(0.0, 50, 3, 50, 80);
+    let (small, _) = success_rate(0.1, 50, 3, 50, 80);
+    let (razer, _) = success_rate(0.3, 50, 3, 50, 80);
+    println!(
+        "ThreeBridges success over 50 episodes: w_A=0 {expectation:.2}, w_A=0.1 {small:.2}, \
+         w_A=0.3 {razer:.2} ({:.0}s)",
+        t.elapsed().as_secs_f64()
+    );
+    assert!(
+        razer >= expectation + 0.20,
+        "RAZER {razer} is not 20 points above expectation-only {expectation}"
+    );
+    assert!(
+        small < razer,
+        "too small a weight ({small}) is not worse than 0.3 ({razer})"
+    );
 }

@@ -18,6 +18,18 @@
 //! index. Hence the same seed, observation and memory give the same action, whatever the
 //! thread count — unless a deadline cut iterations short, which depends on timing.
 //!
+//! **Ground-truth particles.** [`GroundTruthModel`] uses one particle per candidate unless
+//! [`GroundTruthModel::with_particles`] asks for more; for noisy environments each particle
+//! is an independent noisy copy (noise RNG reseeded from the step's rollout seed and the
+//! particle index, the same for every candidate: common random numbers), and the aleatoric
+//! measure 𝔄_h is the particle spread (sum over coordinates of the particle variance), the
+//! epistemic one 0. See [`ground_truth`].
+//!
+//! **Reported cost.** [`PlanOutput::predicted_cost`], `aleatoric` and `epistemic` belong to
+//! the best candidate evaluated in the step. Optimizers that execute the mean (CEM, CEM_MPC,
+//! CEM_PETS, MPPI) do not evaluate the final mean again; their numbers are those of the
+//! best sample.
+//!
 //! **Deadlines.** With [`PlanInput::deadline`], the planner measures its time per evaluated
 //! candidate (per episode, with a planner-wide value for an episode's first step) and does not
 //! start an iteration it predicts would end after the deadline; the first iteration is shrunk

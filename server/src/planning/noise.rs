@@ -191,7 +191,7 @@ mod tests {
         let g = ColoredNoise::new(5, 2.0);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut s = g.scratch();
-        let mut out = vec![f32::NAN; 10];
+        let mut out = [f32::NAN; 10];
         g.sample_into(&mut rng, &mut s, &mut out[1..], 2);
         for t in 0..5 {
             assert!(out[2 * t].is_nan());

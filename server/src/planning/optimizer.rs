@@ -87,7 +87,7 @@ impl Settings {
             .action_low
             .iter()
             .zip(&spec.action_high)
-            .any(|(l, h)| !(l <= h) || !l.is_finite() || !h.is_finite())
+            .any(|(l, h)| l > h || !l.is_finite() || !h.is_finite())
         {
             return Err(PlanError::Unsupported(
                 "action bounds must be finite with low ≤ high".into(),
@@ -524,9 +524,9 @@ pub(crate) fn optimize(
         }
         if n_aux > 0 {
             let (jmin, jmax) = range(order[..k].iter().map(|&c| ws.costs[c].total));
-            for j in 0..n_aux {
+            for (j, hook) in aux.iter().enumerate() {
                 let (amin, amax) = range(order[..k].iter().map(|&c| ws.aux[c * n_aux + j]));
-                let lambda = aux[j].scale() * (jmax - jmin) / ((amax - amin) + AUX_EPSILON);
+                let lambda = hook.scale() * (jmax - jmin) / ((amax - amin) + AUX_EPSILON);
                 for c in 0..total {
                     ws.combined[c] += lambda * ws.aux[c * n_aux + j];
                 }

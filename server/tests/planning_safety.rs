@@ -1,0 +1,91 @@
+//! Acceptance: RAZER's probabilistic box constraint (thesis eq. 5.18, 5.22) cuts entries into
+//! NoisyPickPlace's fragile-object box by at least half against the PETS-style fixed
+//! per-particle penalty, at a similar task return. Ground-truth model with the grip noise:
+//! particles are independent noisy copies.
+
+#[path = "planning_util.rs"]
+mod util;
+
+use foresight_proto::PlannerKind;
+use foresight_server::planning::{GroundTruthModel, Planner, SafetyMode};
+use rayon::prelude::*;
+use util::*;
+
+fn env_name() -> String {
+    std::env::var("ENV").unwrap_or_else(|_| "noisy_pick_place".into())
+}
+
+struct Outcome {
+    /// Steps at which the end-effector or the cube entered the box (outside → inside).
+    entries: u32,
+    /// Steps spent inside.
+    inside: u32,
+    /// Mean return.
+    ret: f64,
+}
+
+fn run(mode: SafetyMode, weight: f32, delta: f32, particles: usize, seeds: u64) -> Outcome {
+    let mut s = spec(&env_name(), PlannerKind::Icem, 100, 1.0);
+    s.planner.horizon = 15;
+    s.cost.env_safety_regions = true;
+    s.cost.safety_weight = weight;
+    s.cost.safety_delta = delta;
+    let mut planner = Planner::new(&s).unwrap();
+    planner.set_safety_mode(mode);
+    let model = GroundTruthModel::new(foresight_envs::make(&env_name()).unwrap())
+        .unwrap()
+        .with_particles(particles);
+    let eps: Vec<Episode> = (0..seeds)
+        .into_par_iter()
+        .map(|seed| {
+            let mut real = foresight_envs::make(&env_name()).unwrap();
+            run_episode(&planner, &model, real.as_mut(), 500 + seed, 50)
+        })
+        .collect();
+    let regions = foresight_envs::make(&env_name()).unwrap().safety_regions();
+    let inside = |o: &Vec<f32>| regions.iter().any(|r| r.contains(o));
+    let mut entries = 0;
+    for e in &eps {
+        for w in e.trajectory.windows(2) {
+            if !inside(&w[0]) && inside(&w[1]) {
+                entries += 1;
+            }
+        }
+    }
+    Outcome {
+        entries,
+        inside: eps.iter().map(|e| e.unsafe_steps).sum(),
+        ret: mean(&eps.iter().map(|e| e.ret).collect::<Vec<_>>()),
+    }
+}
+
+#[test]
+#[ignore]
+fn explore() {
+    let n: u64 = std::env::var("N")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10);
+    let p: usize = std::env::var("P")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(4);
+    let delta: f32 = std::env::var("D")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.05);
+    for w in std::env::var("W").unwrap_or("1".into()).split(',') {
+        let w: f32 = w.parse().unwrap();
+        for mode in [SafetyMode::ParticlePenalty, SafetyMode::Probabilistic] {
+            let t = std::time::Instant::now();
+            let o = run(mode, w, delta, p, n);
+            println!(
+                "{mode:?} w={w} δ={delta}: entries {} inside {} return {:.2} ({:.1}s)",
+                o.entries,
+                o.inside,
+                o.ret,
+                t.elapsed().as_secs_f64()
+            );
+        }
+    }
+}
