@@ -1,6 +1,6 @@
 //! The simulator client: runs episodes of an `envs` environment against an agent, one
 //! `act` query per step, and streams the transitions to `ingest` in the background with
-//! backpressure (built on [`Episodes`](crate::Episodes)). Queries and the stream ride
+//! backpressure (built on [`Episodes`]). Queries and the stream ride
 //! through a daemon restart within the client's recovery window.
 
 use std::time::{Duration, Instant};
