@@ -721,13 +721,18 @@ impl BatchWorkspace {
             members[0].out_dim(),
             members[0].max_hidden().max(1),
         );
-        if cap > self.cap || self.input.len() < e * cap * din || self.out.len() < e * cap * dout {
-            self.cap = cap.max(self.cap);
-            let cap = self.cap;
-            self.input.resize(e * cap * din, 0.0);
-            self.buf_a.resize(e * cap * dh, 0.0);
-            self.buf_b.resize(e * cap * dh, 0.0);
-            self.out.resize(e * cap * dout, 0.0);
+        // Also correct when the workspace moves to an ensemble of another shape.
+        self.cap = cap.max(self.cap);
+        let cap = self.cap;
+        for (v, width) in [
+            (&mut self.input, din),
+            (&mut self.buf_a, dh),
+            (&mut self.buf_b, dh),
+            (&mut self.out, dout),
+        ] {
+            if v.len() < e * cap * width {
+                v.resize(e * cap * width, 0.0);
+            }
         }
     }
 

@@ -183,6 +183,7 @@ impl Ensemble {
             ws.rows.resize(e * cap, 0);
         }
         ws.cap = cap;
+        ws.counts.clear();
         ws.counts.resize(e, 0);
         if ws.perm.len() < p {
             ws.perm.resize(p, 0);

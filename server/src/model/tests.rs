@@ -706,3 +706,35 @@ fn training_is_reproducible() {
     let (c, _) = train(4, 2);
     assert_ne!(a, c);
 }
+
+/// One workspace can serve ensembles of different shapes one after the other (the planner
+/// keeps workspaces across model updates and config changes).
+#[test]
+fn workspace_survives_a_change_of_architecture() {
+    // Same members and input/output widths, wider hidden layers.
+    let small = Ensemble::new(&small_spec(5, 1, 8), 3, 2, 1).unwrap();
+    let big = Ensemble::new(&small_spec(5, 3, 40), 3, 2, 1).unwrap();
+    let start = [0.1f32, 0.2, 0.3];
+    let actions = vec![0.5f32; 4 * 3 * 2];
+    let req = RolloutRequest {
+        start_obs: &start,
+        actions: &actions,
+        n_seq: 4,
+        horizon: 3,
+        particles: 5,
+        propagation: Propagation::Ts1,
+        uncertainty: true,
+        seed: 2,
+    };
+    let mut ws = RolloutWorkspace::default();
+    let collect = |m: &Ensemble, ws: &mut RolloutWorkspace| {
+        let mut v = vec![];
+        m.rollout(&req, ws, |s| v.extend_from_slice(s.next_states))
+            .unwrap();
+        v
+    };
+    for m in [&small, &big, &small] {
+        let fresh = collect(m, &mut RolloutWorkspace::default());
+        assert_eq!(collect(m, &mut ws), fresh);
+    }
+}
