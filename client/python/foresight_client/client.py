@@ -211,13 +211,21 @@ class Client:
         except CodecError as e:
             raise DecodeError(f"reply from {key}: {e}") from None
 
-    def request(self, key: str, payload: bytes, reply_type: type[M]) -> M:
+    def request(
+        self,
+        key: str,
+        payload: bytes,
+        reply_type: type[M],
+        attempts: Optional[list[int]] = None,
+    ) -> M:
         """A query retried with backoff while its failure is transient (see the module
-        docs)."""
+        docs). ``attempts``, if given, is a one-element list counting the attempts made."""
         patience = max(self.recovery, self.timeout) if self._answered else self.timeout
         started = time.monotonic()
         delay = 0.02
         while True:
+            if attempts is not None:
+                attempts[0] += 1
             try:
                 out = self.query(key, payload, reply_type)
                 self._answered = True
@@ -253,10 +261,17 @@ class Client:
 
     def create_agent(self, spec: AgentSpec | dict[str, Any]) -> AgentSpec:
         """Creates an agent from an :class:`AgentSpec` (or its dict form, as in a JSON
-        spec file); returns the effective spec with defaults filled in."""
+        spec file); returns the effective spec with defaults filled in. If a retry after a
+        lost reply finds the agent already created, its spec is returned."""
         if isinstance(spec, dict):
             spec = codec.from_json(AgentSpec, spec)
-        return self.request(self.admin_key, codec.encode(spec), AgentSpec)
+        attempts = [0]
+        try:
+            return self.request(self.admin_key, codec.encode(spec), AgentSpec, attempts)
+        except DaemonError as e:
+            if e.code == ErrorCode.AGENT_EXISTS and attempts[0] > 1:
+                return self.agent(spec.name).spec()
+            raise
 
     def agent(self, name: str) -> "Agent":
         """A handle on one agent."""
