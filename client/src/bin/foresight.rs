@@ -71,6 +71,9 @@ enum Command {
         /// Do not stream transitions to the daemon.
         #[arg(long)]
         no_ingest: bool,
+        /// Also write the episode returns as an SVG plot to this file.
+        #[arg(long)]
+        plot: Option<PathBuf>,
     },
     /// Ask an agent for one action.
     Act {
@@ -180,6 +183,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             max_steps,
             deadline_ms,
             no_ingest,
+            plot,
         } => {
             let client = Client::connect(&client_config(&cli)).await?;
             let opts = RunOptions {
@@ -192,6 +196,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let reports = simulate(&client, agent, env, &opts, cli.json).await?;
             summary(&reports, cli.json);
+            if let Some(path) = plot {
+                plot_returns(path, &format!("{agent} on {env}"), &reports)?;
+                if !cli.json {
+                    println!("returns plotted to {}", path.display());
+                }
+            }
             client.close().await?;
             Ok(())
         }
@@ -484,6 +494,44 @@ async fn simulate(
     .await?;
     bar.finish_and_clear();
     Ok(reports)
+}
+
+/// Writes the episode returns as an SVG line plot.
+fn plot_returns(
+    path: &std::path::Path,
+    title: &str,
+    reports: &[EpisodeReport],
+) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (800, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let returns: Vec<f64> = reports.iter().map(|r| r.episode_return).collect();
+    let (lo, hi) = returns
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &r| {
+            (a.min(r), b.max(r))
+        });
+    let pad = ((hi - lo).abs() * 0.1).max(1.0);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(1f64..(returns.len().max(2) as f64), (lo - pad)..(hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc("episode")
+        .y_desc("return")
+        .draw()?;
+    let pts: Vec<(f64, f64)> = returns
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| (i as f64 + 1.0, r))
+        .collect();
+    chart.draw_series(LineSeries::new(pts.clone(), &BLUE))?;
+    chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, BLUE.filled())))?;
+    root.present()?;
+    Ok(())
 }
 
 fn summary(reports: &[EpisodeReport], json_out: bool) {
