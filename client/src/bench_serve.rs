@@ -1,0 +1,402 @@
+//! `foresight bench serve`: how responsive the daemon's `act` path is, measured end to end
+//! over Zenoh in one process.
+//!
+//! [`run`] starts an embedded `foresightd` ([`foresight_server::service::Daemon`]) on a free
+//! loopback port with a learned-ensemble pendulum agent, feeds it transitions until its
+//! first model is trained, and then measures, from a client session connected over TCP:
+//!
+//! 1. **trainer idle**: `act` round trips with training switched off;
+//! 2. **trainer busy**: the same while the training worker runs jobs back to back
+//!    (`train_every_seconds` tiny, many epochs, a trickle of new transitions keeps it
+//!    due); the share of queries that overlapped a job is reported;
+//! 3. **raw Zenoh**: round trips to a queryable declared on the daemon's own session that
+//!    answers a payload of the size of an `ActReply` immediately from Zenoh's callback —
+//!    the floor any query pays on this machine and network path.
+//!
+//! The daemon's overhead per query is the round trip minus the planner's own time
+//! (`ActReply::planning_us`): decoding, validation, the hop to the compute pool, encoding
+//! and the reply. Goals ([`Goals`]): busy/idle p99 ≤ 1.5 and overhead ≤ 1.5 × the raw
+//! Zenoh round trip (both at the median).
+
+use std::time::{Duration, Instant};
+
+use foresight_proto::{
+    encode, ActReply, ActRequest, AgentSpec, ConfigPatch, EnsembleSpec, ModelSpec, PlannerKind,
+    PlannerSpec, TrainingSpec, Transition,
+};
+use foresight_server::service::{Daemon, DaemonConfig};
+use serde::Serialize;
+use zenoh::Wait;
+
+use crate::{Client, ClientConfig};
+
+/// What to measure.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchServeOptions {
+    /// `act` queries per phase (after warm-up).
+    pub queries: u32,
+    /// Warm-up queries per phase (not counted).
+    pub warmup: u32,
+    /// Raw Zenoh round trips.
+    pub raw_queries: u32,
+    /// Planner budget (trajectories per step).
+    pub budget: u32,
+    /// Planning horizon.
+    pub horizon: u32,
+    /// Ensemble members, hidden layers and width.
+    pub members: u32,
+    /// Hidden layers per member.
+    pub hidden_layers: u32,
+    /// Units per hidden layer.
+    pub hidden_width: u32,
+    /// Particles per candidate.
+    pub particles: u32,
+    /// Transitions fed before measuring (the first model is trained on them).
+    pub transitions: u32,
+    /// `nice` of the training threads (the daemon's `trainer_nice`).
+    pub trainer_nice: i32,
+    /// Planning threads of the daemon (0 = all cores).
+    pub compute_threads: usize,
+}
+
+impl Default for BenchServeOptions {
+    fn default() -> Self {
+        Self {
+            queries: 300,
+            warmup: 30,
+            raw_queries: 2000,
+            budget: 100,
+            horizon: 20,
+            members: 5,
+            hidden_layers: 3,
+            hidden_width: 128,
+            particles: 10,
+            transitions: 2000,
+            trainer_nice: DaemonConfig::default().trainer_nice,
+            compute_threads: 0,
+        }
+    }
+}
+
+/// Latency percentiles of one phase, in µs.
+#[derive(Debug, Clone, Serialize)]
+pub struct Phase {
+    /// Queries measured.
+    pub queries: u32,
+    /// Median round trip.
+    pub p50_us: u64,
+    /// 99th-percentile round trip.
+    pub p99_us: u64,
+    /// Mean round trip.
+    pub mean_us: f64,
+    /// Median planner time reported by the daemon.
+    pub planning_p50_us: u64,
+    /// Median of round trip − planner time (the daemon's and Zenoh's share).
+    pub overhead_p50_us: u64,
+    /// 99th percentile of round trip − planner time.
+    pub overhead_p99_us: u64,
+    /// Share of queries during which a training job was running.
+    pub training_share: f64,
+    /// Model version served at the end.
+    pub model_version: u64,
+}
+
+/// The goals of the issue, evaluated.
+#[derive(Debug, Clone, Serialize)]
+pub struct Goals {
+    /// busy p99 / idle p99.
+    pub busy_idle_p99_ratio: f64,
+    /// Whether `busy_idle_p99_ratio ≤ 1.5`.
+    pub busy_idle_ok: bool,
+    /// Daemon overhead (idle median of round trip − planning) / raw Zenoh median round trip.
+    pub overhead_vs_raw: f64,
+    /// Whether `overhead_vs_raw ≤ 1.5`.
+    pub overhead_ok: bool,
+}
+
+/// Result of [`run`].
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// What was measured.
+    pub options: BenchServeOptions,
+    /// `act` with the trainer idle.
+    pub idle: Phase,
+    /// `act` with the trainer busy.
+    pub busy: Phase,
+    /// Raw Zenoh round trip: median, µs.
+    pub raw_p50_us: u64,
+    /// Raw Zenoh round trip: 99th percentile, µs.
+    pub raw_p99_us: u64,
+    /// Training jobs completed during the busy phase.
+    pub busy_trainings: u64,
+    /// Goals.
+    pub goals: Goals,
+}
+
+fn percentile(sorted: &[u64], q: f64) -> u64 {
+    if sorted.is_empty() {
+        return 0;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+fn pendulum_transition(i: u32) -> Transition {
+    // A rough pendulum trajectory sweep: enough structure for the model to fit.
+    let th = (i as f32 * 0.013).sin() * std::f32::consts::PI;
+    let thdot = ((i * 37) % 160) as f32 / 10.0 - 8.0;
+    let u = ((i * 13) % 41) as f32 / 10.0 - 2.0;
+    let thdot2 = (thdot + (3.0 * 10.0 / 2.0 * th.sin() + 3.0 * u) * 0.05).clamp(-8.0, 8.0);
+    let th2 = th + thdot2 * 0.05;
+    Transition {
+        episode: (i / 200) as u64,
+        step: i % 200,
+        observation: vec![th.cos(), th.sin(), thdot],
+        action: vec![u],
+        reward: -(th * th + 0.1 * thdot * thdot + 0.001 * u * u),
+        next_observation: vec![th2.cos(), th2.sin(), thdot2],
+        terminated: false,
+        truncated: false,
+    }
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+/// Runs the benchmark (see the module docs). Takes a few tens of seconds with the
+/// defaults; needs no running daemon and leaves nothing behind.
+pub async fn run(opts: BenchServeOptions) -> anyhow::Result<Report> {
+    let port = free_port()?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let data_dir = std::env::temp_dir().join(format!(
+        "foresight-bench-serve-{}-{port}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&data_dir);
+    let result = run_in(&opts, &endpoint, &data_dir).await;
+    let _ = std::fs::remove_dir_all(&data_dir);
+    result
+}
+
+async fn run_in(
+    opts: &BenchServeOptions,
+    endpoint: &str,
+    data_dir: &std::path::Path,
+) -> anyhow::Result<Report> {
+    let agent = "bench";
+    let mut spec = AgentSpec::for_env(agent, "pendulum");
+    spec.seed = 11;
+    spec.model = ModelSpec::Ensemble(EnsembleSpec {
+        members: opts.members,
+        hidden_layers: opts.hidden_layers,
+        hidden_width: opts.hidden_width,
+        particles: opts.particles,
+        ..EnsembleSpec::default()
+    });
+    spec.planner = PlannerSpec {
+        kind: PlannerKind::Icem,
+        budget: opts.budget,
+        horizon: opts.horizon,
+        ..PlannerSpec::default()
+    };
+    spec.training = TrainingSpec {
+        every_transitions: opts.transitions.max(10),
+        epochs: 20,
+        ..TrainingSpec::default()
+    };
+    let cfg = DaemonConfig {
+        listen: vec![endpoint.to_string()],
+        data_dir: data_dir.to_path_buf(),
+        compute_threads: opts.compute_threads,
+        trainer_nice: opts.trainer_nice,
+        agents: vec![spec],
+        ..DaemonConfig::default()
+    };
+    let daemon = Daemon::start(cfg).await?;
+    // The raw Zenoh floor: a queryable on the daemon's own session answering at once.
+    let reply_len = encode(&ActReply {
+        version: foresight_proto::PROTOCOL_VERSION,
+        episode: 0,
+        step: 0,
+        action: vec![0.0],
+        controller: foresight_proto::Controller::Planner,
+        model_version: 1,
+        planning_us: 0,
+        iterations: 0,
+        predicted_cost: 0.0,
+        aleatoric: 0.0,
+        epistemic: 0.0,
+    })
+    .len();
+    let echo_key = "foresight-bench/echo";
+    let echo = daemon
+        .session()
+        .declare_queryable(echo_key)
+        .callback(move |q| {
+            let _ = q.reply(q.key_expr().clone(), vec![0u8; reply_len]).wait();
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("echo queryable: {e}"))?;
+
+    let outcome = measure(opts, endpoint, agent, echo_key).await;
+    let _ = echo.undeclare().await;
+    daemon.shutdown(Duration::from_secs(30)).await?;
+    outcome
+}
+
+async fn measure(
+    opts: &BenchServeOptions,
+    endpoint: &str,
+    agent: &str,
+    echo_key: &str,
+) -> anyhow::Result<Report> {
+    let client = Client::connect(&ClientConfig {
+        connect: vec![endpoint.to_string()],
+        timeout: Duration::from_secs(30),
+        ..ClientConfig::default()
+    })
+    .await?;
+    client.wait_for_daemon(Duration::from_secs(30)).await?;
+    let handle = client.agent(agent);
+    // Feed data, wait for the first model.
+    let n = opts.transitions.max(10);
+    let mut i = 0;
+    while i < n {
+        let k = (n - i).min(1000);
+        handle
+            .ingest(&(i..i + k).map(pendulum_transition).collect::<Vec<_>>())
+            .await?;
+        i += k;
+    }
+    let until = Instant::now() + Duration::from_secs(600);
+    while handle.status().await?.model_version == 0 {
+        anyhow::ensure!(Instant::now() < until, "the first model was never trained");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
+    // Phase 1: trainer idle.
+    handle
+        .configure(&ConfigPatch {
+            training_enabled: Some(false),
+            ..ConfigPatch::default()
+        })
+        .await?;
+    let idle = phase(&client, agent, opts, 1_000_000, None).await?;
+
+    // Phase 2: trainer busy — jobs back to back, kept due by a trickle of transitions.
+    handle
+        .configure(&ConfigPatch {
+            training_enabled: Some(true),
+            train_every_transitions: Some(0),
+            train_every_seconds: Some(0.001),
+            train_epochs: Some(1000),
+            ..ConfigPatch::default()
+        })
+        .await?;
+    let before = handle.status().await?.trainings_done;
+    handle.ingest(&[pendulum_transition(n)]).await?;
+    let until = Instant::now() + Duration::from_secs(60);
+    while !handle.status().await?.training {
+        anyhow::ensure!(Instant::now() < until, "the trainer did not start");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let busy = phase(&client, agent, opts, 2_000_000, Some(n + 1)).await?;
+    let busy_trainings = handle.status().await?.trainings_done - before;
+    handle
+        .configure(&ConfigPatch {
+            training_enabled: Some(false),
+            ..ConfigPatch::default()
+        })
+        .await?;
+
+    // Phase 3: raw Zenoh round trips on the same path.
+    let mut raw = Vec::with_capacity(opts.raw_queries as usize);
+    for k in 0..(opts.raw_queries + opts.warmup) {
+        let t = Instant::now();
+        client.query_raw(echo_key, vec![0u8; 32]).await?;
+        if k >= opts.warmup {
+            raw.push(t.elapsed().as_micros() as u64);
+        }
+    }
+    raw.sort_unstable();
+    let (raw_p50_us, raw_p99_us) = (percentile(&raw, 0.5), percentile(&raw, 0.99));
+    client.close().await?;
+
+    let ratio = busy.p99_us as f64 / idle.p99_us.max(1) as f64;
+    let over = idle.overhead_p50_us as f64 / raw_p50_us.max(1) as f64;
+    Ok(Report {
+        options: opts.clone(),
+        idle,
+        busy,
+        raw_p50_us,
+        raw_p99_us,
+        busy_trainings,
+        goals: Goals {
+            busy_idle_p99_ratio: ratio,
+            busy_idle_ok: ratio <= 1.5,
+            overhead_vs_raw: over,
+            overhead_ok: over <= 1.5,
+        },
+    })
+}
+
+/// One phase of `act` queries on fresh episodes of 50 steps each (iCEM carries its memory
+/// from step to step). `trickle`: feed one new transition per query from this index on.
+async fn phase(
+    client: &Client,
+    agent: &str,
+    opts: &BenchServeOptions,
+    episode_base: u64,
+    trickle: Option<u32>,
+) -> anyhow::Result<Phase> {
+    let handle = client.agent(agent);
+    let mut rtt = Vec::new();
+    let mut planning = Vec::new();
+    let mut overhead = Vec::new();
+    let (mut training_hits, mut checks) = (0u32, 0u32);
+    let mut model_version = 0;
+    let total = opts.queries + opts.warmup;
+    for k in 0..total {
+        let (episode, step) = (episode_base + (k / 50) as u64, k % 50);
+        let th = (k as f32 * 0.1).sin() * 3.0;
+        let req = ActRequest::new(episode, step, vec![th.cos(), th.sin(), 0.5]);
+        let t = Instant::now();
+        let reply = handle.act_with(&req).await?;
+        let us = t.elapsed().as_micros() as u64;
+        model_version = reply.model_version;
+        if k >= opts.warmup {
+            rtt.push(us);
+            planning.push(reply.planning_us);
+            overhead.push(us.saturating_sub(reply.planning_us));
+        }
+        if let Some(base) = trickle {
+            if k % 10 == 0 {
+                checks += 1;
+                training_hits += handle.status().await?.training as u32;
+                handle.ingest(&[pendulum_transition(base + k)]).await?;
+            }
+        }
+    }
+    let mean_us = rtt.iter().sum::<u64>() as f64 / rtt.len().max(1) as f64;
+    rtt.sort_unstable();
+    planning.sort_unstable();
+    overhead.sort_unstable();
+    Ok(Phase {
+        queries: opts.queries,
+        p50_us: percentile(&rtt, 0.5),
+        p99_us: percentile(&rtt, 0.99),
+        mean_us,
+        planning_p50_us: percentile(&planning, 0.5),
+        overhead_p50_us: percentile(&overhead, 0.5),
+        overhead_p99_us: percentile(&overhead, 0.99),
+        training_share: if checks == 0 {
+            0.0
+        } else {
+            training_hits as f64 / checks as f64
+        },
+        model_version,
+    })
+}
