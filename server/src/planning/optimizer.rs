@@ -281,6 +281,12 @@ pub(crate) fn optimize(
         *carry = None;
     }
 
+    // Aim to be done a little before the deadline (10 % of the time left, at most 1 ms), so
+    // that joining the workers and replying fit in.
+    let target = input.deadline.map(|d| {
+        let left = d.saturating_duration_since(Instant::now());
+        d - (left / 10).min(std::time::Duration::from_millis(1))
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(input.seed);
     let rollout_seed = rng.next_u64();
 
@@ -313,7 +319,7 @@ pub(crate) fn optimize(
         let last = i + 1 == s.iterations;
         let mut n_new = s.population_at(i);
         // Deadline: do not start an iteration predicted to overrun; shrink the first.
-        if let Some(deadline) = input.deadline {
+        if let Some(deadline) = target {
             let left = deadline.saturating_duration_since(started).as_secs_f64();
             let rate = *secs_per_candidate;
             if rate <= 0.0 && i == 0 {
@@ -322,12 +328,12 @@ pub(crate) fn optimize(
             }
             if rate > 0.0 {
                 let extra = if i == 0 { s.keep } else { 0 } + usize::from(last);
-                let predicted = rate * (n_new + extra) as f64 * 1.15 + 50e-6;
+                let predicted = rate * (n_new + extra) as f64 * 1.25 + 50e-6;
                 if predicted > left {
                     if i > 0 {
                         break;
                     }
-                    let fit = ((left - 50e-6) / (rate * 1.15)).floor();
+                    let fit = ((left - 50e-6) / (rate * 1.25)).floor();
                     n_new = (fit.max(1.0) as usize).min(n_new);
                 }
             }
@@ -440,7 +446,7 @@ pub(crate) fn optimize(
                 candidates: m,
                 horizon: h,
                 seed: rollout_seed,
-                abort_at: input.deadline,
+                abort_at: target,
             };
             let mut out = RolloutOutput {
                 states: &mut ws.states[..m * p * (h + 1) * d],
