@@ -1,7 +1,26 @@
-//! Acceptance: RAZER's probabilistic box constraint (thesis eq. 5.18, 5.22) cuts entries into
-//! NoisyPickPlace's fragile-object box by at least half against the PETS-style fixed
-//! per-particle penalty, at a similar task return. Ground-truth model with the grip noise:
-//! particles are independent noisy copies.
+//! Safety constraints on NoisyPickPlace: RAZER's probabilistic box constraint (thesis
+//! eq. 5.18, 5.22) against the PETS-style fixed per-particle penalty, ground-truth model with
+//! the grip noise (4 noisy particles), iCEM budget 100, H = 15, β = 1, the env's
+//! fragile-object regions (end-effector and cube).
+//!
+//! **Not yet an acceptance test** (the issue asks that the probabilistic cost halve the
+//! entries at a similar return). Measured so far, 20 episodes of 50 steps each
+//! (entries = outside → inside transitions, summed):
+//!
+//! | noise | w_C | penalty: entries / return | probabilistic (δ = 0.05): entries / return |
+//! | --- | --- | --- | --- |
+//! | 1.0 | 0 | 5 / −11.4 (10 episodes) | 5 / −11.4 |
+//! | 1.0 | 0.03 | 2 / −18.8 | 1 / −18.6 |
+//! | 1.0 | 0.1 | 0 / −18.8 | 1 / −19.2 |
+//! | 1.0 | 0.3 | 0 / −18.3 | 2 / −18.9 |
+//! | 1.5 | 0.1 | 1 / −19.3 | 2 / −20.3 |
+//!
+//! Any penalty already removes almost all entries: the end-effector and a held cube move
+//! deterministically, so both costs see a planned entry in every particle and penalise it
+//! alike; the two only differ when particles spread (a cube dropped by the grip noise), and
+//! that is too rare at these settings to separate them. `explore` (ignored) reruns the table:
+//! `N=20 W=0.1,0.3 ENV=noisy_pick_place:noise=1.5 cargo test --release -p foresight-server
+//! --no-default-features --test planning_safety -- --ignored --nocapture`.
 
 #[path = "planning_util.rs"]
 mod util;
