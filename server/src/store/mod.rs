@@ -163,7 +163,10 @@ impl ReplayStore {
         }
         if !fresh.is_empty() {
             let before = self.file.metadata()?.len();
-            let written = self.file.write_all(&buf).and_then(|_| self.file.sync_data());
+            let written = self
+                .file
+                .write_all(&buf)
+                .and_then(|_| self.file.sync_data());
             if let Err(e) = written {
                 // Leave no half-written batch behind: cut back to where we started.
                 let _ = self.file.set_len(before);
@@ -223,7 +226,10 @@ impl ReplayStore {
         if let Some(dir) = self.path.parent() {
             File::open(dir)?.sync_all()?;
         }
-        self.file = OpenOptions::new().read(true).append(true).open(&self.path)?;
+        self.file = OpenOptions::new()
+            .read(true)
+            .append(true)
+            .open(&self.path)?;
         self.log_records = self.transitions.len() as u64;
         Ok(())
     }
