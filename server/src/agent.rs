@@ -18,7 +18,6 @@ use foresight_proto::{
     Event, EventKind, IngestAck, ModelSpec, ProtoError, TransitionBatch, PROTOCOL_VERSION,
 };
 use hdrhistogram::Histogram;
-use rand::{Rng, SeedableRng};
 
 use crate::model::Ensemble;
 use crate::planning::{
@@ -135,12 +134,14 @@ struct Stats {
 ///
 /// **Learned ensembles.** An ensemble agent starts with the last good checkpoint in its
 /// directory, or with an untrained ensemble at model version 0. Until the first training
-/// job has published a model, `act` answers with **uniform random actions** (seeded by
-/// [`step_seed`], `iterations = 0`, `model_version = 0`): an untrained ensemble predicts
-/// arbitrary dynamics, so planning on it would cost a full planning step per query for
-/// what is in effect a random action — and random exploration is how PETS collects its
-/// first data. The training worker ([`crate::trainer`]) runs on its own threads once
-/// [`Agent::start_training`] is called.
+/// job has published a model, the agent **plans on the untrained ensemble** (randomly
+/// initialised weights, identity normaliser): its predictions carry no information, so
+/// the actions are in effect arbitrary — the random exploration PETS starts from — but
+/// each query costs what a planned query costs, so a simulator client cannot race through
+/// its first episodes before the first model exists (answering instant random actions
+/// did exactly that: with nothing to slow them, several episodes of random data went by
+/// while the first job ran). The training worker ([`crate::trainer`]) runs on its own
+/// threads once [`Agent::start_training`] is called.
 pub struct Agent {
     spec: ArcSwap<AgentSpec>,
     planner: ArcSwap<Planner>,
@@ -297,9 +298,6 @@ impl Agent {
         let spec = self.spec.load_full();
         validate::act_request(req, spec.obs_dim as usize)?;
         let model = self.model.load_full();
-        if self.learned.is_some() && model.version() == 0 {
-            return Ok(self.random_act(&spec, req, received));
-        }
         let planner = self.planner.load_full();
         let mut live = self.take_episode(req.episode, req.step);
         let input = PlanInput {
@@ -337,32 +335,6 @@ impl Agent {
         };
         self.record_act(received, out.iterations);
         Ok(reply)
-    }
-
-    /// Uniform random action inside the bounds (the untrained-ensemble answer).
-    fn random_act(&self, spec: &AgentSpec, req: &ActRequest, received: Instant) -> ActReply {
-        let mut rng =
-            rand_chacha::ChaCha8Rng::seed_from_u64(step_seed(spec.seed, req.episode, req.step));
-        let action = spec
-            .action_low
-            .iter()
-            .zip(&spec.action_high)
-            .map(|(&lo, &hi)| lo + (hi - lo) * rng.random::<f32>())
-            .collect();
-        self.record_act(received, 0);
-        ActReply {
-            version: PROTOCOL_VERSION,
-            episode: req.episode,
-            step: req.step,
-            action,
-            controller: Controller::Planner,
-            model_version: 0,
-            planning_us: 0,
-            iterations: 0,
-            predicted_cost: 0.0,
-            aleatoric: 0.0,
-            epistemic: 0.0,
-        }
     }
 
     fn record_act(&self, received: Instant, iterations: u32) {

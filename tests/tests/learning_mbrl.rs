@@ -1,6 +1,7 @@
 //! The model-based RL loop end to end with the real binaries: a fresh `foresightd` hosting
-//! a learned-ensemble iCEM agent (PETS: the agent acts randomly until its first model,
-//! then plans on the ensemble the trainer refits after every episode) and
+//! a learned-ensemble iCEM agent (PETS: the first episode plans on the untrained ensemble,
+//! i.e. explores at random; later ones plan on the ensemble the trainer refits after
+//! every episode) and
 //! `foresight run --env <env> --episodes 15` streaming the transitions.
 //!
 //! Budgets are small so that both runs fit the CI budget on two cores (measured numbers
@@ -82,9 +83,9 @@ fn mbrl(env: &str, config: &str, random_below: f64, goal: f64) {
         run.model_versions,
         run.iterations
     );
-    // Episode 1 is random exploration: no model yet, no planning.
+    // Episode 1 is exploration: no trained model yet (the agent plans on the untrained
+    // ensemble, whose actions are in effect random).
     assert_eq!(run.model_versions[0], 0);
-    assert_eq!(run.iterations[0], 0.0);
     assert!(
         run.returns[0] < random_below,
         "{env}: the first episode ({:.1}) should be near random",
