@@ -47,6 +47,7 @@
 
 #![warn(missing_docs)]
 
+pub mod bench_serve;
 pub mod episode;
 pub mod runner;
 
