@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::kernel::{run_batched, BatchWorkspace};
+use super::kernel::{gemm, run_batched, BatchWorkspace};
 use super::{
     Ensemble, MemberPredictions, RolloutRequest, RolloutWorkspace, TrainConfig, Transitions,
 };
@@ -169,30 +169,6 @@ fn row(
     }
 }
 
-fn sgemm_rows(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    // SAFETY: a is m×k, b is k×n, c is m×n, all row-major contiguous (checked by callers'
-    // slice lengths below).
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            k as isize,
-            1,
-            b.as_ptr(),
-            n as isize,
-            1,
-            0.0,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
-    }
-}
-
 /// Runs the benchmark (takes a few seconds per row with the default `min_seconds`).
 pub fn run(opts: &BenchOptions) -> Report {
     let threads = rayon::current_num_threads();
@@ -242,7 +218,7 @@ pub fn run(opts: &BenchOptions) -> Report {
         for _ in 0..calls {
             c.par_chunks_mut(per * n)
                 .zip(a.par_chunks(per * k))
-                .for_each(|(c, a)| sgemm_rows(a.len() / k, k, n, a, &b, c));
+                .for_each(|(c, a)| gemm(a.len() / k, k, n, a, &b, 0.0, c));
         }
     };
     let (t_all, t_fwd) = time_interleaved(opts.min_seconds, &mut peak_fn, &mut forward);
@@ -257,7 +233,7 @@ pub fn run(opts: &BenchOptions) -> Report {
     let mut c1 = vec![0.0f32; m * n];
     let t_one = time(opts.min_seconds, || {
         for _ in 0..calls {
-            sgemm_rows(m, k, n, &a, &b, &mut c1)
+            gemm(m, k, n, &a, &b, 0.0, &mut c1)
         }
     });
     rows.push(row(

@@ -36,9 +36,10 @@ pub fn chunk_rows(counts: &[usize]) -> usize {
     chunk
 }
 
-/// `c (m×n) = a (m×k) · b (k×n) + beta · c`, all row-major contiguous.
+/// `c (m×n) = a (m×k) · b (k×n) + beta · c`, all row-major contiguous (single-threaded
+/// sgemm; callers split rows over rayon). Also used by the benchmarks' peak measurement.
 #[inline]
-fn gemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
+pub(crate) fn gemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
     if m == 0 || n == 0 {
         return;

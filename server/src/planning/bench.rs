@@ -146,29 +146,7 @@ pub fn sgemm_peak(min_seconds: f64) -> f64 {
         let t = Instant::now();
         c.par_chunks_mut(per * n)
             .zip(a.par_chunks(per * k))
-            .for_each(|(c, a)| {
-                let rows = a.len() / k;
-                // SAFETY: `a` is rows×k, `b` is k×n and `c` is rows×n, row-major and
-                // contiguous; the slices are exactly that long.
-                unsafe {
-                    matrixmultiply::sgemm(
-                        rows,
-                        k,
-                        n,
-                        1.0,
-                        a.as_ptr(),
-                        k as isize,
-                        1,
-                        b.as_ptr(),
-                        n as isize,
-                        1,
-                        0.0,
-                        c.as_mut_ptr(),
-                        n as isize,
-                        1,
-                    )
-                }
-            });
+            .for_each(|(c, a)| crate::model::kernel::gemm(a.len() / k, k, n, a, &b, 0.0, c));
         best = best.min(t.elapsed().as_secs_f64());
         reps += 1;
     }
