@@ -281,49 +281,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             client.close().await?;
             Ok(())
         }
-        Command::Bench {
-            which: BenchCommand::Serve { queries },
-        } => {
-            use foresight_client::bench_serve::{run, BenchServeOptions};
-            let r = run(BenchServeOptions {
-                queries: *queries,
-                ..BenchServeOptions::default()
-            })
-            .await?;
-            if cli.json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!(
-                    "{:<14} {:>9} {:>9} {:>13} {:>13} {:>10}",
-                    "phase", "p50 ms", "p99 ms", "planning p50", "overhead p50", "training"
-                );
-                for (name, p) in [("trainer idle", &r.idle), ("trainer busy", &r.busy)] {
-                    println!(
-                        "{:<14} {:>9.3} {:>9.3} {:>10.3} ms {:>10.3} ms {:>9.0}%",
-                        name,
-                        p.p50_us as f64 / 1e3,
-                        p.p99_us as f64 / 1e3,
-                        p.planning_p50_us as f64 / 1e3,
-                        p.overhead_p50_us as f64 / 1e3,
-                        100.0 * p.training_share
-                    );
-                }
-                println!(
-                    "raw zenoh round trip: p50 {:.3} ms, p99 {:.3} ms",
-                    r.raw_p50_us as f64 / 1e3,
-                    r.raw_p99_us as f64 / 1e3
-                );
-                println!(
-                    "busy/idle p99 {:.2} (goal <= 1.5: {}) · daemon overhead / raw zenoh {:.2} (goal <= 1.5: {})",
-                    r.goals.busy_idle_p99_ratio,
-                    if r.goals.busy_idle_ok { "met" } else { "missed" },
-                    r.goals.overhead_vs_raw,
-                    if r.goals.overhead_ok { "met" } else { "missed" }
-                );
-            }
-            Ok(())
-        }
-        Command::Bench { which } => bench(which, cli.json),
+        Command::Bench { which } => bench(which, cli.json).await,
         Command::Envs => {
             for info in foresight_envs::registry() {
                 let env = (info.make)(Default::default())
@@ -363,7 +321,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
+async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
     match which {
         BenchCommand::Envs { steps, threads } => {
             if !json_out {
@@ -422,7 +380,45 @@ fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 }
             }
         }
-        BenchCommand::Serve { .. } => unreachable!("bench serve is async and handled in run"),
+        BenchCommand::Serve { queries } => {
+            use foresight_client::bench_serve::{run, BenchServeOptions};
+            let r = run(BenchServeOptions {
+                queries: *queries,
+                ..BenchServeOptions::default()
+            })
+            .await?;
+            if json_out {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{:<14} {:>9} {:>9} {:>13} {:>13} {:>10}",
+                    "phase", "p50 ms", "p99 ms", "planning p50", "overhead p50", "training"
+                );
+                for (name, p) in [("trainer idle", &r.idle), ("trainer busy", &r.busy)] {
+                    println!(
+                        "{:<14} {:>9.3} {:>9.3} {:>10.3} ms {:>10.3} ms {:>9.0}%",
+                        name,
+                        p.p50_us as f64 / 1e3,
+                        p.p99_us as f64 / 1e3,
+                        p.planning_p50_us as f64 / 1e3,
+                        p.overhead_p50_us as f64 / 1e3,
+                        100.0 * p.training_share
+                    );
+                }
+                println!(
+                    "raw zenoh round trip: p50 {:.3} ms, p99 {:.3} ms",
+                    r.raw_p50_us as f64 / 1e3,
+                    r.raw_p99_us as f64 / 1e3
+                );
+                println!(
+                    "busy/idle p99 {:.2} (goal <= 1.5: {}) · daemon overhead / raw zenoh {:.2} (goal <= 1.5: {})",
+                    r.goals.busy_idle_p99_ratio,
+                    if r.goals.busy_idle_ok { "met" } else { "missed" },
+                    r.goals.overhead_vs_raw,
+                    if r.goals.overhead_ok { "met" } else { "missed" }
+                );
+            }
+        }
         BenchCommand::Plan { min_seconds } => {
             use foresight_server::planning::bench::{run, Options};
             let report = run(&Options {
