@@ -322,7 +322,7 @@ pub fn registry() -> &'static [EnvInfo] {
             name: "three_bridges",
             description: "ThreeBridges (thesis 5.3): point mass over three bridges above lava, \
                           wind on the middle one (rapier3d)",
-            options: "max_steps=80,wind=7,normalize=1",
+            options: "max_steps=80,wind=7,motor_noise=0,normalize=1",
             make: three_bridges::ThreeBridges::from_options,
         },
         EnvInfo {

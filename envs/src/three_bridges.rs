@@ -39,6 +39,16 @@
 //! With `wind=1.5` the straight push still falls in ≈ 90 % of the trials, but the
 //! PD-controller always crosses.
 //!
+//! ## Motor noise (option `motor_noise`, default 0)
+//!
+//! With `motor_noise = σ > 0` the applied force on each axis is `5·a·(1 + σ·ε)`,
+//! `ε ~ N(0, 1)` drawn every step for each axis, everywhere on the map. Moving then always
+//! spreads a ground-truth model's particles a little, in proportion to how hard the agent
+//! pushes — the non-zero aleatoric variance a learned model predicts everywhere, which is what
+//! makes a too large aleatoric weight w_𝔄 freeze the agent (thesis Fig. 5.7: "too afraid to
+//! move at all"). With σ = 0 no extra random numbers are drawn, so the wind's stream is
+//! unchanged.
+//!
 //! ## Spaces
 //!
 //! - **Observation / state** (10, eq. 5.24): `[x, y, z, a, b, c, d, ẋ, ẏ, ż]` with the
@@ -71,6 +81,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use rapier3d::prelude::*;
 
 use crate::physics::{Physics, PhysicsState};
@@ -114,6 +125,7 @@ pub struct ThreeBridges {
     steps: u32,
     max_steps: u32,
     wind_max: f32,
+    motor_noise: f32,
     normalize: bool,
     obs_space: Space,
     act_space: Space,
@@ -129,6 +141,7 @@ impl Clone for ThreeBridges {
             steps: self.steps,
             max_steps: self.max_steps,
             wind_max: self.wind_max,
+            motor_noise: self.motor_noise,
             normalize: self.normalize,
             obs_space: self.obs_space.clone(),
             act_space: self.act_space.clone(),
@@ -187,6 +200,7 @@ impl ThreeBridges {
             steps: 0,
             max_steps,
             wind_max,
+            motor_noise: 0.0,
             normalize,
             obs_space: Space::new(
                 vec![-5.0, -5.0, -2.5, -1.0, -1.0, -1.0, -1.0, -inf, -inf, -inf],
@@ -196,11 +210,18 @@ impl ThreeBridges {
         }
     }
 
+    /// The same environment with motor noise `sigma` (see the module docs; 0 disables it).
+    pub fn with_motor_noise(mut self, sigma: f32) -> Self {
+        self.motor_noise = sigma;
+        self
+    }
+
     /// Registry constructor; options `max_steps=80`, `wind=7` (F_max in N, 0 disables the
-    /// wind), `normalize=1`.
+    /// wind), `motor_noise=0` (relative force noise σ), `normalize=1`.
     pub fn from_options(mut o: Options) -> Result<Box<dyn Env>, EnvError> {
         let max_steps = o.take("max_steps", 80.0);
         let wind = o.take("wind", DEFAULT_WIND as f64);
+        let motor_noise = o.take("motor_noise", 0.0);
         let normalize = o.take("normalize", 1.0) != 0.0;
         o.finish("three_bridges")?;
         if !(1.0..=1e9).contains(&max_steps) {
@@ -213,11 +234,15 @@ impl ThreeBridges {
                 "wind {wind} must be in [0, 1000]"
             )));
         }
-        Ok(Box::new(Self::new(
-            max_steps as u32,
-            wind as f32,
-            normalize,
-        )))
+        if !(0.0..=10.0).contains(&motor_noise) {
+            return Err(EnvError::Option(format!(
+                "motor_noise {motor_noise} must be in [0, 10]"
+            )));
+        }
+        Ok(Box::new(
+            Self::new(max_steps as u32, wind as f32, normalize)
+                .with_motor_noise(motor_noise as f32),
+        ))
     }
 
     /// Whether the ball at `(x, y, z)` is on (or just above) the middle bridge.
@@ -255,7 +280,8 @@ impl Env for ThreeBridges {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let x = START.0 + rng.random_range(-0.1..0.1);
         let y = START.1 + rng.random_range(-0.1..0.1);
-        *self = Self::new(self.max_steps, self.wind_max, self.normalize);
+        *self = Self::new(self.max_steps, self.wind_max, self.normalize)
+            .with_motor_noise(self.motor_noise);
         let b = self.physics.body_mut(self.ball);
         b.set_translation(Vector::new(x, y, RADIUS), true);
         self.rng = rng;
@@ -276,8 +302,16 @@ impl Env for ThreeBridges {
             };
         }
         if before[2] >= Z_DEATH {
-            let fx = action[0].clamp(-1.0, 1.0) * FORCE;
+            let mut fx = action[0].clamp(-1.0, 1.0) * FORCE;
             let mut fy = action[1].clamp(-1.0, 1.0) * FORCE;
+            if self.motor_noise > 0.0 {
+                let (ex, ey): (f32, f32) = (
+                    self.rng.sample(StandardNormal),
+                    self.rng.sample(StandardNormal),
+                );
+                fx *= 1.0 + self.motor_noise * ex;
+                fy *= 1.0 + self.motor_noise * ey;
+            }
             if Self::on_middle_bridge(before[0], before[1], before[2]) {
                 fy -= self.wind;
             }
@@ -497,6 +531,37 @@ mod tests {
         assert!(o[0] > -4.5 && o[1] < 3.0 && o[2] > 0.0, "{o:?}");
         // Rotations are locked: the quaternion stays the identity.
         assert_eq!(&o[3..7], &[1.0, 0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn motor_noise_spreads_moving_copies_only() {
+        // Copies with different noise seeds: pushing spreads them, standing still does not,
+        // and equal seeds give equal trajectories.
+        let run = |seed: u64, action: [f32; 2]| {
+            let mut env = ThreeBridges::new(80, 0.0, true).with_motor_noise(0.2);
+            let mut o = env.reset(3);
+            env.reseed_noise(seed);
+            for _ in 0..20 {
+                env.step_into(&action, &mut o);
+            }
+            o
+        };
+        let xs: Vec<f32> = (0..16).map(|s| run(s, [1.0, 0.0])[0]).collect();
+        let mean = xs.iter().sum::<f32>() / 16.0;
+        let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / 16.0).sqrt();
+        assert!(sd > 0.01, "pushing copies did not spread: sd {sd}");
+        let still: Vec<f32> = (0..4).map(|s| run(s, [0.0, 0.0])[0]).collect();
+        assert!(still.iter().all(|&x| x == still[0]), "{still:?}");
+        assert_eq!(run(7, [0.5, 0.3]), run(7, [0.5, 0.3]));
+        // The registry option reaches the environment.
+        let mut e = crate::make("three_bridges:wind=0,motor_noise=0.2").unwrap();
+        let mut o = e.reset(3);
+        e.reseed_noise(1);
+        for _ in 0..20 {
+            e.step_into(&[1.0, 0.0], &mut o);
+        }
+        assert_eq!(o, run(1, [1.0, 0.0]));
+        assert!(crate::make("three_bridges:motor_noise=-1").is_err());
     }
 
     #[test]

@@ -697,6 +697,7 @@ pub enum PlannerKind {
 /// | `beta` | `f32` | 2.0 | colored-noise exponent |
 /// | `temperature` | `f32` | 1.0 | MPPI λ |
 /// | `episode_idle_s` | `u32` | 300 | planner memory of an episode idle longer is evicted |
+/// | `ground_truth_particles` | `u32` | 1 | noisy copies per candidate when the model is [`ModelSpec::GroundTruth`] (the ensemble's are [`EnsembleSpec::particles`]) |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlannerSpec {
@@ -726,6 +727,12 @@ pub struct PlannerSpec {
     pub temperature: f32,
     /// Idle time after which an episode's planner memory is evicted.
     pub episode_idle_s: u32,
+    /// Particles per candidate on a ground-truth model: independent noisy copies of the
+    /// environment (common random numbers across candidates). 1 suits a deterministic
+    /// environment; a noisy one (ThreeBridges' wind, NoisyPickPlace's grip) needs more for
+    /// the expected cost and RAZER's aleatoric and safety terms to see its noise. Ignored by
+    /// the learned ensemble, whose particles are [`EnsembleSpec::particles`].
+    pub ground_truth_particles: u32,
 }
 
 impl Default for PlannerSpec {
@@ -744,6 +751,7 @@ impl Default for PlannerSpec {
             beta: 2.0,
             temperature: 1.0,
             episode_idle_s: 300,
+            ground_truth_particles: 1,
         }
     }
 }

@@ -140,6 +140,12 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
     if p.elites == 0 {
         return Err(spec_err("planner.elites must be at least 1".into()));
     }
+    if p.ground_truth_particles == 0 || p.ground_truth_particles > 1024 {
+        return Err(spec_err(format!(
+            "planner.ground_truth_particles is {}, must be 1..=1024",
+            p.ground_truth_particles
+        )));
+    }
     in_range("planner.init_std", p.init_std, 1e-6, 10.0)?;
     in_range("planner.momentum", p.momentum, 0.0, 1.0)?;
     in_range("planner.decay", p.decay, 1.0, 100.0)?;

@@ -183,6 +183,7 @@ fn vectors() -> Vec<Vector> {
             let mut s = AgentSpec::for_env("pendulum", "pendulum");
             s.planner.kind = PlannerKind::RandomShooting;
             s.planner.budget = 1000;
+            s.planner.ground_truth_particles = 4;
             s
         }),
         vector("AgentSpec_ensemble_declarative", &full_spec()),

@@ -82,7 +82,9 @@ pub fn build_model(spec: &AgentSpec) -> Result<Arc<dyn RolloutModel>, ProtoError
         ModelSpec::GroundTruth => {
             let name = spec.env.as_deref().unwrap_or_default();
             let env = foresight_envs::make(name).map_err(|e| invalid(e.to_string()))?;
-            let model = GroundTruthModel::new(env).map_err(|e| invalid(e.to_string()))?;
+            let model = GroundTruthModel::new(env)
+                .map_err(|e| invalid(e.to_string()))?
+                .with_particles(spec.planner.ground_truth_particles as usize);
             Ok(Arc::new(model))
         }
         ModelSpec::Ensemble(e) => {
@@ -566,6 +568,38 @@ mod tests {
             .unwrap_err()
             .message
             .contains("no_such_env"));
+    }
+
+    #[test]
+    fn ground_truth_particles_from_the_spec_reach_the_planner() {
+        // On ThreeBridges' windy middle bridge, several noisy copies per candidate show the
+        // wind as aleatoric spread; one copy cannot.
+        let aleatoric = |particles: u32| {
+            let mut s = AgentSpec::for_env("b", "three_bridges:wind=12");
+            s.planner.ground_truth_particles = particles;
+            s.planner.budget = 20;
+            s.planner.horizon = 10;
+            s.cost.aleatoric_weight = 0.3;
+            let s = resolve_spec(s).unwrap();
+            let model = build_model(&s).unwrap();
+            let planner = Planner::new(&s).unwrap();
+            let on_bridge = [-1.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
+            let input = crate::planning::PlanInput {
+                observation: &on_bridge,
+                goal: None,
+                deadline: None,
+                seed: 3,
+            };
+            let out = planner
+                .plan(model.as_ref(), &input, &mut Default::default())
+                .unwrap();
+            out.aleatoric
+        };
+        assert_eq!(aleatoric(1), 0.0);
+        assert!(aleatoric(4) > 0.0);
+        let mut bad = AgentSpec::for_env("b", "three_bridges");
+        bad.planner.ground_truth_particles = 0;
+        assert_eq!(resolve_spec(bad).unwrap_err().code, ErrorCode::InvalidSpec);
     }
 
     #[test]

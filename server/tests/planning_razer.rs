@@ -8,12 +8,21 @@
 //! At 12 N the expectation-only cost (eq. 5.19) still takes the short middle bridge and
 //! survives about a quarter of the time, like PETS in the thesis (58 %).
 //!
-//! Measured (50 episodes each): w_𝔄 = 0 → 26 %, 0.1 → 40 %, 0.3 → 72 %, 1.5 → 96 %,
-//! 5 and 30 → 100 % (10 episodes). On a ground-truth model the large-w_𝔄 drop of Fig. 5.7 does
-//! not appear: the upper and lower routes are deterministic, so their 𝔄 is exactly 0 and no
-//! weight makes them costly; the thesis' drop comes from a learned model's non-zero predicted
-//! variance everywhere. The test therefore asserts the comparison with the expectation-only
-//! cost and the too-small side of the sweep.
+//! **Wind only** (`razer_beats_expectation_only_on_three_bridges`, 50 episodes each):
+//! w_𝔄 = 0 → 26 %, 0.1 → 40 %, 0.3 → 72 %, 1.5 → 96 %, 5 and 30 → 100 % (10 episodes). Here
+//! no weight is too large: the upper and lower routes are deterministic, so their 𝔄 is
+//! exactly 0.
+//!
+//! **The sweep of Fig. 5.7** (`aleatoric_weight_sweep_has_an_interior_optimum`): the thesis'
+//! drop at large w_𝔄 ("too afraid to move at all") comes from a learned model's non-zero
+//! predicted variance everywhere. Its ground-truth counterpart is a small actuator noise on
+//! the whole map (option `motor_noise = 0.02`: the force is `5·a·(1 + 0.02·ε)`), so that
+//! moving always spreads the particles a little. Measured (20 episodes): w_𝔄 = 0 → 40 %,
+//! 1.5 → 70 %, 10 → 10 %, 50 → 0 % — too small and too large both worse than the best.
+//!
+//! `explore` (ignored) reruns any row: `ENV=three_bridges:wind=12,motor_noise=0.02
+//! W=0,1.5,10 N=20 cargo test --release -p foresight-server --no-default-features --test
+//! planning_razer -- --ignored --nocapture explore`.
 
 #[path = "planning_util.rs"]
 mod util;
@@ -23,31 +32,32 @@ use foresight_server::planning::{GroundTruthModel, Planner};
 use rayon::prelude::*;
 use util::*;
 
-fn env_name() -> String {
-    std::env::var("ENV").unwrap_or_else(|_| "three_bridges:wind=12".into())
-}
+const WIND_ONLY: &str = "three_bridges:wind=12";
+const WITH_MOTOR_NOISE: &str = "three_bridges:wind=12,motor_noise=0.02";
 
-/// Success rate (ball alive on the goal platform at the end) over `episodes`.
+/// Success rate (ball alive on the goal platform at the end) and mean return over
+/// `episodes` on environment `env`.
 fn success_rate(
+    env: &str,
     w_alea: f32,
     budget: u32,
     particles: usize,
     episodes: u64,
     steps: u32,
 ) -> (f64, f64) {
-    let mut s = spec(&env_name(), PlannerKind::Icem, budget, 2.0);
+    let mut s = spec(env, PlannerKind::Icem, budget, 2.0);
     s.cost.aleatoric_weight = w_alea;
     if let Some(h) = std::env::var("H").ok().and_then(|v| v.parse().ok()) {
         s.planner.horizon = h;
     }
     let planner = Planner::new(&s).unwrap();
-    let model = GroundTruthModel::new(foresight_envs::make(&env_name()).unwrap())
+    let model = GroundTruthModel::new(foresight_envs::make(env).unwrap())
         .unwrap()
         .with_particles(particles);
     let eps: Vec<Episode> = (0..episodes)
         .into_par_iter()
         .map(|seed| {
-            let mut real = foresight_envs::make(&env_name()).unwrap();
+            let mut real = foresight_envs::make(env).unwrap();
             run_episode_until(&planner, &model, real.as_mut(), 7000 + seed, steps, |o| {
                 o[2] < -1.5 || o[0] >= 2.3
             })
@@ -100,7 +110,8 @@ fn explore() {
         .collect();
     for w in ws {
         let t = std::time::Instant::now();
-        let (sr, ret) = success_rate(w, budget, p, n, steps);
+        let env = std::env::var("ENV").unwrap_or_else(|_| WIND_ONLY.into());
+        let (sr, ret) = success_rate(&env, w, budget, p, n, steps);
         println!(
             "w={w} success={sr:.2} return={ret:.2} ({:.1}s)",
             t.elapsed().as_secs_f64()
@@ -111,9 +122,9 @@ fn explore() {
 #[test]
 fn razer_beats_expectation_only_on_three_bridges() {
     let t = std::time::Instant::now();
-    let (expectation, _) = success_rate(0.0, 50, 3, 50, 80);
-    let (small, _) = success_rate(0.1, 50, 3, 50, 80);
-    let (razer, _) = success_rate(0.3, 50, 3, 50, 80);
+    let (expectation, _) = success_rate(WIND_ONLY, 0.0, 50, 3, 50, 80);
+    let (small, _) = success_rate(WIND_ONLY, 0.1, 50, 3, 50, 80);
+    let (razer, _) = success_rate(WIND_ONLY, 0.3, 50, 3, 50, 80);
     println!(
         "ThreeBridges success over 50 episodes: w_A=0 {expectation:.2}, w_A=0.1 {small:.2}, \
          w_A=0.3 {razer:.2} ({:.0}s)",
@@ -126,5 +137,28 @@ fn razer_beats_expectation_only_on_three_bridges() {
     assert!(
         small < razer,
         "too small a weight ({small}) is not worse than 0.3 ({razer})"
+    );
+}
+
+#[test]
+fn aleatoric_weight_sweep_has_an_interior_optimum() {
+    let t = std::time::Instant::now();
+    let sweep: Vec<(f32, f64)> = [0.0, 1.5, 10.0]
+        .into_iter()
+        .map(|w| (w, success_rate(WITH_MOTOR_NOISE, w, 50, 3, 30, 80).0))
+        .collect();
+    println!(
+        "ThreeBridges with motor noise, success over 30 episodes: {sweep:?} ({:.0}s)",
+        t.elapsed().as_secs_f64()
+    );
+    let (too_small, best, too_large) = (sweep[0].1, sweep[1].1, sweep[2].1);
+    assert!(
+        best >= too_small + 0.15,
+        "w_A = 1.5 ({best}) is not clearly better than w_A = 0 ({too_small})"
+    );
+    assert!(
+        best >= too_large + 0.3,
+        "w_A = 10 ({too_large}) is not clearly worse than w_A = 1.5 ({best}): \
+         the agent should freeze"
     );
 }

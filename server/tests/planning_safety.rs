@@ -15,6 +15,19 @@
 //! | 1.0 | 0.3 | 0 / −18.3 | 2 / −18.9 |
 //! | 1.5 | 0.1 | 1 / −19.3 | 2 / −20.3 |
 //!
+//! A flat fragile plate under the carrying path (`box_y=0,box_z=0.03,box_hx=0.1,box_hy=0.12,
+//! box_hz=0.03`: a dropped cube, thrown forward, lands in it), P = 4, δ = 0.05 (20 episodes
+//! unless noted; entries / steps inside / return):
+//!
+//! | noise | w_C | penalty | probabilistic |
+//! | --- | --- | --- | --- |
+//! | 1.0 | 0 | 15 / 29 / −14.5 | 15 / 29 / −14.5 |
+//! | 1.0 | 0.01 (40 ep.) | 5 / 35 / −19.2 | 4 / 4 / −20.7 |
+//! | 1.0 | 0.03 | 3 / 45 / −20.4 | 2 / 2 / −18.5 |
+//! | 1.0 | 0.1, 0.3, 1 | 0 / 0 / ≈ −20.7 | 0 / 0 / ≈ −20.5 |
+//! | 2.0 | 0.03 (30 ep.) | 1 / 4 / −20.0 | 4 / 45 / −19.1 |
+//! | 2.0 | 0.1 (30 ep.) | 0 / 0 / −19.8 | 2 / 3 / −19.2 |
+//!
 //! Any penalty already removes almost all entries: the end-effector and a held cube move
 //! deterministically, so both costs see a planned entry in every particle and penalise it
 //! alike; the two only differ when particles spread (a cube dropped by the grip noise), and
@@ -65,10 +78,28 @@ fn run(mode: SafetyMode, weight: f32, delta: f32, particles: usize, seeds: u64) 
     let inside = |o: &Vec<f32>| regions.iter().any(|r| r.contains(o));
     let mut entries = 0;
     for e in &eps {
+        let mut mine = 0;
         for w in e.trajectory.windows(2) {
             if !inside(&w[0]) && inside(&w[1]) {
-                entries += 1;
+                mine += 1;
             }
+        }
+        entries += mine;
+        if std::env::var("V").is_ok() {
+            let drops = e
+                .trajectory
+                .windows(2)
+                .filter(|w| w[0][4] > 0.5 && w[1][4] < 0.5)
+                .count();
+            let cross = e
+                .trajectory
+                .iter()
+                .find(|o| o[6] >= 0.0)
+                .map(|o| (o[5], o[7]));
+            let l = &e.last_obs;
+            let dist =
+                ((l[5] - l[18]).powi(2) + (l[6] - l[19]).powi(2) + (l[7] - l[20]).powi(2)).sqrt();
+            println!("  ret {:.2} entries {mine} drops {drops} cube x,z at y=0 {cross:?} final dist {dist:.3}", e.ret);
         }
     }
     Outcome {

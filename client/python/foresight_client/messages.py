@@ -386,6 +386,8 @@ class PlannerSpec(Wire):
     beta: float = 2.0
     temperature: float = 1.0
     episode_idle_s: int = 300
+    #: Noisy simulator copies per candidate when the model is ``GroundTruth``.
+    ground_truth_particles: int = 1
     __wire__: ClassVar = (
         ("kind", Enum(PlannerKind)),
         ("budget", U32),
@@ -400,6 +402,7 @@ class PlannerSpec(Wire):
         ("beta", F32),
         ("temperature", F32),
         ("episode_idle_s", U32),
+        ("ground_truth_particles", U32),
     )
 
 
