@@ -17,8 +17,9 @@
 //! drop at large w_𝔄 ("too afraid to move at all") comes from a learned model's non-zero
 //! predicted variance everywhere. Its ground-truth counterpart is a small actuator noise on
 //! the whole map (option `motor_noise = 0.02`: the force is `5·a·(1 + 0.02·ε)`), so that
-//! moving always spreads the particles a little. Measured (20 episodes): w_𝔄 = 0 → 40 %,
-//! 1.5 → 70 %, 10 → 10 %, 50 → 0 % — too small and too large both worse than the best.
+//! moving always spreads the particles a little. Measured (30 episodes): w_𝔄 = 0 → 40 %,
+//! 0.5 → 80 %, 1 → 63 %, 1.5 → 60 %, 10 → 13 %, 50 → 0 % (20 episodes) — too small and too
+//! large both worse than the best.
 //!
 //! `explore` (ignored) reruns any row: `ENV=three_bridges:wind=12,motor_noise=0.02
 //! W=0,1.5,10 N=20 cargo test --release -p foresight-server --no-default-features --test
@@ -143,7 +144,7 @@ fn razer_beats_expectation_only_on_three_bridges() {
 #[test]
 fn aleatoric_weight_sweep_has_an_interior_optimum() {
     let t = std::time::Instant::now();
-    let sweep: Vec<(f32, f64)> = [0.0, 1.5, 10.0]
+    let sweep: Vec<(f32, f64)> = [0.0, 0.5, 10.0]
         .into_iter()
         .map(|w| (w, success_rate(WITH_MOTOR_NOISE, w, 50, 3, 30, 80).0))
         .collect();
@@ -153,12 +154,12 @@ fn aleatoric_weight_sweep_has_an_interior_optimum() {
     );
     let (too_small, best, too_large) = (sweep[0].1, sweep[1].1, sweep[2].1);
     assert!(
-        best >= too_small + 0.15,
-        "w_A = 1.5 ({best}) is not clearly better than w_A = 0 ({too_small})"
+        best >= too_small + 0.2,
+        "w_A = 0.5 ({best}) is not 20 points better than w_A = 0 ({too_small})"
     );
     assert!(
         best >= too_large + 0.3,
-        "w_A = 10 ({too_large}) is not clearly worse than w_A = 1.5 ({best}): \
+        "w_A = 10 ({too_large}) is not clearly worse than w_A = 0.5 ({best}): \
          the agent should freeze"
     );
 }

@@ -302,6 +302,22 @@ fn cli_reports_a_missing_daemon_with_endpoint_and_timeout() {
 }
 
 #[test]
+fn cli_output_into_a_closed_pipe_ends_quietly() {
+    // `foresight envs | head -c 10`: the reader leaves early; the CLI must not panic.
+    let mut child = std::process::Command::new(foresight_cli())
+        .arg("envs")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // close the read end before the CLI writes
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(err.is_empty(), "unexpected stderr: {err}");
+}
+
+#[test]
 fn cli_act_and_status_against_a_daemon() {
     let (_dir, daemon) = start(200);
     let rt = tokio::runtime::Runtime::new().unwrap();

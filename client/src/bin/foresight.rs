@@ -156,7 +156,26 @@ fn client_config(cli: &Cli) -> ClientConfig {
     }
 }
 
+/// Restores the default `SIGPIPE` action, so that `foresight … | head` ends quietly when the
+/// reader goes away, as Unix tools do, instead of panicking in `println!` (Rust ignores
+/// `SIGPIPE` by default).
+fn default_sigpipe() {
+    #[cfg(unix)]
+    {
+        extern "C" {
+            fn signal(signum: i32, handler: usize) -> usize;
+        }
+        const SIGPIPE: i32 = 13;
+        const SIG_DFL: usize = 0;
+        // SAFETY: plain libc call at start-up, before any thread is spawned.
+        unsafe {
+            signal(SIGPIPE, SIG_DFL);
+        }
+    }
+}
+
 fn main() {
+    default_sigpipe();
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_env("FORESIGHT_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,zenoh=error"));
