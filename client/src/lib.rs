@@ -634,6 +634,24 @@ impl AgentHandle {
         self.client.request(&key, Vec::new()).await
     }
 
+    /// Waits until the daemon has finished a training job beyond `trainings_done` (an
+    /// earlier [`AgentStatus::trainings_done`]) and none is running, or `timeout` passes;
+    /// returns the last status either way (check `trainings_done` to tell which).
+    pub async fn wait_for_training(
+        &self,
+        trainings_done: u64,
+        timeout: Duration,
+    ) -> Result<AgentStatus, ClientError> {
+        let until = Instant::now() + timeout;
+        loop {
+            let s = self.status().await?;
+            if (s.trainings_done > trainings_done && !s.training) || Instant::now() >= until {
+                return Ok(s);
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
     /// The agent's effective spec.
     pub async fn spec(&self) -> Result<AgentSpec, ClientError> {
         let key = self.client.keys.config(&self.name);

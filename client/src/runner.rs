@@ -29,6 +29,10 @@ pub struct RunOptions {
     pub episode_base: Option<u64>,
     /// Transitions that may wait for the daemon before the simulator is held back.
     pub queue: usize,
+    /// Episodic model-based RL: after each episode (but the last), wait up to this long for
+    /// the daemon to finish a training job on the new data before the next one starts
+    /// ([`AgentHandle::wait_for_training`]). For simulators much faster than the trainer.
+    pub wait_training: Option<Duration>,
 }
 
 impl Default for RunOptions {
@@ -42,6 +46,7 @@ impl Default for RunOptions {
             deadline_us: None,
             episode_base: None,
             queue: 1024,
+            wait_training: None,
         }
     }
 }
@@ -95,6 +100,10 @@ pub async fn run_episodes(
     let mut reports = Vec::new();
     let mut next = vec![0.0f32; env.obs_dim()];
     for index in 0..opts.episodes {
+        let trainings_before = match opts.wait_training {
+            Some(_) => Some(agent.status().await?.trainings_done),
+            None => None,
+        };
         let mut ep = episodes.begin();
         ep.set_options(act_opts.clone());
         let episode = ep.id();
@@ -140,6 +149,12 @@ pub async fn run_episodes(
         };
         on_episode(&report);
         reports.push(report);
+        if let (Some(wait), Some(before)) = (opts.wait_training, trainings_before) {
+            if index + 1 < opts.episodes {
+                episodes.flush().await?;
+                agent.wait_for_training(before, wait).await?;
+            }
+        }
     }
     episodes.finish().await?;
     Ok(reports)

@@ -161,3 +161,54 @@ training = { every_transitions = 200, epochs = 50, patience = 5 }
         50.0,
     );
 }
+
+/// `foresight run --wait-training`: each episode after the first starts only once the
+/// trainer has refitted on the previous one, so episode `i` plans on model version ≥ `i`
+/// even though a 30-step episode is much faster than a training job (300 epochs of a
+/// 5 × 3 × 200 ensemble).
+#[test]
+fn run_with_wait_training_plans_each_episode_on_a_fresh_model() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let config = r#"
+trainer_nice = 0
+[[agents]]
+name = "pets"
+env = "pendulum"
+seed = 3
+model = { ensemble = { members = 5, hidden_layers = 3, hidden_width = 200, particles = 5 } }
+planner = { kind = "icem", budget = 20, horizon = 10 }
+training = { every_transitions = 30, epochs = 300, patience = 300 }
+"#;
+    let mut daemon = DaemonProcess::start(config, &tmp.path().join("data"), free_port());
+    let out = Command::new(foresight_cli())
+        .args(["--connect", &daemon.endpoint, "--timeout-ms", "60000"])
+        .args(["--json", "run", "--env", "pendulum", "--agent", "pets"])
+        .args([
+            "--episodes",
+            "3",
+            "--max-steps",
+            "30",
+            "--wait-training",
+            "120",
+        ])
+        .output()
+        .expect("run foresight");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let versions: Vec<u64> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["type"] == "episode")
+        .map(|v| v["model_version"].as_u64().unwrap())
+        .collect();
+    assert_eq!(versions.len(), 3);
+    assert_eq!(versions[0], 0, "{versions:?}");
+    assert!(versions[1] >= 1 && versions[2] >= 2, "{versions:?}");
+    assert!(daemon
+        .terminate(Duration::from_secs(60))
+        .is_some_and(|s| s.success()));
+}

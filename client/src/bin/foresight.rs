@@ -71,6 +71,9 @@ enum Command {
         /// Do not stream transitions to the daemon.
         #[arg(long)]
         no_ingest: bool,
+        /// After each episode, wait up to this many seconds for the daemon to retrain on it.
+        #[arg(long, value_name = "SECONDS")]
+        wait_training: Option<f64>,
         /// Also write the episode returns as an SVG plot to this file.
         #[arg(long)]
         plot: Option<PathBuf>,
@@ -209,6 +212,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             max_steps,
             deadline_ms,
             no_ingest,
+            wait_training,
             plot,
         } => {
             let client = Client::connect(&client_config(&cli)).await?;
@@ -218,6 +222,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 max_steps: *max_steps,
                 ingest: !no_ingest,
                 deadline_us: deadline_ms.map(|ms| (ms * 1e3) as u64),
+                wait_training: wait_training.map(Duration::from_secs_f64),
                 ..RunOptions::default()
             };
             let reports = simulate(&client, agent, env, &opts, cli.json).await?;
