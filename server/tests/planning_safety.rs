@@ -27,6 +27,14 @@
 //! | 1.0 | 0.1, 0.3, 1 | 0 / 0 / ≈ −20.7 | 0 / 0 / ≈ −20.5 |
 //! | 2.0 | 0.03 (30 ep.) | 1 / 4 / −20.0 | 4 / 45 / −19.1 |
 //! | 2.0 | 0.1 (30 ep.) | 0 / 0 / −19.8 | 2 / 3 / −19.2 |
+//! | 1.0 | 0.03 (P = 2, 30 ep.) | 2 / 3 / −20.3 | 2 / 2 / −22.0 |
+//!
+//! The probabilistic cost keeps the cube out of the plate once it is in (steps inside), but
+//! it does not halve the entries: both costs are fed by the same few simulator particles
+//! (eq. 5.18 moment-matches the particle population), so a drop that no particle shows is
+//! invisible to both, and one that a particle shows deters both. The thesis' advantage comes
+//! from a learned model whose particles spread because of predicted variance; reproducing
+//! it needs this experiment on a learned ensemble.
 //!
 //! Any penalty already removes almost all entries: the end-effector and a held cube move
 //! deterministically, so both costs see a planned entry in every particle and penalise it
