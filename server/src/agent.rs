@@ -23,7 +23,7 @@ use crate::model::Ensemble;
 use crate::planning::{
     EnsembleModel, EpisodeMemory, GroundTruthModel, PlanInput, Planner, RolloutModel,
 };
-use crate::store::{Recovery, ReplayStore};
+use crate::store::{AppendOutcome, Recovery, ReplayStore, SharedStore, StoreConfig};
 use crate::trainer::{Learned, TrainerOptions, TrainingData};
 
 /// Where an agent's events go (the service publishes them on the agent's events key).
@@ -148,7 +148,7 @@ pub struct Agent {
     model: ArcSwap<Arc<dyn RolloutModel>>,
     learned: Option<Learned>,
     episodes: Mutex<HashMap<u64, LiveEpisode>>,
-    store: Mutex<ReplayStore>,
+    store: SharedStore,
     stats: Mutex<Stats>,
     dir: PathBuf,
     started: Instant,
@@ -173,8 +173,14 @@ impl Agent {
     /// spec is persisted there): the replay log (a torn or corrupt tail is cut and
     /// quarantined) and, for an ensemble, the last good checkpoint (a corrupt one is
     /// quarantined). Returns what the replay store recovered; every problem found is also
-    /// queued as an event, sent once [`Agent::set_event_sink`] is called.
-    pub fn open(spec: AgentSpec, dir: &Path) -> Result<(Self, Recovery), ProtoError> {
+    /// queued as an event, sent once [`Agent::set_event_sink`] is called. `store` says how
+    /// the replay log is `fsync`ed (the daemon's `[store]` config).
+    pub fn open(
+        spec: AgentSpec,
+        dir: &Path,
+        store: StoreConfig,
+    ) -> Result<(Self, Recovery), ProtoError> {
+        let store_config = store;
         let spec = resolve_spec(spec)?;
         let planner = Planner::new(&spec)
             .map_err(|e| ProtoError::new(ErrorCode::InvalidSpec, e.to_string()))?;
@@ -219,7 +225,7 @@ impl Agent {
             model: ArcSwap::from_pointee(model),
             learned,
             episodes: Mutex::new(HashMap::new()),
-            store: Mutex::new(store),
+            store: SharedStore::new(store, store_config),
             stats: Mutex::new(Stats {
                 latency_us: Histogram::new_with_bounds(1, 600_000_000, 3).expect("bounds"),
                 acts: 0,
@@ -365,35 +371,65 @@ impl Agent {
     /// Validates and durably stores a batch of transitions (written and fsynced before
     /// this returns), then tells the training worker how many are new.
     pub fn ingest(&self, batch: &TransitionBatch) -> Result<IngestAck, ProtoError> {
+        self.validate_batch(batch)?;
+        let out = self.store.append(&batch.transitions);
+        self.finish_ingest(out)
+    }
+
+    /// Like [`Agent::ingest`], but returns once the batch is written: `done` gets the
+    /// acknowledgement after the `fsync` covering the batch has returned (with group commit,
+    /// on the thread that ran that `fsync`), or the error — a failed `fsync` fails every
+    /// batch it was to cover with [`ErrorCode::Storage`]. An invalid batch is answered at
+    /// once. `done` must not block for long: it may hold up the rest of its group.
+    pub fn ingest_then(
+        self: &Arc<Self>,
+        batch: &TransitionBatch,
+        done: impl FnOnce(Result<IngestAck, ProtoError>) + Send + 'static,
+    ) {
+        if let Err(e) = self.validate_batch(batch) {
+            return done(Err(e));
+        }
+        let agent = Arc::downgrade(self);
+        self.store.append_then(
+            &batch.transitions,
+            Box::new(move |out| match agent.upgrade() {
+                Some(a) => done(a.finish_ingest(out)),
+                None => done(out.map(ack).map_err(storage_error)),
+            }),
+        );
+    }
+
+    fn validate_batch(&self, batch: &TransitionBatch) -> Result<(), ProtoError> {
         let spec = self.spec.load();
-        validate::transition_batch(batch, spec.obs_dim as usize, spec.act_dim as usize)?;
-        let out = {
-            let mut store = self.store.lock().expect("store lock");
-            store.append(&batch.transitions).map_err(|e| {
-                let msg = format!("could not store the batch durably: {e}");
-                self.stats.lock().expect("stats lock").last_error = Some(msg.clone());
-                ProtoError::new(ErrorCode::Storage, msg)
-            })?
-        };
+        validate::transition_batch(batch, spec.obs_dim as usize, spec.act_dim as usize)
+    }
+
+    fn finish_ingest(&self, out: std::io::Result<AppendOutcome>) -> Result<IngestAck, ProtoError> {
+        let out = out.map_err(|e| {
+            let e = storage_error(e);
+            self.stats.lock().expect("stats lock").last_error = Some(e.message.clone());
+            e
+        })?;
         if let Some(l) = &self.learned {
             l.notify_new(out.accepted as u64);
         }
-        Ok(IngestAck {
-            version: PROTOCOL_VERSION,
-            accepted: out.accepted,
-            duplicates: out.duplicates,
-            stored_total: out.total,
-        })
+        Ok(ack(out))
+    }
+
+    /// `fsync` calls the replay log has made for ingests (with group commit, fewer than
+    /// ingests under concurrent load).
+    pub fn store_fsyncs(&self) -> u64 {
+        self.store.fsyncs()
     }
 
     /// Transitions stored.
     pub fn stored(&self) -> u64 {
-        self.store.lock().expect("store lock").len()
+        self.store.lock().len()
     }
 
     /// Copies the retained transitions into training arrays.
     pub fn training_data(&self, with_reward: bool) -> TrainingData {
-        let store = self.store.lock().expect("store lock");
+        let store = self.store.lock();
         let ts = store.transitions();
         let n = ts.len();
         let (od, ad) = ts
@@ -432,7 +468,7 @@ impl Agent {
     /// The agent's status.
     pub fn status(&self) -> AgentStatus {
         let (transitions, episodes) = {
-            let s = self.store.lock().expect("store lock");
+            let s = self.store.lock();
             (s.len(), s.episodes())
         };
         let train = self.learned.as_ref().map(|l| l.stats()).unwrap_or_default();
@@ -485,9 +521,9 @@ impl Agent {
         Ok(next)
     }
 
-    /// Flushes the replay log.
+    /// Flushes the replay log (after completing every ingest in progress).
     pub fn flush(&self) -> std::io::Result<()> {
-        self.store.lock().expect("store lock").sync()
+        self.store.flush()
     }
 
     /// Graceful stop: stops the training worker (a running job may finish within
@@ -519,6 +555,22 @@ impl Agent {
             tracing::error!("{p}");
         }
         problems
+    }
+}
+
+fn storage_error(e: std::io::Error) -> ProtoError {
+    ProtoError::new(
+        ErrorCode::Storage,
+        format!("could not store the batch durably: {e}"),
+    )
+}
+
+fn ack(out: AppendOutcome) -> IngestAck {
+    IngestAck {
+        version: PROTOCOL_VERSION,
+        accepted: out.accepted,
+        duplicates: out.duplicates,
+        stored_total: out.total,
     }
 }
 

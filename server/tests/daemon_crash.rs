@@ -1,7 +1,9 @@
 //! Crash safety of the real `foresightd`: acknowledged batches are sent while the trainer
 //! runs, the daemon is `kill -9`ed at a random moment, restarted on the same data
 //! directory, and must come back with every acknowledged transition (count and content)
-//! and the last checkpoint it announced. Five kills at different moments.
+//! and the last checkpoint it announced. Five kills at different moments, once with one
+//! fsync per ingest and one sender, once with group commit and four concurrent senders
+//! (whose acknowledgements then share fsyncs).
 
 mod daemon_util;
 
@@ -15,7 +17,7 @@ use foresight_proto::{EventKind, IngestAck, ModelSpec, Transition};
 use foresight_server::store::ReplayStore;
 use foresight_server::trainer;
 
-const CONFIG: &str = r#"
+const AGENT: &str = r#"
 trainer_nice = 0
 compute_threads = 1
 [[agents]]
@@ -50,6 +52,24 @@ fn rand_u64(state: &mut u64) -> u64 {
 
 #[test]
 fn kill_9_while_training_loses_nothing_acknowledged() {
+    crash_run("[store]\nfsync = \"always\"\n", 1);
+}
+
+#[test]
+fn kill_9_with_group_commit_loses_nothing_acknowledged() {
+    crash_run(
+        "[store]\nfsync = \"group\"\ngroup_commit_window_us = 300\n",
+        4,
+    );
+}
+
+/// Five kill-and-restart rounds with the `[store]` table `store` and `senders` threads
+/// streaming acknowledged batches.
+fn crash_run(store: &str, senders: u64) {
+    // `[store]` must come after the top-level keys and before `[[agents]]`.
+    let (top, agents) = AGENT.split_at(AGENT.find("[[agents]]").unwrap());
+    let config = format!("{top}{store}{agents}");
+    let config = config.as_str();
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     let mut acked: HashMap<(u64, u32), Transition> = HashMap::new();
@@ -62,7 +82,7 @@ fn kill_9_while_training_loses_nothing_acknowledged() {
     let mut next_episode = 0u64;
     let mut kill_delays = Vec::new();
     for rep in 0..5u32 {
-        let mut daemon = Daemon::start(&data, CONFIG);
+        let mut daemon = Daemon::start(&data, config);
         let peer = Peer::connect(&daemon.endpoint);
         let events = peer.events("crash");
         // Everything acknowledged before, and the last announced checkpoint, survived.
@@ -78,35 +98,43 @@ fn kill_9_while_training_loses_nothing_acknowledged() {
             "rep {rep}: model v{} served after restart, v{last_checkpoint} was checkpointed",
             st.model_version
         );
-        // Stream acknowledged batches from a second thread while training runs.
+        // Stream acknowledged batches from other threads while training runs (sender `j`
+        // uses the episodes `first + j`, `first + j + senders`, …).
         let stop = Arc::new(AtomicBool::new(false));
         let new_acked = Arc::new(Mutex::new(Vec::<Transition>::new()));
-        let sender = {
-            let (stop, new_acked) = (stop.clone(), new_acked.clone());
-            let key = peer.keys.ingest("crash");
-            let session = peer.session.clone();
-            let first_episode = next_episode;
-            std::thread::spawn(move || {
-                let peer = Peer {
-                    session,
-                    keys: foresight_proto::Keys::new("foresight").unwrap(),
-                };
-                let mut ep = first_episode;
-                while !stop.load(Ordering::Acquire) {
-                    let ts: Vec<Transition> = (0..16).map(|s| transition(ep, s)).collect();
-                    match peer.query::<IngestAck>(&key, batch(ts.clone()), Duration::from_secs(5)) {
-                        Some(Ok(ack)) => {
-                            assert_eq!(ack.accepted + ack.duplicates, 16);
-                            new_acked.lock().unwrap().extend(ts);
+        let sender_threads: Vec<_> = (0..senders)
+            .map(|j| {
+                let (stop, new_acked) = (stop.clone(), new_acked.clone());
+                let key = peer.keys.ingest("crash");
+                let session = peer.session.clone();
+                let first_episode = next_episode + j;
+                std::thread::spawn(move || {
+                    let peer = Peer {
+                        session,
+                        keys: foresight_proto::Keys::new("foresight").unwrap(),
+                    };
+                    let mut ep = first_episode;
+                    while !stop.load(Ordering::Acquire) {
+                        let ts: Vec<Transition> = (0..16).map(|s| transition(ep, s)).collect();
+                        match peer.query::<IngestAck>(
+                            &key,
+                            batch(ts.clone()),
+                            // Generous: a loaded machine's disk can stall an fsync.
+                            Duration::from_secs(20),
+                        ) {
+                            Some(Ok(ack)) => {
+                                assert_eq!(ack.accepted + ack.duplicates, 16);
+                                new_acked.lock().unwrap().extend(ts);
+                            }
+                            Some(Err(e)) => panic!("ingest rejected: {e:?}"),
+                            None => break, // the daemon died under us
                         }
-                        Some(Err(e)) => panic!("ingest rejected: {e:?}"),
-                        None => break, // the daemon died under us
+                        ep += senders;
                     }
-                    ep += 1;
-                }
-                ep
+                    ep
+                })
             })
-        };
+            .collect();
         // Wait until a training job runs, then kill at a random moment of it (or of the
         // next ones: the delay spans several jobs and checkpoint writes).
         let until = Instant::now() + Duration::from_secs(60);
@@ -122,7 +150,9 @@ fn kill_9_while_training_loses_nothing_acknowledged() {
         std::thread::sleep(delay);
         daemon.kill();
         stop.store(true, Ordering::Release);
-        next_episode = sender.join().unwrap() + 1;
+        for t in sender_threads {
+            next_episode = next_episode.max(t.join().unwrap() + 1);
+        }
         for t in new_acked.lock().unwrap().drain(..) {
             acked.insert((t.episode, t.step), t);
         }
@@ -173,7 +203,7 @@ fn kill_9_while_training_loses_nothing_acknowledged() {
         );
     }
     // A last restart, then a graceful stop: everything is still there.
-    let mut daemon = Daemon::start(&data, CONFIG);
+    let mut daemon = Daemon::start(&data, config);
     let peer = Peer::connect(&daemon.endpoint);
     let st = peer.status("crash");
     assert!(st.transitions >= acked.len() as u64);

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::Parser;
+use foresight_server::service::config::FsyncMode;
 use foresight_server::service::{Daemon, DaemonConfig, Mode};
 
 /// Hosts learned ensembles and model-predictive controllers and answers
@@ -41,6 +42,12 @@ struct Args {
     /// `nice` increment of the training threads (0 = same priority as acting).
     #[arg(long)]
     trainer_nice: Option<i32>,
+    /// When ingests are fsynced: `always` (one fsync each) or `group` (group commit).
+    #[arg(long)]
+    fsync: Option<FsyncMode>,
+    /// Group commit: extra wait (µs) for more ingests before a group's fsync.
+    #[arg(long)]
+    group_commit_window_us: Option<u64>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -72,6 +79,12 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(n) = args.trainer_nice {
         cfg.trainer_nice = n;
+    }
+    if let Some(f) = args.fsync {
+        cfg.store.fsync = f;
+    }
+    if let Some(w) = args.group_commit_window_us {
+        cfg.store.group_commit_window_us = w;
     }
     cfg.log_json |= args.log_json;
     init_logging(&cfg.log_level, cfg.log_json)?;

@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 use foresight_proto::AgentSpec;
 use serde::{Deserialize, Serialize};
 
+pub use crate::store::{FsyncMode, StoreConfig};
+
 /// Zenoh session mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -57,6 +59,10 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// compute_threads = 0        # 0 = all cores
 /// trainer_nice = 10          # training threads run at lower priority than acting
 ///
+/// [store]                    # how ingests are made durable (acknowledged = fsynced)
+/// fsync = "group"            # "always": one fsync per ingest; "group": group commit
+/// group_commit_window_us = 0 # extra wait for more ingests before a group's fsync
+///
 /// [[agents]]
 /// name = "pendulum"
 /// env = "pendulum"
@@ -91,6 +97,8 @@ pub struct DaemonConfig {
     pub log_level: String,
     /// Logs as JSON lines.
     pub log_json: bool,
+    /// How the replay logs are `fsync`ed (`[store]`; see [`StoreConfig`]).
+    pub store: StoreConfig,
     /// Agents to host (an agent's persisted spec in the data directory wins over this).
     pub agents: Vec<AgentSpec>,
 }
@@ -110,6 +118,7 @@ impl Default for DaemonConfig {
             trainer_nice: 10,
             log_level: "info".to_string(),
             log_json: false,
+            store: StoreConfig::default(),
             agents: Vec::new(),
         }
     }
@@ -167,6 +176,9 @@ mod tests {
         let toml_text = r#"
             listen = ["tcp/127.0.0.1:9000"]
             prefix = "lab"
+            [store]
+            fsync = "always"
+            group_commit_window_us = 250
             [[agents]]
             name = "p"
             env = "pendulum"
@@ -174,6 +186,7 @@ mod tests {
         "#;
         let json5_text = r#"{
             listen: ["tcp/127.0.0.1:9000"], prefix: "lab",
+            store: { fsync: "always", group_commit_window_us: 250 },
             agents: [{ name: "p", env: "pendulum", planner: { kind: "random_shooting", budget: 500 } }],
         }"#;
         let dir = tempfile::tempdir().unwrap();
@@ -185,10 +198,19 @@ mod tests {
         let cb = DaemonConfig::load(&b).unwrap();
         assert_eq!(ca, cb);
         assert_eq!(ca.agents[0].planner.budget, 500);
+        assert_eq!(ca.store.fsync, FsyncMode::Always);
+        assert_eq!(ca.store.group_commit_window_us, 250);
+        assert_eq!(
+            ca.store.group_commit_max_records,
+            StoreConfig::default().group_commit_max_records
+        );
+        assert_eq!(DaemonConfig::default().store.fsync, FsyncMode::Group);
         assert!(!ca.multicast_scouting);
         ca.zenoh_config().unwrap();
         let bad = dir.path().join("c.toml");
         std::fs::write(&bad, "listen = 3").unwrap();
+        assert!(DaemonConfig::load(&bad).is_err());
+        std::fs::write(&bad, "[store]\nfsync = \"sometimes\"").unwrap();
         assert!(DaemonConfig::load(&bad).is_err());
     }
 }

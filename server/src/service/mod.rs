@@ -5,7 +5,9 @@
 //! exist gets an `unknown_agent` error instead of silence, and an agent created at run time
 //! is served from the moment it exists, with no declaration race. Zenoh's callback threads
 //! only decode the key and hand the query to a pool: `act` to the compute pool (planning),
-//! everything else to the I/O pool (fsync, status). Replies are sent from the pool thread.
+//! everything else to the I/O pool (fsync, status). Replies are sent from the pool thread —
+//! except an `ingest`'s, which is sent once the `fsync` covering its batch has returned, by
+//! the thread that ran that `fsync` (group commit: [`crate::store::SharedStore`]).
 
 pub mod config;
 
@@ -22,6 +24,7 @@ use foresight_proto::{
 use zenoh::Wait;
 
 use crate::agent::{read_spec, Agent, SPEC_FILE};
+use crate::store::StoreConfig;
 use crate::trainer::TrainerOptions;
 pub use config::{DaemonConfig, Mode};
 
@@ -49,6 +52,7 @@ struct Inner {
     max_inflight_acts: usize,
     closing: AtomicBool,
     trainer: TrainerOptions,
+    store: StoreConfig,
 }
 
 impl Inner {
@@ -133,7 +137,7 @@ impl Inner {
                 format!("an agent named {name:?} exists already"),
             ));
         }
-        let (agent, recovery) = Agent::open(spec, &self.agent_dir(&name))?;
+        let (agent, recovery) = Agent::open(spec, &self.agent_dir(&name), self.store)?;
         let agent = Arc::new(agent);
         {
             let mut map = self.agents.write().expect("agents lock");
@@ -166,10 +170,20 @@ impl Inner {
         Ok(encode(&agent.act(&req, received)?))
     }
 
-    fn handle_ingest(&self, agent: &str, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
-        let agent = self.agent(agent)?;
-        let batch: TransitionBatch = decode(payload)?;
-        Ok(encode(&agent.ingest(&batch)?))
+    /// Stores a batch; `done` gets the encoded acknowledgement once it is on disk.
+    fn handle_ingest(
+        &self,
+        agent: &str,
+        payload: &[u8],
+        done: impl FnOnce(Result<Vec<u8>, ProtoError>) + Send + 'static,
+    ) {
+        let parsed = self
+            .agent(agent)
+            .and_then(|a| Ok((a, decode::<TransitionBatch>(payload)?)));
+        match parsed {
+            Ok((agent, batch)) => agent.ingest_then(&batch, move |r| done(r.map(|a| encode(&a)))),
+            Err(e) => done(Err(e)),
+        }
     }
 
     fn handle_status(&self, agent: &str) -> Result<Vec<u8>, ProtoError> {
@@ -224,7 +238,12 @@ impl Inner {
         } else {
             match self.keys.parse_agent_key(&key) {
                 Some((agent, "act")) => self.handle_act(agent, &payload, received),
-                Some((agent, "ingest")) => self.handle_ingest(agent, &payload),
+                Some((agent, "ingest")) => {
+                    // Acknowledged only once on disk: the reply is sent by whoever completes
+                    // the fsync covering the batch (maybe another ingest's thread).
+                    let k = key.clone();
+                    return self.handle_ingest(agent, &payload, move |r| send_reply(&query, &k, r));
+                }
                 Some((agent, "status")) => self.handle_status(agent),
                 Some((agent, "config")) => self.handle_config(agent, &payload),
                 _ => Err(ProtoError::new(
@@ -233,16 +252,21 @@ impl Inner {
                 )),
             }
         };
-        let sent = match result {
-            Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
-            Err(e) => {
-                tracing::debug!(key, code = e.code.name(), "rejected: {}", e.message);
-                query.reply_err(encode(&e.to_reply())).wait()
-            }
-        };
-        if let Err(e) = sent {
-            tracing::warn!(key, error = %e, "could not send reply");
+        send_reply(&query, &key, result);
+    }
+}
+
+/// Sends a query's reply: the bytes, or the error as an `ErrorReply`.
+fn send_reply(query: &zenoh::query::Query, key: &str, result: Result<Vec<u8>, ProtoError>) {
+    let sent = match result {
+        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+        Err(e) => {
+            tracing::debug!(key, code = e.code.name(), "rejected: {}", e.message);
+            query.reply_err(encode(&e.to_reply())).wait()
         }
+    };
+    if let Err(e) = sent {
+        tracing::warn!(key, error = %e, "could not send reply");
     }
 }
 
@@ -292,6 +316,7 @@ impl Daemon {
             trainer: TrainerOptions {
                 nice: cfg.trainer_nice,
             },
+            store: cfg.store,
         });
         let (specs, quarantined) = startup_specs(&cfg)?;
         for spec in specs {
@@ -369,14 +394,17 @@ impl Daemon {
                     let Some((agent, _)) = job_inner.keys.parse_agent_key(&key) else {
                         return;
                     };
-                    if let Err(e) = job_inner.handle_ingest(agent, &payload) {
-                        tracing::warn!(
-                            agent,
-                            code = e.code.name(),
-                            "dropped published transitions: {}",
-                            e.message
-                        );
-                    }
+                    let name = agent.to_string();
+                    job_inner.handle_ingest(agent, &payload, move |r| {
+                        if let Err(e) = r {
+                            tracing::warn!(
+                                agent = name,
+                                code = e.code.name(),
+                                "dropped published transitions: {}",
+                                e.message
+                            );
+                        }
+                    });
                 });
             })
             .await

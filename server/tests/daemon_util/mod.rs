@@ -157,7 +157,16 @@ impl Peer {
         let reply = replies.recv().ok()?;
         Some(match reply.result() {
             Ok(s) => Ok(s.payload().to_bytes().into_owned()),
-            Err(e) => Err(decode(&e.payload().to_bytes()).expect("error reply decodes")),
+            Err(e) => {
+                let bytes = e.payload().to_bytes();
+                // Zenoh itself answers "Timeout" when no reply came in time.
+                Err(decode(&bytes).unwrap_or_else(|_| {
+                    panic!(
+                        "{key}: not an ErrorReply: {:?} (no answer within {timeout:?}?)",
+                        String::from_utf8_lossy(&bytes)
+                    )
+                }))
+            }
         })
     }
 
