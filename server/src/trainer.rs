@@ -10,7 +10,8 @@
 //!    the served snapshot is never touched) and calls [`Ensemble::fit`] inside a private
 //!    rayon pool of `training.threads` threads — never on the compute pool that answers
 //!    `act` queries — whose threads run at a lower scheduling priority
-//!    (`nice`, [`TrainerOptions::nice`]) so that acting stays responsive,
+//!    (`nice`, [`TrainerOptions::nice`], and on Linux the `SCHED_IDLE` class,
+//!    [`TrainerOptions::sched_idle`]) so that acting stays responsive,
 //! 3. bumps the version, writes the checkpoint atomically, then swaps the served model
 //!    (`ArcSwap`: queries in flight keep the snapshot they started with) and publishes
 //!    `model_updated` and `checkpoint_written` events.
@@ -61,11 +62,18 @@ pub struct TrainerOptions {
     /// `nice` increment of the training threads (0 = same priority as acting, 19 = lowest).
     /// Linux schedules threads individually, so this lowers only the trainer.
     pub nice: i32,
+    /// Linux: put the training threads in the `SCHED_IDLE` class as well, so that they run
+    /// only on a core no normal thread wants and are preempted at once when a planning
+    /// thread wakes (a `nice` value still competes for a share of the CPU).
+    pub sched_idle: bool,
 }
 
 impl Default for TrainerOptions {
     fn default() -> Self {
-        Self { nice: 10 }
+        Self {
+            nice: 10,
+            sched_idle: true,
+        }
     }
 }
 
@@ -351,31 +359,49 @@ fn check_matches(m: &Ensemble, spec: &AgentSpec, ens: &EnsembleSpec) -> Result<(
     Ok(())
 }
 
-/// Lowers the calling thread's scheduling priority (Linux: per thread).
-fn lower_priority(nice: i32) {
+/// Lowers the calling thread's scheduling priority (Linux: per thread): `nice`, and the
+/// `SCHED_IDLE` class if asked.
+fn lower_priority(opts: TrainerOptions) {
     #[cfg(target_os = "linux")]
     {
+        #[repr(C)]
+        struct SchedParam {
+            sched_priority: i32,
+        }
         extern "C" {
             fn setpriority(which: i32, who: u32, prio: i32) -> i32;
+            fn sched_setscheduler(pid: i32, policy: i32, param: *const SchedParam) -> i32;
         }
-        if nice > 0 {
+        const SCHED_IDLE: i32 = 5;
+        if opts.nice > 0 {
             // SAFETY: plain libc call on the calling thread (PRIO_PROCESS = 0, who = 0).
-            let rc = unsafe { setpriority(0, 0, nice.min(19)) };
+            let rc = unsafe { setpriority(0, 0, opts.nice.min(19)) };
             if rc != 0 {
                 tracing::debug!("setpriority failed: {}", std::io::Error::last_os_error());
             }
         }
+        if opts.sched_idle {
+            let param = SchedParam { sched_priority: 0 };
+            // SAFETY: pid 0 is the calling thread; `param` outlives the call.
+            let rc = unsafe { sched_setscheduler(0, SCHED_IDLE, &param) };
+            if rc != 0 {
+                tracing::warn!(
+                    "could not put a training thread in SCHED_IDLE: {}",
+                    std::io::Error::last_os_error()
+                );
+            }
+        }
     }
     #[cfg(not(target_os = "linux"))]
-    let _ = nice;
+    let _ = opts;
 }
 
 fn worker(agent: Weak<Agent>, threads: usize, opts: TrainerOptions) {
-    lower_priority(opts.nice);
+    lower_priority(opts);
     let pool = match rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|i| format!("foresight-train-pool-{i}"))
-        .start_handler(move |_| lower_priority(opts.nice))
+        .start_handler(move |_| lower_priority(opts))
         .build()
     {
         Ok(p) => p,

@@ -42,6 +42,9 @@ struct Args {
     /// `nice` increment of the training threads (0 = same priority as acting).
     #[arg(long)]
     trainer_nice: Option<i32>,
+    /// Linux: training threads in the SCHED_IDLE class too (`true` or `false`).
+    #[arg(long)]
+    trainer_sched_idle: Option<bool>,
     /// When ingests are fsynced: `always` (one fsync each) or `group` (group commit).
     #[arg(long)]
     fsync: Option<FsyncMode>,
@@ -79,6 +82,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(n) = args.trainer_nice {
         cfg.trainer_nice = n;
+    }
+    if let Some(i) = args.trainer_sched_idle {
+        cfg.trainer_sched_idle = i;
     }
     if let Some(f) = args.fsync {
         cfg.store.fsync = f;

@@ -58,6 +58,7 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// data_dir = "foresight-data"
 /// compute_threads = 0        # 0 = all cores
 /// trainer_nice = 10          # training threads run at lower priority than acting
+/// trainer_sched_idle = true  # Linux: and in the SCHED_IDLE class
 ///
 /// [store]                    # how ingests are made durable (acknowledged = fsynced)
 /// fsync = "group"            # "always": one fsync per ingest; "group": group commit
@@ -93,6 +94,10 @@ pub struct DaemonConfig {
     /// `nice` increment of the training threads (0–19): training runs at a lower priority
     /// than acting so that `act` latency does not depend on whether a job is running.
     pub trainer_nice: i32,
+    /// Linux: the training threads also run in the `SCHED_IDLE` class, so they only get a
+    /// core no planning (or any normal) thread wants and are preempted as soon as one wakes;
+    /// `nice` alone still leaves them a share of a contended core and a wake-up delay.
+    pub trainer_sched_idle: bool,
     /// Log filter (`tracing` env-filter syntax).
     pub log_level: String,
     /// Logs as JSON lines.
@@ -116,6 +121,7 @@ impl Default for DaemonConfig {
             io_threads: 2,
             max_inflight_acts: 1024,
             trainer_nice: 10,
+            trainer_sched_idle: true,
             log_level: "info".to_string(),
             log_json: false,
             store: StoreConfig::default(),

@@ -315,6 +315,7 @@ impl Daemon {
             closing: AtomicBool::new(false),
             trainer: TrainerOptions {
                 nice: cfg.trainer_nice,
+                sched_idle: cfg.trainer_sched_idle,
             },
             store: cfg.store,
         });
