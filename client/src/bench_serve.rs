@@ -17,6 +17,9 @@
 //! (`ActReply::planning_us`): decoding, validation, the hop to the compute pool, encoding
 //! and the reply. Goals ([`Goals`]): busy/idle p99 ≤ 1.5 and overhead ≤ 1.5 × the raw
 //! Zenoh round trip (both at the median).
+//!
+//! Last, [`store_throughput`] measures the replay store alone: concurrent ingests per
+//! second with one `fsync` per ingest (`[store] fsync = "always"`) and with group commit.
 
 use std::time::{Duration, Instant};
 
@@ -25,6 +28,7 @@ use foresight_proto::{
     PlannerSpec, TrainingSpec, Transition,
 };
 use foresight_server::service::{Daemon, DaemonConfig};
+use foresight_server::store::{FsyncMode, ReplayStore, SharedStore, StoreConfig};
 use serde::Serialize;
 use zenoh::Wait;
 
@@ -57,6 +61,12 @@ pub struct BenchServeOptions {
     pub trainer_nice: i32,
     /// Planning threads of the daemon (0 = all cores).
     pub compute_threads: usize,
+    /// Training threads in `SCHED_IDLE` (the daemon's `trainer_sched_idle`).
+    pub trainer_sched_idle: bool,
+    /// Concurrent writers of the store throughput measurement.
+    pub store_writers: u32,
+    /// Ingests per writer of the store throughput measurement.
+    pub store_ingests: u32,
 }
 
 impl Default for BenchServeOptions {
@@ -74,6 +84,9 @@ impl Default for BenchServeOptions {
             transitions: 2000,
             trainer_nice: DaemonConfig::default().trainer_nice,
             compute_threads: 0,
+            trainer_sched_idle: DaemonConfig::default().trainer_sched_idle,
+            store_writers: 8,
+            store_ingests: 40,
         }
     }
 }
@@ -131,6 +144,73 @@ pub struct Report {
     pub busy_trainings: u64,
     /// Goals.
     pub goals: Goals,
+    /// Replay store with one `fsync` per ingest.
+    pub store_always: StoreThroughput,
+    /// Replay store with group commit.
+    pub store_group: StoreThroughput,
+}
+
+/// Concurrent ingests into a replay store (16 transitions each, every one acknowledged
+/// only once on disk).
+#[derive(Debug, Clone, Serialize)]
+pub struct StoreThroughput {
+    /// Ingests acknowledged.
+    pub ingests: u64,
+    /// Acknowledged ingests per second.
+    pub ingests_per_s: f64,
+    /// `fsync` calls made.
+    pub fsyncs: u64,
+}
+
+/// Measures the replay store alone: `writers` threads each append `ingests` batches of 16
+/// transitions to a [`SharedStore`] in a temporary directory next to the system's temp
+/// dir, with `config`.
+pub fn store_throughput(
+    config: StoreConfig,
+    writers: u32,
+    ingests: u32,
+) -> anyhow::Result<StoreThroughput> {
+    let dir = std::env::temp_dir().join(format!(
+        "foresight-bench-store-{}-{:?}",
+        std::process::id(),
+        config.fsync
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (store, _) = ReplayStore::open(&dir, u64::MAX)?;
+    let store = std::sync::Arc::new(SharedStore::new(store, config));
+    let started = Instant::now();
+    let outcome: anyhow::Result<()> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..writers)
+            .map(|w| {
+                let store = store.clone();
+                s.spawn(move || -> std::io::Result<()> {
+                    for k in 0..ingests {
+                        let base = (w * ingests + k) * 16;
+                        let batch: Vec<Transition> =
+                            (base..base + 16).map(pendulum_transition).collect();
+                        store.append(&batch)?;
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join()
+                .map_err(|_| anyhow::anyhow!("a store writer panicked"))??;
+        }
+        Ok(())
+    });
+    let secs = started.elapsed().as_secs_f64();
+    let fsyncs = store.fsyncs();
+    drop(store);
+    let _ = std::fs::remove_dir_all(&dir);
+    outcome?;
+    let n = writers as u64 * ingests as u64;
+    Ok(StoreThroughput {
+        ingests: n,
+        ingests_per_s: n as f64 / secs.max(1e-9),
+        fsyncs,
+    })
 }
 
 fn percentile(sorted: &[u64], q: f64) -> u64 {
@@ -212,6 +292,7 @@ async fn run_in(
         data_dir: data_dir.to_path_buf(),
         compute_threads: opts.compute_threads,
         trainer_nice: opts.trainer_nice,
+        trainer_sched_idle: opts.trainer_sched_idle,
         agents: vec![spec],
         ..DaemonConfig::default()
     };
@@ -325,6 +406,21 @@ async fn measure(
     let (raw_p50_us, raw_p99_us) = (percentile(&raw, 0.5), percentile(&raw, 0.99));
     client.close().await?;
 
+    let store = |fsync| StoreConfig {
+        fsync,
+        ..StoreConfig::default()
+    };
+    let store_always = store_throughput(
+        store(FsyncMode::Always),
+        opts.store_writers,
+        opts.store_ingests,
+    )?;
+    let store_group = store_throughput(
+        store(FsyncMode::Group),
+        opts.store_writers,
+        opts.store_ingests,
+    )?;
+
     let ratio = busy.p99_us as f64 / idle.p99_us.max(1) as f64;
     let over = idle.overhead_p50_us as f64 / raw_p50_us.max(1) as f64;
     Ok(Report {
@@ -334,6 +430,8 @@ async fn measure(
         raw_p50_us,
         raw_p99_us,
         busy_trainings,
+        store_always,
+        store_group,
         goals: Goals {
             busy_idle_p99_ratio: ratio,
             busy_idle_ok: ratio <= 1.5,

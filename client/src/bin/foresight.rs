@@ -411,6 +411,15 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                     r.raw_p99_us as f64 / 1e3
                 );
                 println!(
+                    "replay store, {} concurrent ingests of 16: fsync=always {:.0}/s ({} fsyncs), \
+                     fsync=group {:.0}/s ({} fsyncs)",
+                    r.store_group.ingests,
+                    r.store_always.ingests_per_s,
+                    r.store_always.fsyncs,
+                    r.store_group.ingests_per_s,
+                    r.store_group.fsyncs
+                );
+                println!(
                     "busy/idle p99 {:.2} (goal <= 1.5: {}) · daemon overhead / raw zenoh {:.2} (goal <= 1.5: {})",
                     r.goals.busy_idle_p99_ratio,
                     if r.goals.busy_idle_ok { "met" } else { "missed" },
