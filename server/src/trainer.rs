@@ -10,7 +10,7 @@
 //!    the served snapshot is never touched) and calls [`Ensemble::fit`] inside a private
 //!    rayon pool of `training.threads` threads — never on the compute pool that answers
 //!    `act` queries — whose threads run at a lower scheduling priority
-//!    (`nice`, [`TrainerOptions::nice`], and on Linux the `SCHED_IDLE` class,
+//!    (`nice`, [`TrainerOptions::nice`], or on Linux the `SCHED_IDLE` class if asked,
 //!    [`TrainerOptions::sched_idle`]) so that acting stays responsive,
 //! 3. bumps the version, writes the checkpoint atomically, then swaps the served model
 //!    (`ArcSwap`: queries in flight keep the snapshot they started with) and publishes
@@ -64,7 +64,9 @@ pub struct TrainerOptions {
     pub nice: i32,
     /// Linux: put the training threads in the `SCHED_IDLE` class as well, so that they run
     /// only on a core no normal thread wants and are preempted at once when a planning
-    /// thread wakes (a `nice` value still competes for a share of the CPU).
+    /// thread wakes (a `nice` value still competes for a share of the CPU). The price: the
+    /// trainer then yields to every other process on the machine too, and starves when it
+    /// is loaded. Off by default.
     pub sched_idle: bool,
 }
 
@@ -72,7 +74,7 @@ impl Default for TrainerOptions {
     fn default() -> Self {
         Self {
             nice: 10,
-            sched_idle: true,
+            sched_idle: false,
         }
     }
 }

@@ -134,6 +134,9 @@ enum BenchCommand {
         /// Timed `act` queries per phase.
         #[arg(long, default_value_t = 300)]
         queries: u32,
+        /// Run the daemon's training threads in SCHED_IDLE (Linux; `trainer_sched_idle`).
+        #[arg(long)]
+        trainer_sched_idle: bool,
     },
     /// iCEM planning steps on the learned ensemble at HalfCheetah sizes.
     Plan {
@@ -380,16 +383,29 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 }
             }
         }
-        BenchCommand::Serve { queries } => {
+        BenchCommand::Serve {
+            queries,
+            trainer_sched_idle,
+        } => {
             use foresight_client::bench_serve::{run, BenchServeOptions};
             let r = run(BenchServeOptions {
                 queries: *queries,
+                trainer_sched_idle: *trainer_sched_idle,
                 ..BenchServeOptions::default()
             })
             .await?;
             if json_out {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
+                println!(
+                    "trainer: nice {}{}",
+                    r.options.trainer_nice,
+                    if r.options.trainer_sched_idle {
+                        ", SCHED_IDLE"
+                    } else {
+                        ""
+                    }
+                );
                 println!(
                     "{:<14} {:>9} {:>9} {:>13} {:>13} {:>10}",
                     "phase", "p50 ms", "p99 ms", "planning p50", "overhead p50", "training"

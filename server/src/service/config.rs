@@ -58,7 +58,7 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// data_dir = "foresight-data"
 /// compute_threads = 0        # 0 = all cores
 /// trainer_nice = 10          # training threads run at lower priority than acting
-/// trainer_sched_idle = true  # Linux: and in the SCHED_IDLE class
+/// trainer_sched_idle = false # Linux: SCHED_IDLE instead (starves on a loaded machine)
 ///
 /// [store]                    # how ingests are made durable (acknowledged = fsynced)
 /// fsync = "group"            # "always": one fsync per ingest; "group": group commit
@@ -97,6 +97,9 @@ pub struct DaemonConfig {
     /// Linux: the training threads also run in the `SCHED_IDLE` class, so they only get a
     /// core no planning (or any normal) thread wants and are preempted as soon as one wakes;
     /// `nice` alone still leaves them a share of a contended core and a wake-up delay.
+    /// Off by default: in `SCHED_IDLE` the trainer also yields to *every other process*,
+    /// so on a machine loaded by anything else it starves and the model falls behind the
+    /// data. Turn it on where the daemon has the machine to itself and act latency matters.
     pub trainer_sched_idle: bool,
     /// Log filter (`tracing` env-filter syntax).
     pub log_level: String,
@@ -121,7 +124,7 @@ impl Default for DaemonConfig {
             io_threads: 2,
             max_inflight_acts: 1024,
             trainer_nice: 10,
-            trainer_sched_idle: true,
+            trainer_sched_idle: false,
             log_level: "info".to_string(),
             log_json: false,
             store: StoreConfig::default(),
