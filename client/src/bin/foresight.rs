@@ -137,6 +137,9 @@ enum BenchCommand {
         /// Timed `act` queries per phase.
         #[arg(long, default_value_t = 300)]
         queries: u32,
+        /// Run the daemon's training threads in SCHED_IDLE (Linux; `trainer_sched_idle`).
+        #[arg(long)]
+        trainer_sched_idle: bool,
     },
     /// iCEM planning steps on the learned ensemble at HalfCheetah sizes.
     Plan {
@@ -404,16 +407,29 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 }
             }
         }
-        BenchCommand::Serve { queries } => {
+        BenchCommand::Serve {
+            queries,
+            trainer_sched_idle,
+        } => {
             use foresight_client::bench_serve::{run, BenchServeOptions};
             let r = run(BenchServeOptions {
                 queries: *queries,
+                trainer_sched_idle: *trainer_sched_idle,
                 ..BenchServeOptions::default()
             })
             .await?;
             if json_out {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
+                println!(
+                    "trainer: nice {}{}",
+                    r.options.trainer_nice,
+                    if r.options.trainer_sched_idle {
+                        ", SCHED_IDLE"
+                    } else {
+                        ""
+                    }
+                );
                 println!(
                     "{:<14} {:>9} {:>9} {:>13} {:>13} {:>10}",
                     "phase", "p50 ms", "p99 ms", "planning p50", "overhead p50", "training"
@@ -433,6 +449,15 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                     "raw zenoh round trip: p50 {:.3} ms, p99 {:.3} ms",
                     r.raw_p50_us as f64 / 1e3,
                     r.raw_p99_us as f64 / 1e3
+                );
+                println!(
+                    "replay store, {} concurrent ingests of 16: fsync=always {:.0}/s ({} fsyncs), \
+                     fsync=group {:.0}/s ({} fsyncs)",
+                    r.store_group.ingests,
+                    r.store_always.ingests_per_s,
+                    r.store_always.fsyncs,
+                    r.store_group.ingests_per_s,
+                    r.store_group.fsyncs
                 );
                 println!(
                     "busy/idle p99 {:.2} (goal <= 1.5: {}) · daemon overhead / raw zenoh {:.2} (goal <= 1.5: {})",

@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 use foresight_proto::AgentSpec;
 use serde::{Deserialize, Serialize};
 
+pub use crate::store::{FsyncMode, StoreConfig};
+
 /// Zenoh session mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -56,6 +58,11 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// data_dir = "foresight-data"
 /// compute_threads = 0        # 0 = all cores
 /// trainer_nice = 10          # training threads run at lower priority than acting
+/// trainer_sched_idle = false # Linux: SCHED_IDLE instead (starves on a loaded machine)
+///
+/// [store]                    # how ingests are made durable (acknowledged = fsynced)
+/// fsync = "group"            # "always": one fsync per ingest; "group": group commit
+/// group_commit_window_us = 0 # extra wait for more ingests before a group's fsync
 ///
 /// [[agents]]
 /// name = "pendulum"
@@ -87,10 +94,19 @@ pub struct DaemonConfig {
     /// `nice` increment of the training threads (0–19): training runs at a lower priority
     /// than acting so that `act` latency does not depend on whether a job is running.
     pub trainer_nice: i32,
+    /// Linux: the training threads also run in the `SCHED_IDLE` class, so they only get a
+    /// core no planning (or any normal) thread wants and are preempted as soon as one wakes;
+    /// `nice` alone still leaves them a share of a contended core and a wake-up delay.
+    /// Off by default: in `SCHED_IDLE` the trainer also yields to *every other process*,
+    /// so on a machine loaded by anything else it starves and the model falls behind the
+    /// data. Turn it on where the daemon has the machine to itself and act latency matters.
+    pub trainer_sched_idle: bool,
     /// Log filter (`tracing` env-filter syntax).
     pub log_level: String,
     /// Logs as JSON lines.
     pub log_json: bool,
+    /// How the replay logs are `fsync`ed (`[store]`; see [`StoreConfig`]).
+    pub store: StoreConfig,
     /// Agents to host (an agent's persisted spec in the data directory wins over this).
     pub agents: Vec<AgentSpec>,
 }
@@ -108,8 +124,10 @@ impl Default for DaemonConfig {
             io_threads: 2,
             max_inflight_acts: 1024,
             trainer_nice: 10,
+            trainer_sched_idle: false,
             log_level: "info".to_string(),
             log_json: false,
+            store: StoreConfig::default(),
             agents: Vec::new(),
         }
     }
@@ -167,6 +185,9 @@ mod tests {
         let toml_text = r#"
             listen = ["tcp/127.0.0.1:9000"]
             prefix = "lab"
+            [store]
+            fsync = "always"
+            group_commit_window_us = 250
             [[agents]]
             name = "p"
             env = "pendulum"
@@ -174,6 +195,7 @@ mod tests {
         "#;
         let json5_text = r#"{
             listen: ["tcp/127.0.0.1:9000"], prefix: "lab",
+            store: { fsync: "always", group_commit_window_us: 250 },
             agents: [{ name: "p", env: "pendulum", planner: { kind: "random_shooting", budget: 500 } }],
         }"#;
         let dir = tempfile::tempdir().unwrap();
@@ -185,10 +207,19 @@ mod tests {
         let cb = DaemonConfig::load(&b).unwrap();
         assert_eq!(ca, cb);
         assert_eq!(ca.agents[0].planner.budget, 500);
+        assert_eq!(ca.store.fsync, FsyncMode::Always);
+        assert_eq!(ca.store.group_commit_window_us, 250);
+        assert_eq!(
+            ca.store.group_commit_max_records,
+            StoreConfig::default().group_commit_max_records
+        );
+        assert_eq!(DaemonConfig::default().store.fsync, FsyncMode::Group);
         assert!(!ca.multicast_scouting);
         ca.zenoh_config().unwrap();
         let bad = dir.path().join("c.toml");
         std::fs::write(&bad, "listen = 3").unwrap();
+        assert!(DaemonConfig::load(&bad).is_err());
+        std::fs::write(&bad, "[store]\nfsync = \"sometimes\"").unwrap();
         assert!(DaemonConfig::load(&bad).is_err());
     }
 }
