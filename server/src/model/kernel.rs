@@ -15,26 +15,15 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
-/// Largest number of rows of one parallel task of [`run_batched`].
-pub const ROW_CHUNK: usize = 256;
-/// Smallest number of rows of one parallel task; every task starts at a multiple of it.
-/// Results never depend on the task size.
-pub const MIN_ROW_CHUNK: usize = 64;
-
-/// Task size for `counts` rows per member: [`ROW_CHUNK`], halved (down to
-/// [`MIN_ROW_CHUNK`]) until there are at least four tasks per rayon thread.
-pub fn chunk_rows(counts: &[usize]) -> usize {
-    let total: usize = counts.iter().sum();
-    let want = 4 * rayon::current_num_threads();
-    let mut chunk = ROW_CHUNK;
-    while chunk > MIN_ROW_CHUNK
-        && counts.iter().map(|c| c.div_ceil(chunk)).sum::<usize>() < want
-        && total > 0
-    {
-        chunk /= 2;
-    }
-    chunk
-}
+/// Largest number of rows of one member pushed through the network in one call (one
+/// sgemm per layer): bigger calls amortise the packing of the weights over more rows, but
+/// the two hidden-activation buffers of a call must stay in L2.
+pub const ROW_CHUNK: usize = 512;
+/// Target number of rows of one parallel task of [`run_batched`] when there are many
+/// more rows than threads (extra tasks let idle threads steal work).
+pub const TASK_ROWS: usize = 768;
+/// Granularity of [`BatchWorkspace`] capacities, rows.
+const CAP_ROUND: usize = 64;
 
 /// `c (m×n) = a (m×k) · b (k×n) + beta · c`, all row-major contiguous (single-threaded
 /// sgemm; callers split rows over rayon). Also used by the benchmarks' peak measurement.
@@ -197,6 +186,166 @@ fn ln_1_to_2(y: f32) -> f32 {
 #[inline(always)]
 pub fn softplus(x: f32) -> f32 {
     x.max(0.0) + ln_1_to_2(1.0 + exp_approx(-x.abs()))
+}
+
+/// `ln(x)` for positive normal `x`: exponent and mantissa split, then the polynomial of
+/// `ln` on `[1, 2]` (absolute error below 1e-6 on the mantissa part). Branch-free, so that
+/// loops over slices vectorise (unlike `f32::ln`, a scalar libm call).
+#[inline(always)]
+pub fn ln_approx(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let e = ((bits >> 23) & 0xff) as i32 - 127;
+    let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    e as f32 * std::f32::consts::LN_2 + ln_1_to_2(m)
+}
+
+/// [`ln_approx`] of every value, in place (dispatched like [`bias_activation`]).
+pub fn ln_in_place(x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { ln_in_place_avx512(x) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { ln_in_place_avx2(x) };
+        }
+    }
+    ln_in_place_generic(x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn ln_in_place_avx512(x: &mut [f32]) {
+    ln_in_place_generic(x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn ln_in_place_avx2(x: &mut [f32]) {
+    ln_in_place_generic(x)
+}
+
+#[inline(always)]
+fn ln_in_place_generic(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v = ln_approx(*v));
+}
+
+/// The standard normal quantile `Φ⁻¹(u)` for `u ∈ (0, 1)`, as `√2·erfinv(2u − 1)` with
+/// Giles' single-precision `erfinv` ("Approximating the erfinv function", GPU Computing
+/// Gems, 2011): both polynomial branches are evaluated and one selected, so that the
+/// function is branch-free and vectorises. `1 − u` and `1 + (2u − 1)` are formed as
+/// `4u(1 − u)`, exact for the dyadic `u` of [`counter_normal`].
+#[inline(always)]
+pub fn normal_quantile(u: f32) -> f32 {
+    let x = 2.0 * u - 1.0;
+    let w = -ln_approx(4.0 * u * (1.0 - u));
+    let c = w - 2.5;
+    let mut p = 2.810_226_4e-8f32;
+    p = 3.432_739_4e-7 + p * c;
+    p = -3.523_387_7e-6 + p * c;
+    p = -4.391_506_5e-6 + p * c;
+    p = 2.185_808_7e-4 + p * c;
+    p = -1.253_725e-3 + p * c;
+    p = -4.177_681_6e-3 + p * c;
+    p = 2.466_407_3e-1 + p * c;
+    p = 1.501_409_4 + p * c;
+    let t = w.max(0.0).sqrt() - 3.0;
+    let mut q = -2.002_142_6e-4f32;
+    q = 1.009_505_6e-4 + q * t;
+    q = 1.349_343_2e-3 + q * t;
+    q = -3.673_428_4e-3 + q * t;
+    q = 5.739_507_7e-3 + q * t;
+    q = -7.622_461_3e-3 + q * t;
+    q = 9.438_870_5e-3 + q * t;
+    q = 1.001_674_1 + q * t;
+    q = 2.832_976_8 + q * t;
+    let r = if w < 5.0 { p } else { q };
+    std::f32::consts::SQRT_2 * r * x
+}
+
+/// MurmurHash3's 32-bit finaliser.
+#[inline(always)]
+fn fmix32(mut h: u32) -> u32 {
+    h ^= h >> 16;
+    h = h.wrapping_mul(0x85eb_ca6b);
+    h ^= h >> 13;
+    h = h.wrapping_mul(0xc2b2_ae35);
+    h ^ (h >> 16)
+}
+
+/// Standard normal number `d` of the stream `key`: a counter-based generator (no state,
+/// random access), `u = (⌊h/2⁹⌋ + ½)·2⁻²³` from two rounds of [`fmix32`] over the key and
+/// the counter, then [`normal_quantile`]. Tails are cut at ±5.3σ (mass ≈ 1e-7).
+#[inline(always)]
+pub fn counter_normal(key: u64, d: u32) -> f32 {
+    counter_normal_parts(
+        key as u32,
+        ((key >> 32) as u32).wrapping_add(d.wrapping_mul(0x9e37_79b9)),
+    )
+}
+
+#[inline(always)]
+fn counter_normal_parts(lo: u32, hi: u32) -> f32 {
+    let h = fmix32(lo ^ fmix32(hi));
+    let u = ((h >> 9) as i32 as f32 + 0.5) * (1.0 / 8_388_608.0);
+    normal_quantile(u)
+}
+
+/// `out[r·dim + d] = counter_normal(keys[r], d)` for every row `r` of `keys`, vectorised
+/// (dispatched like [`bias_activation`]; the arithmetic is identical in every build).
+pub fn fill_normals(keys: &[u64], dim: usize, out: &mut [f32]) {
+    assert_eq!(out.len(), keys.len() * dim);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { fill_normals_avx512(keys, dim, out) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { fill_normals_avx2(keys, dim, out) };
+        }
+    }
+    fill_normals_generic(keys, dim, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fill_normals_avx512(keys: &[u64], dim: usize, out: &mut [f32]) {
+    fill_normals_generic(keys, dim, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn fill_normals_avx2(keys: &[u64], dim: usize, out: &mut [f32]) {
+    fill_normals_generic(keys, dim, out)
+}
+
+#[inline(always)]
+fn fill_normals_generic(keys: &[u64], dim: usize, out: &mut [f32]) {
+    // Blocks of flat (lo, hi) counter words, so that the hash and quantile run on full
+    // vectors whatever `dim` is.
+    const B: usize = 256;
+    let mut lo = [0u32; B];
+    let mut hi = [0u32; B];
+    let mut i = 0;
+    let mut start = 0;
+    for (r, &key) in keys.iter().enumerate() {
+        for d in 0..dim {
+            lo[i] = key as u32;
+            hi[i] = ((key >> 32) as u32).wrapping_add((d as u32).wrapping_mul(0x9e37_79b9));
+            i += 1;
+            if i == B || (r + 1 == keys.len() && d + 1 == dim) {
+                for ((z, &l), &h) in out[start..start + i].iter_mut().zip(&lo[..i]).zip(&hi[..i]) {
+                    *z = counter_normal_parts(l, h);
+                }
+                start += i;
+                i = 0;
+            }
+        }
+    }
 }
 
 /// Applies `y = act(y + bias)` row by row, in place; `y` is `rows × bias.len()`.
@@ -708,14 +857,14 @@ pub struct BatchWorkspace {
 }
 
 impl BatchWorkspace {
-    /// Rows per member the buffers hold (a multiple of [`ROW_CHUNK`]).
+    /// Rows per member the buffers hold.
     pub fn capacity(&self) -> usize {
         self.cap
     }
 
     /// Makes room for `rows` rows per member of `members` (allocates only when growing).
     pub fn reserve(&mut self, members: &[Mlp], rows: usize) {
-        let cap = rows.div_ceil(ROW_CHUNK).max(1) * ROW_CHUNK;
+        let cap = rows.div_ceil(CAP_ROUND).max(1) * CAP_ROUND;
         let e = members.len();
         let (din, dout, dh) = (
             members[0].in_dim(),
@@ -745,13 +894,52 @@ impl BatchWorkspace {
     }
 }
 
-/// Evaluates `counts[k]` rows on member `k`, for all members at once, in parallel over
-/// members × chunks of [`chunk_rows`] rows (a power of two between [`MIN_ROW_CHUNK`] and
-/// [`ROW_CHUNK`], so chunks start at multiples of [`MIN_ROW_CHUNK`]). For each chunk, `gather(k, row0, input)` fills
-/// the chunk's input rows (`input.len() / in_dim` rows starting at member row `row0`), the
-/// chunk is pushed through the network, and `post(k, row0, out)` may transform the output
-/// rows in place. Afterwards [`BatchWorkspace::output`] holds the outputs. The result of a
-/// row depends only on its inputs (not on the thread count). Call
+/// Raw base pointer of a [`BatchWorkspace`] buffer, shared by the tasks of
+/// [`run_batched`], which touch disjoint row ranges of it.
+#[derive(Clone, Copy)]
+struct SharedBuf(*mut f32);
+// SAFETY: only used by `run_batched`, whose tasks access pairwise disjoint ranges.
+unsafe impl Send for SharedBuf {}
+// SAFETY: as above.
+unsafe impl Sync for SharedBuf {}
+
+impl SharedBuf {
+    /// Rows `r0..r0 + rows` of member `k`'s region (`cap` rows of `width`).
+    ///
+    /// # Safety
+    /// The range must lie inside the buffer and no other live slice may overlap it.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn rows(
+        &self,
+        k: usize,
+        cap: usize,
+        width: usize,
+        r0: usize,
+        rows: usize,
+    ) -> &mut [f32] {
+        std::slice::from_raw_parts_mut(self.0.add((k * cap + r0) * width), rows * width)
+    }
+}
+
+/// Number of parallel tasks of [`run_batched`] for `total` rows on `threads` threads: a
+/// multiple of the thread count (so that equal tasks keep every thread equally busy), one
+/// per thread unless there are more than [`TASK_ROWS`] rows per thread.
+pub fn task_count(total: usize, threads: usize) -> usize {
+    let threads = threads.max(1);
+    let per_thread = total.div_ceil(threads * TASK_ROWS).max(1);
+    (threads * per_thread).min(total.max(1))
+}
+
+/// Evaluates `counts[k]` rows on member `k`, for all members at once, in parallel.
+///
+/// The rows of all members, concatenated, are cut into [`task_count`] equal contiguous
+/// ranges, one rayon task each (so every thread gets the same number of rows, whatever the
+/// member count); inside a task every member's segment goes through the network in calls
+/// of at most [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
+/// input rows (`input.len() / in_dim` rows starting at member row `row0`), the rows are
+/// pushed through member `k`, and `post(k, row0, out)` may transform the output rows in
+/// place. Afterwards [`BatchWorkspace::output`] holds the outputs. The result of a row
+/// depends only on its inputs (not on the thread count or the split). Call
 /// [`BatchWorkspace::reserve`] first; does not allocate.
 pub fn run_batched<G, P>(
     members: &[Mlp],
@@ -773,35 +961,62 @@ pub fn run_batched<G, P>(
     let din = members[0].in_dim();
     let dout = members[0].out_dim();
     let dh = members[0].max_hidden().max(1);
-    let chunk = chunk_rows(counts);
-    let chunks_per_member = cap / chunk;
-    let BatchWorkspace {
-        input,
-        buf_a,
-        buf_b,
-        out,
-        ..
-    } = ws;
-    input[..e * cap * din]
-        .par_chunks_mut(chunk * din)
-        .zip(buf_a[..e * cap * dh].par_chunks_mut(chunk * dh))
-        .zip(buf_b[..e * cap * dh].par_chunks_mut(chunk * dh))
-        .zip(out[..e * cap * dout].par_chunks_mut(chunk * dout))
-        .enumerate()
-        .with_max_len(1)
-        .for_each(|(t, (((inp, a), b), o))| {
-            let k = t / chunks_per_member;
-            let row0 = (t % chunks_per_member) * chunk;
-            if row0 >= counts[k] {
-                return;
+    let total: usize = counts.iter().sum();
+    if total == 0 {
+        return;
+    }
+    for (v, width) in [
+        (&ws.input, din),
+        (&ws.buf_a, dh),
+        (&ws.buf_b, dh),
+        (&ws.out, dout),
+    ] {
+        assert!(v.len() >= e * cap * width, "BatchWorkspace::reserve first");
+    }
+    let tasks = task_count(total, rayon::current_num_threads());
+    let (input, buf_a, buf_b, out) = (
+        SharedBuf(ws.input.as_mut_ptr()),
+        SharedBuf(ws.buf_a.as_mut_ptr()),
+        SharedBuf(ws.buf_b.as_mut_ptr()),
+        SharedBuf(ws.out.as_mut_ptr()),
+    );
+    let run = |t: usize| {
+        let (lo, hi) = (total * t / tasks, total * (t + 1) / tasks);
+        let mut base = 0;
+        for (k, &count) in counts.iter().enumerate() {
+            let (start, end) = (base, base + count);
+            base = end;
+            let (a0, a1) = (lo.max(start), hi.min(end));
+            if a0 >= a1 {
+                continue;
             }
-            let rows = (counts[k] - row0).min(chunk);
-            let inp = &mut inp[..rows * din];
-            gather(k, row0, inp);
-            let o = &mut o[..rows * dout];
-            members[k].forward(rows, inp, a, b, o);
-            post(k, row0, o);
-        });
+            let (seg0, seg) = (a0 - start, a1 - a0);
+            let calls = seg.div_ceil(ROW_CHUNK);
+            for c in 0..calls {
+                let r0 = seg0 + seg * c / calls;
+                let rows = seg0 + seg * (c + 1) / calls - r0;
+                // SAFETY: tasks cover disjoint global row ranges, hence disjoint member row
+                // ranges `r0..r0 + rows` (< counts[k] ≤ cap) of every buffer, whose sizes
+                // were checked above.
+                let (inp, a, b, o) = unsafe {
+                    (
+                        input.rows(k, cap, din, r0, rows),
+                        buf_a.rows(k, cap, dh, r0, rows),
+                        buf_b.rows(k, cap, dh, r0, rows),
+                        out.rows(k, cap, dout, r0, rows),
+                    )
+                };
+                gather(k, r0, inp);
+                members[k].forward(rows, inp, a, b, o);
+                post(k, r0, o);
+            }
+        }
+    };
+    if tasks == 1 {
+        run(0);
+    } else {
+        (0..tasks).into_par_iter().with_max_len(1).for_each(run);
+    }
 }
 
 #[cfg(test)]
@@ -830,6 +1045,92 @@ mod tests {
         }
         assert_eq!(exp_approx(-1000.0), exp_approx(-87.0));
         assert!(exp_approx(1000.0).is_finite());
+    }
+
+    #[test]
+    fn ln_approx_is_accurate() {
+        let mut x = 1e-30f32;
+        while x < 1e30 {
+            let (a, t) = (ln_approx(x) as f64, (x as f64).ln());
+            assert!(
+                (a - t).abs() < 2e-6 * (1.0 + t.abs()),
+                "ln({x}) = {a}, want {t}"
+            );
+            x *= 1.0137;
+        }
+        let mut v: Vec<f32> = (1..1000).map(|i| i as f32 * 0.01).collect();
+        let want: Vec<f32> = v.iter().map(|&x| ln_approx(x)).collect();
+        ln_in_place(&mut v);
+        assert_eq!(v, want, "dispatched build matches the scalar function");
+    }
+
+    #[test]
+    fn normal_quantile_matches_reference_values() {
+        // (u, Φ⁻¹(u)) to 7 digits.
+        for (u, z) in [
+            (0.5f32, 0.0f64),
+            (0.975, 1.959_964),
+            (0.841_344_7, 1.0),
+            (0.158_655_3, -1.0),
+            (0.998_650_1, 3.0),
+            (0.001_349_9, -3.0),
+            (3.167_124e-5, -4.0),
+            (0.9, 1.281_551_6),
+        ] {
+            let q = normal_quantile(u) as f64;
+            assert!(
+                (q - z).abs() < 2e-4 * (1.0 + z.abs()),
+                "Φ⁻¹({u}) = {q}, want {z}"
+            );
+        }
+    }
+
+    /// The counter-based sampler: vectorised fill equals the scalar function bit for bit,
+    /// and the numbers are standard normal (moments, tail mass, no correlation between
+    /// neighbouring counters or keys).
+    #[test]
+    fn counter_normals_are_standard_normal() {
+        let dim = 19;
+        let keys: Vec<u64> = (0..20_000u64)
+            .map(|i| i.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 77)
+            .collect();
+        let mut z = vec![0.0f32; keys.len() * dim];
+        fill_normals(&keys, dim, &mut z);
+        for (r, &k) in keys.iter().enumerate().step_by(97) {
+            for d in 0..dim {
+                assert_eq!(
+                    z[r * dim + d].to_bits(),
+                    counter_normal(k, d as u32).to_bits()
+                );
+            }
+        }
+        let n = z.len() as f64;
+        let m1 = z.iter().map(|&x| x as f64).sum::<f64>() / n;
+        let m2 = z.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / n;
+        let m4 = z.iter().map(|&x| (x as f64).powi(4)).sum::<f64>() / n;
+        let tail = z.iter().filter(|&&x| x.abs() > 1.959_964).count() as f64 / n;
+        let lag = z.windows(2).map(|w| (w[0] * w[1]) as f64).sum::<f64>() / n;
+        let se = (1.0 / n).sqrt();
+        assert!(m1.abs() < 5.0 * se, "mean {m1}");
+        assert!((m2 - 1.0).abs() < 5.0 * (2.0 / n).sqrt(), "variance {m2}");
+        assert!(
+            (m4 - 3.0).abs() < 5.0 * (96.0 / n).sqrt(),
+            "fourth moment {m4}"
+        );
+        assert!(
+            (tail - 0.05).abs() < 5.0 * (0.05 * 0.95 / n).sqrt(),
+            "tail {tail}"
+        );
+        assert!(lag.abs() < 5.0 * se, "lag-1 correlation {lag}");
+        // Adjacent keys (as particle indices are) give unrelated streams.
+        let (a, b): (Vec<f32>, Vec<f32>) = (0..50_000u64)
+            .map(|i| (counter_normal(i, 0), counter_normal(i + 1, 0)))
+            .unzip();
+        let c = a.iter().zip(&b).map(|(&x, &y)| (x * y) as f64).sum::<f64>() / 50_000.0;
+        assert!(
+            c.abs() < 5.0 / 50_000f64.sqrt(),
+            "adjacent keys correlate: {c}"
+        );
     }
 
     #[test]

@@ -1,13 +1,14 @@
 //! Batched multi-step rollouts for planning: TS1, TSinf, expectation and the PETSUS mean
 //! path with the aleatoric / epistemic uncertainties of thesis eq. 5.13–5.16.
 
+use std::ops::ControlFlow;
+
 use foresight_proto::Propagation;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 
 use super::ensemble::Ensemble;
-use super::kernel::{run_batched, BatchWorkspace, MIN_ROW_CHUNK};
+use super::kernel::{counter_normal, fill_normals, ln_in_place, run_batched, BatchWorkspace};
 use super::ModelError;
 
 /// `0.5·ln(2πe)`: entropy of a unit Gaussian, per dimension.
@@ -101,6 +102,8 @@ pub struct RolloutWorkspace {
     counts: Vec<usize>,
     perm: Vec<u32>,
     unc: Vec<f32>,
+    ln_var: Vec<f32>,
+    ent: Vec<f32>,
     cap: usize,
 }
 
@@ -134,7 +137,11 @@ impl Ensemble {
     ///   `j mod E` (no sampling).
     ///
     /// All per-step work is batched into one parallel ensemble evaluation (particles and
-    /// mean-path rows together). Does not allocate once `ws` has grown to the request.
+    /// mean-path rows together): input normalisation, the network, decoding, sampling and
+    /// the residual add run inside the parallel tasks, one pass over each row. Sampling
+    /// noise is counter-based ([`counter_normal`] keyed by seed, step and particle), so it
+    /// does not depend on how rows are split into tasks. Does not allocate once `ws` has
+    /// grown to the request.
     pub fn rollout<F>(
         &self,
         req: &RolloutRequest<'_>,
@@ -143,6 +150,26 @@ impl Ensemble {
     ) -> Result<(), ModelError>
     where
         F: FnMut(&RolloutStep<'_>),
+    {
+        self.rollout_until(req, ws, |st| {
+            on_step(st);
+            ControlFlow::Continue(())
+        })
+        .map(|_| ())
+    }
+
+    /// [`Ensemble::rollout`] with an early stop: when `on_step` returns
+    /// [`ControlFlow::Break`] after step `h`, the remaining steps are skipped (e.g. because a
+    /// deadline passed). Returns `Ok(true)` if all `horizon` steps ran, `Ok(false)` if the
+    /// callback stopped it.
+    pub fn rollout_until<F>(
+        &self,
+        req: &RolloutRequest<'_>,
+        ws: &mut RolloutWorkspace,
+        mut on_step: F,
+    ) -> Result<bool, ModelError>
+    where
+        F: FnMut(&RolloutStep<'_>) -> ControlFlow<()>,
     {
         let (od, ad, dim, e) = (
             self.obs_dim,
@@ -167,7 +194,7 @@ impl Ensemble {
             return Err(ModelError::Shape("particles must be at least 1".into()));
         }
         if ns == 0 || hz == 0 {
-            return Ok(());
+            return Ok(true);
         }
         let expectation = req.propagation == Propagation::Expectation;
         let sample = !expectation;
@@ -196,6 +223,10 @@ impl Ensemble {
         grow(&mut ws.mean_var, ns * e * dim);
         grow(&mut ws.mean_reward, ns * e);
         grow(&mut ws.unc, 4 * ns);
+        if req.uncertainty {
+            grow(&mut ws.ln_var, ns * e * dim);
+            grow(&mut ws.ent, 2 * ns * od);
+        }
         for i in 0..n {
             ws.cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
         }
@@ -221,6 +252,8 @@ impl Ensemble {
                 counts,
                 perm,
                 unc,
+                ln_var,
+                ent,
                 ..
             } = &mut *ws;
             counts.iter_mut().for_each(|c| *c = 0);
@@ -259,6 +292,7 @@ impl Ensemble {
             }
 
             // 2. One parallel ensemble evaluation; sampling inside the tasks.
+            let step_key = mix(req.seed ^ mix(0x6e6f_6973_6500_0000 ^ h as u64));
             let (rows_r, cur_r, mean_cur_r) = (&*rows, &*cur, &*mean_cur);
             let state_of = |k: usize, idx: usize| -> (&[f32], usize) {
                 if idx < n {
@@ -281,30 +315,57 @@ impl Ensemble {
                     }
                 },
                 |k, r0, o| {
-                    // One noise stream per block of MIN_ROW_CHUNK member rows, so that the
-                    // noise does not depend on how rows were split into tasks.
-                    let noise = |r: usize| {
-                        let block = (r / MIN_ROW_CHUNK) as u64;
-                        let key = (h as u64) << 40 ^ (k as u64) << 32 ^ block;
-                        ChaCha8Rng::seed_from_u64(mix(req.seed ^ mix(key)))
-                    };
-                    let mut rng = noise(r0);
                     dec.decode_rows(o);
-                    for (j, row) in o.chunks_exact_mut(2 * dim).enumerate() {
-                        if j > 0 && (r0 + j) % MIN_ROW_CHUNK == 0 {
-                            rng = noise(r0 + j);
-                        }
-                        let idx = rows_r[k * cap + r0 + j] as usize;
-                        let (st, _) = state_of(k, idx);
-                        if idx < n && sample {
-                            for d in 0..dim {
-                                let eps: f32 = rng.sample(StandardNormal);
-                                let base = if d < od { st[d] } else { 0.0 };
-                                row[d] = base + row[d] + row[dim + d].sqrt() * eps;
-                            }
-                        } else {
+                    let rows_of = |j: usize| rows_r[k * cap + r0 + j] as usize;
+                    if !sample {
+                        for (j, row) in o.chunks_exact_mut(2 * dim).enumerate() {
+                            let (st, _) = state_of(k, rows_of(j));
                             for d in 0..od {
                                 row[d] += st[d];
+                            }
+                        }
+                        return;
+                    }
+                    // Noise of the particle rows of a block, generated in one vectorised
+                    // pass, then `s' = s + μ + √Σ·ε` row by row.
+                    const NB: usize = 1024;
+                    let per = (NB / dim.max(1)).max(1);
+                    let mut keys = [0u64; NB];
+                    let mut z = [0.0f32; NB];
+                    for (b, block) in o.chunks_mut(per * 2 * dim).enumerate() {
+                        let j0 = b * per;
+                        let nrows = block.len() / (2 * dim);
+                        let mut np = 0;
+                        for j in 0..nrows {
+                            let idx = rows_of(j0 + j);
+                            if idx < n {
+                                keys[np] = mix(step_key ^ idx as u64);
+                                np += 1;
+                            }
+                        }
+                        let vectorised = np * dim <= NB;
+                        if vectorised {
+                            fill_normals(&keys[..np], dim, &mut z[..np * dim]);
+                        }
+                        let mut q = 0;
+                        for (j, row) in block.chunks_exact_mut(2 * dim).enumerate() {
+                            let idx = rows_of(j0 + j);
+                            let (st, _) = state_of(k, idx);
+                            if idx < n {
+                                for d in 0..dim {
+                                    let eps = if vectorised {
+                                        z[q * dim + d]
+                                    } else {
+                                        counter_normal(keys[q], d as u32)
+                                    };
+                                    let base = if d < od { st[d] } else { 0.0 };
+                                    row[d] = base + row[d] + row[dim + d].sqrt() * eps;
+                                }
+                                q += 1;
+                            } else {
+                                for d in 0..od {
+                                    row[d] += st[d];
+                                }
                             }
                         }
                     }
@@ -348,11 +409,16 @@ impl Ensemble {
             // 4. Uncertainties of the mean path.
             if req.uncertainty {
                 let ef = e as f32;
-                let (ale_v, rest) = unc.split_at_mut(ns);
+                // Logarithms in two flat vectorised passes instead of scalar `ln` calls.
+                let ln_var = &mut ln_var[..ns * e * dim];
+                ln_var.copy_from_slice(&mean_var[..ns * e * dim]);
+                ln_in_place(ln_var);
+                let ent = &mut ent[..2 * ns * od];
+                let (ale_v, rest) = unc[..4 * ns].split_at_mut(ns);
                 let (epi_v, rest) = rest.split_at_mut(ns);
                 let (ale_h, epi_h) = rest.split_at_mut(ns);
                 for s in 0..ns {
-                    let (mut av, mut ev, mut ah, mut eh) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+                    let (mut av, mut ev, mut ah) = (0.0f32, 0.0f32, 0.0f32);
                     for d in 0..od {
                         let (mut m1, mut v1, mut v2, mut lv) = (0.0f32, 0.0, 0.0, 0.0);
                         for k in 0..e {
@@ -361,7 +427,7 @@ impl Ensemble {
                             m1 += mu;
                             v1 += var;
                             v2 += var * var;
-                            lv += var.ln();
+                            lv += ln_var[(s * e + k) * dim + d];
                         }
                         let (m1, v1) = (m1 / ef, v1 / ef);
                         // Two-pass variance of the means for accuracy at large offsets.
@@ -375,14 +441,17 @@ impl Ensemble {
                         av += v1;
                         ev += vm + vv;
                         ah += HALF_LN_2PI_E + 0.5 * lv / ef;
-                        eh += 2.0 * HALF_LN_2PI_E
-                            + 0.5 * (vm + ENTROPY_VAR_FLOOR).ln()
-                            + 0.5 * (vv + ENTROPY_VAR_FLOOR).ln();
+                        ent[2 * (s * od + d)] = vm + ENTROPY_VAR_FLOOR;
+                        ent[2 * (s * od + d) + 1] = vv + ENTROPY_VAR_FLOOR;
                     }
                     ale_v[s] = av;
                     epi_v[s] = ev;
                     ale_h[s] = ah;
-                    epi_h[s] = eh;
+                }
+                ln_in_place(ent);
+                for (s, eh) in epi_h.iter_mut().enumerate() {
+                    let lns = &ent[2 * s * od..2 * (s + 1) * od];
+                    *eh = od as f32 * 2.0 * HALF_LN_2PI_E + 0.5 * lns.iter().sum::<f32>();
                 }
             }
 
@@ -405,11 +474,14 @@ impl Ensemble {
                 reward: has_reward.then(|| &reward[..n]),
                 uncertainty: unc_view,
             };
-            on_step(&step);
+            let flow = on_step(&step);
             std::mem::swap(cur, next);
             std::mem::swap(mean_cur, mean_next);
+            if flow.is_break() {
+                return Ok(h + 1 == hz);
+            }
         }
-        Ok(())
+        Ok(true)
     }
 
     /// [`Ensemble::rollout`] that stores everything (for tests and diagnostics):

@@ -738,3 +738,51 @@ fn workspace_survives_a_change_of_architecture() {
         assert_eq!(collect(m, &mut ws), fresh);
     }
 }
+
+/// `rollout_until` stops after the step whose callback breaks, reports it, and the steps
+/// it did run equal those of a full rollout.
+#[test]
+fn rollout_until_stops_early() {
+    let m = rollout_model();
+    let (ns, hz, p) = (4usize, 6usize, 5usize);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.37).sin()).collect();
+    let req = RolloutRequest {
+        start_obs: &start,
+        actions: &actions,
+        n_seq: ns,
+        horizon: hz,
+        particles: p,
+        propagation: Propagation::Ts1,
+        uncertainty: true,
+        seed: 11,
+    };
+    let full = m.rollout_collect(&req).unwrap();
+    let mut ws = RolloutWorkspace::default();
+    let mut seen = Vec::new();
+    let mut states = Vec::new();
+    let done = m
+        .rollout_until(&req, &mut ws, |st| {
+            seen.push(st.h);
+            states.extend_from_slice(st.next_states);
+            if st.h == 2 {
+                std::ops::ControlFlow::Break(())
+            } else {
+                std::ops::ControlFlow::Continue(())
+            }
+        })
+        .unwrap();
+    assert!(!done);
+    assert_eq!(seen, vec![0, 1, 2]);
+    assert_eq!(states[..], full.states[..3 * ns * p * 3]);
+    // Never breaking runs every step.
+    let mut steps = 0;
+    let done = m
+        .rollout_until(&req, &mut ws, |_| {
+            steps += 1;
+            std::ops::ControlFlow::Continue(())
+        })
+        .unwrap();
+    assert!(done);
+    assert_eq!(steps, hz);
+}

@@ -153,8 +153,18 @@ pub fn sgemm_peak(min_seconds: f64) -> f64 {
     2.0 * (m * k * n) as f64 / best / 1e9
 }
 
-/// Runs the benchmark.
+/// Runs the benchmark on a pool of as many threads as the global rayon pool has. Planning
+/// steps are started on a pool worker, as the daemon starts them on its compute pool, so
+/// that the planner's parallel loops fork and join inside the pool.
 pub fn run(opts: &Options) -> Result<Report, PlanError> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(rayon::current_num_threads())
+        .build()
+        .map_err(|e| PlanError::Unsupported(format!("thread pool: {e}")))?;
+    pool.install(|| run_in_pool(opts))
+}
+
+fn run_in_pool(opts: &Options) -> Result<Report, PlanError> {
     let peak = sgemm_peak(opts.min_seconds.min(1.0));
     let mut rows = Vec::new();
     for &particles in &opts.particles {
