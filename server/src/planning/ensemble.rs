@@ -3,7 +3,9 @@
 //! per-step aleatoric / epistemic uncertainty (thesis eq. 5.15–5.16, summed over
 //! observation coordinates).
 
+use std::ops::ControlFlow;
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use foresight_proto::{EnsembleSpec, Propagation};
 
@@ -119,7 +121,8 @@ impl RolloutModel for EnsembleModel {
             aleatoric,
             epistemic,
         } = out;
-        let res = self.ensemble.rollout(&mreq, &mut ws, |step| {
+        let abort_at = req.abort_at;
+        let res = self.ensemble.rollout_until(&mreq, &mut ws, |step| {
             let t = step.h;
             for r in 0..n * p {
                 let dst = r * traj + (t + 1) * d;
@@ -144,11 +147,16 @@ impl RolloutModel for EnsembleModel {
                     }
                 }
             }
+            // A deadline cuts the rollout between steps; the caller drops the partial
+            // iteration.
+            match abort_at {
+                Some(at) if t + 1 < h && Instant::now() >= at => ControlFlow::Break(()),
+                _ => ControlFlow::Continue(()),
+            }
         });
         if let Ok(mut v) = self.pool.lock() {
             v.push(ws);
         }
-        res.map_err(|e| PlanError::Model(e.to_string()))?;
-        Ok(true)
+        res.map_err(|e| PlanError::Model(e.to_string()))
     }
 }

@@ -476,6 +476,54 @@ mod tests {
         assert!(out.action[0] < -1.0, "{:?}", out.action);
     }
 
+    /// A deadline that falls inside a learned-ensemble iteration cuts its rollout between
+    /// steps: the partial iteration is dropped, the reply comes long before the iteration
+    /// would have ended, and later steps plan normally.
+    #[test]
+    fn deadline_cuts_an_ensemble_rollout_mid_iteration() {
+        let es = foresight_proto::EnsembleSpec {
+            members: 5,
+            hidden_layers: 3,
+            hidden_width: 128,
+            particles: 5,
+            ..Default::default()
+        };
+        let ens = crate::model::Ensemble::new(&es, 3, 1, 1).unwrap();
+        let m = EnsembleModel::new(Arc::new(ens), &es);
+        let p = Planner::new(&spec(PlannerKind::Icem, 1000)).unwrap();
+        let obs = [1.0f32, 0.0, 0.0];
+        let plan = |deadline, mem: &mut EpisodeMemory| {
+            let inp = PlanInput {
+                observation: &obs,
+                goal: None,
+                deadline,
+                seed: 9,
+            };
+            let t = Instant::now();
+            let out = p.plan(&m, &inp, mem).unwrap();
+            (out, t.elapsed())
+        };
+        let (full, full_t) = plan(None, &mut EpisodeMemory::default());
+        assert_eq!(full.iterations as usize, p.settings().iterations);
+        // Pretend candidates are nearly free, so that the planner starts the first
+        // iteration in full; only the rollout's own check can then meet the deadline.
+        let mut mem = EpisodeMemory {
+            secs_per_candidate: 1e-12,
+            ..Default::default()
+        };
+        let first_iter = full_t / p.settings().iterations as u32;
+        let (cut, cut_t) = plan(Some(Instant::now() + first_iter / 10), &mut mem);
+        assert_eq!(cut.iterations, 0, "the cut iteration is discarded");
+        assert_eq!(cut.predicted_cost, 0.0);
+        assert!(cut.action[0].abs() <= 2.0);
+        assert!(
+            cut_t < first_iter / 2,
+            "reply after {cut_t:?}, a full iteration takes about {first_iter:?}"
+        );
+        let (next, _) = plan(None, &mut mem);
+        assert_eq!(next.iterations as usize, p.settings().iterations);
+    }
+
     #[test]
     fn ensemble_model_reports_uncertainty() {
         let es = foresight_proto::EnsembleSpec {
