@@ -259,7 +259,7 @@ pub fn normal_quantile(u: f32) -> f32 {
     q = 5.739_507_7e-3 + q * t;
     q = -7.622_461_3e-3 + q * t;
     q = 9.438_870_5e-3 + q * t;
-    q = 1.001_674_1 + q * t;
+    q = 1.001_674 + q * t;
     q = 2.832_976_8 + q * t;
     let r = if w < 5.0 { p } else { q };
     std::f32::consts::SQRT_2 * r * x

@@ -1,7 +1,9 @@
 //! Planning benchmark (`foresight bench plan`): iCEM planning steps on the learned ensemble
 //! at HalfCheetah sizes (obs 18, act 6, 5 members × 4 × 200 SiLU, H = 30), budgets
 //! 100 / 300 / 1000 with 5 and 20 particles per candidate, against this machine's sgemm
-//! peak measured in the same run.
+//! peak measured in the same run (interleaved with the planning steps: one sgemm repetition
+//! before every step, best repetition of the run). Steps run on a pool worker, as in the
+//! daemon.
 //!
 //! The ensemble is freshly initialised (untrained weights cost the same to evaluate); the
 //! cost is a declarative HalfCheetah-like cost (−velocity coordinate plus an action
@@ -131,26 +133,59 @@ impl Report {
     }
 }
 
+/// Repeatable sgemm peak measurement: 1500×200×200 products, rows split over all rayon
+/// threads; keeps the best repetition.
+struct Peak {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+    best: f64,
+}
+
+impl Peak {
+    const M: usize = 1500;
+    const K: usize = 200;
+    const N: usize = 200;
+
+    fn new() -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let (m, k, n) = (Self::M, Self::K, Self::N);
+        Self {
+            a: (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            b: (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            c: vec![0.0f32; m * n],
+            best: f64::INFINITY,
+        }
+    }
+
+    /// One repetition.
+    fn rep(&mut self) {
+        let (m, k, n) = (Self::M, Self::K, Self::N);
+        let per = m.div_ceil(rayon::current_num_threads());
+        let b = &self.b;
+        let t = Instant::now();
+        self.c
+            .par_chunks_mut(per * n)
+            .zip(self.a.par_chunks(per * k))
+            .for_each(|(c, a)| crate::model::kernel::gemm(a.len() / k, k, n, a, b, 0.0, c));
+        self.best = self.best.min(t.elapsed().as_secs_f64());
+    }
+
+    fn gflops(&self) -> f64 {
+        2.0 * (Self::M * Self::K * Self::N) as f64 / self.best / 1e9
+    }
+}
+
 /// sgemm peak over all rayon threads, GFLOP/s (best of repeated 1500×200×200 products).
 pub fn sgemm_peak(min_seconds: f64) -> f64 {
-    let (m, k, n) = (1500usize, 200usize, 200usize);
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let mut c = vec![0.0f32; m * n];
-    let per = m.div_ceil(rayon::current_num_threads());
-    let mut best = f64::INFINITY;
+    let mut peak = Peak::new();
     let start = Instant::now();
     let mut reps = 0;
     while reps < 5 || start.elapsed().as_secs_f64() < min_seconds {
-        let t = Instant::now();
-        c.par_chunks_mut(per * n)
-            .zip(a.par_chunks(per * k))
-            .for_each(|(c, a)| crate::model::kernel::gemm(a.len() / k, k, n, a, &b, 0.0, c));
-        best = best.min(t.elapsed().as_secs_f64());
+        peak.rep();
         reps += 1;
     }
-    2.0 * (m * k * n) as f64 / best / 1e9
+    peak.gflops()
 }
 
 /// Runs the benchmark on a pool of as many threads as the global rayon pool has. Planning
@@ -165,7 +200,16 @@ pub fn run(opts: &Options) -> Result<Report, PlanError> {
 }
 
 fn run_in_pool(opts: &Options) -> Result<Report, PlanError> {
-    let peak = sgemm_peak(opts.min_seconds.min(1.0));
+    // The peak is measured up front and again before every timed planning step, so that
+    // on a machine with other load it sees the same conditions as the planner; ratios use
+    // the best repetition of the whole run.
+    let mut peak = Peak::new();
+    let start = Instant::now();
+    let mut reps = 0;
+    while reps < 5 || start.elapsed().as_secs_f64() < opts.min_seconds.min(1.0) {
+        peak.rep();
+        reps += 1;
+    }
     let mut rows = Vec::new();
     for &particles in &opts.particles {
         let espec = EnsembleSpec {
@@ -217,6 +261,7 @@ fn run_in_pool(opts: &Options) -> Result<Report, PlanError> {
                     deadline: None,
                     seed: step,
                 };
+                peak.rep();
                 let t = Instant::now();
                 planner.plan(&model, &input, &mut mem)?;
                 times.push(t.elapsed().as_secs_f64());
@@ -243,9 +288,13 @@ fn run_in_pool(opts: &Options) -> Result<Report, PlanError> {
                 best_ms_per_step: times[0] * 1e3,
                 model_evals_per_s: evals / med,
                 gflops,
-                ratio_to_peak: gflops / peak,
+                ratio_to_peak: 0.0,
             });
         }
+    }
+    let peak = peak.gflops();
+    for r in &mut rows {
+        r.ratio_to_peak = r.gflops / peak;
     }
     Ok(Report {
         threads: rayon::current_num_threads(),
