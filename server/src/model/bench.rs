@@ -192,6 +192,8 @@ pub fn run(opts: &BenchOptions) -> Report {
     let fwd_flops = 2.0 * macs * (r * e) as f64;
     let mut ws = BatchWorkspace::default();
     ws.reserve(model.networks(), r);
+    // The inference path of predictions and rollouts: packed weights where the CPU allows.
+    ws.pack(model.networks());
     let counts = vec![r; e];
     let mut forward = || {
         run_batched(

@@ -519,6 +519,7 @@ impl Ensemble {
         let dim = self.target_dim();
         let counts = [n; 64];
         ws.reserve(&self.members, n);
+        ws.pack(&self.members);
         let dec = self.decoder();
         let (od, ad, ind) = (self.obs_dim, self.act_dim, self.obs_dim + self.act_dim);
         run_batched(
@@ -779,6 +780,7 @@ impl Ensemble {
         let e = self.members();
         let n = idx.len();
         ws.reserve(&self.members, n);
+        ws.unpack();
         let counts = vec![n; e];
         run_batched(
             &self.members,

@@ -845,8 +845,257 @@ impl AdamW {
     }
 }
 
+/// Column panel width of [`PackedNets`].
+const PANEL: usize = 16;
+
+/// The members' weights repacked for [`gemm_packed`]: per layer, column panels of
+/// [`PANEL`] columns, each `in × PANEL` contiguous (zero-padded), and the bias padded to
+/// whole panels. Packing once per rollout (instead of sgemm repacking the weights on every
+/// call) is what makes small row batches cheap. Empty unless the CPU has AVX-512F and FMA.
+#[derive(Debug, Clone, Default)]
+pub struct PackedNets {
+    data: Vec<f32>,
+    /// Per member and layer: offset of the panels, offset of the padded bias.
+    offsets: Vec<(usize, usize)>,
+    layers: usize,
+    ready: bool,
+}
+
+impl PackedNets {
+    /// Repacks `members` (allocates only when growing). Leaves the packing unused on CPUs
+    /// without AVX-512F and FMA.
+    pub fn pack(&mut self, members: &[Mlp]) {
+        self.ready = false;
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !has_avx512_fma() {
+                return;
+            }
+            let layers = members[0].layers.len();
+            if members.iter().any(|m| m.layers.len() != layers) {
+                return;
+            }
+            self.layers = layers;
+            self.offsets.clear();
+            let mut len = 0;
+            for m in members {
+                for l in &m.layers {
+                    let np = l.out_dim.div_ceil(PANEL);
+                    self.offsets.push((len, len + np * PANEL * l.in_dim));
+                    len += np * PANEL * (l.in_dim + 1);
+                }
+            }
+            if self.data.len() < len {
+                self.data.resize(len, 0.0);
+            }
+            let mut i = 0;
+            for m in members {
+                for l in &m.layers {
+                    let (w0, b0) = self.offsets[i];
+                    i += 1;
+                    let (k, n) = (l.in_dim, l.out_dim);
+                    for p in 0..n.div_ceil(PANEL) {
+                        for kk in 0..k {
+                            let dst = &mut self.data[w0 + (p * k + kk) * PANEL..][..PANEL];
+                            for (c, d) in dst.iter_mut().enumerate() {
+                                let col = p * PANEL + c;
+                                *d = if col < n { l.weight[kk * n + col] } else { 0.0 };
+                            }
+                        }
+                    }
+                    let np = n.div_ceil(PANEL);
+                    for (c, d) in self.data[b0..b0 + np * PANEL].iter_mut().enumerate() {
+                        *d = if c < n { l.bias[c] } else { 0.0 };
+                    }
+                }
+            }
+            self.ready = true;
+        }
+    }
+
+    /// Forward pass of member `k` like [`Mlp::forward`], through [`gemm_packed`] with the
+    /// bias folded into the accumulators. Results depend only on each row's input (not on
+    /// `rows`).
+    fn forward(
+        &self,
+        net: &Mlp,
+        k: usize,
+        rows: usize,
+        x: &[f32],
+        buf_a: &mut [f32],
+        buf_b: &mut [f32],
+        out: &mut [f32],
+    ) {
+        let n = net.layers.len();
+        for (i, l) in net.layers.iter().enumerate() {
+            let (w0, b0) = self.offsets[k * self.layers + i];
+            let np = l.out_dim.div_ceil(PANEL);
+            let w = &self.data[w0..w0 + np * PANEL * l.in_dim];
+            let b = &self.data[b0..b0 + np * PANEL];
+            let len = rows * l.out_dim;
+            let (src, dst): (&[f32], &mut [f32]) = if i == 0 {
+                (x, if n == 1 { &mut *out } else { &mut *buf_a })
+            } else {
+                let from_a = i % 2 == 1;
+                let last = i + 1 == n;
+                match (from_a, last) {
+                    (true, true) => (&*buf_a, &mut *out),
+                    (true, false) => (&*buf_a, &mut *buf_b),
+                    (false, true) => (&*buf_b, &mut *out),
+                    (false, false) => (&*buf_b, &mut *buf_a),
+                }
+            };
+            gemm_packed(rows, l.in_dim, l.out_dim, src, w, b, &mut dst[..len]);
+            if i + 1 < n {
+                activate(&mut dst[..len], l.activation);
+            }
+        }
+    }
+}
+
+/// `y (m×n) = x (m×k) · W + bias` with `W` packed by [`PackedNets::pack`], row-major `x`
+/// and `y`. AVX-512F + FMA only (the caller checks [`PackedNets`] is ready).
+fn gemm_packed(m: usize, k: usize, n: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    let np = n.div_ceil(PANEL);
+    assert!(x.len() >= m * k && y.len() >= m * n);
+    assert!(w.len() >= np * PANEL * k && bias.len() >= np * PANEL);
+    #[cfg(target_arch = "x86_64")]
+    {
+        assert!(has_avx512_fma());
+        // SAFETY: the CPU supports the features; the asserts above bound every access.
+        unsafe {
+            gemm_packed_avx512(
+                m,
+                k,
+                n,
+                x.as_ptr(),
+                w.as_ptr(),
+                bias.as_ptr(),
+                y.as_mut_ptr(),
+            )
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("PackedNets is only used on x86_64")
+}
+
+/// Rows of one micro-kernel block of [`gemm_packed`].
+const MR_MAX: usize = 12;
+/// Largest `k` whose row block [`gemm_packed`] copies into a contiguous stack panel.
+const K_PANEL_MAX: usize = 512;
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn gemm_packed_avx512(
+    m: usize,
+    k: usize,
+    n: usize,
+    x: *const f32,
+    w: *const f32,
+    bias: *const f32,
+    y: *mut f32,
+) {
+    let np = n.div_ceil(PANEL);
+    let pack = k <= K_PANEL_MAX;
+    // The row block, `kk`-major (`a[kk·MR_MAX + i]`), so that the broadcasts read one
+    // contiguous L1-resident panel while the weight panels stream.
+    let mut panel = [0.0f32; MR_MAX * K_PANEL_MAX];
+    let mut r = 0;
+    while r < m {
+        let mr = (m - r).min(MR_MAX);
+        let xr = x.add(r * k);
+        let yr = y.add(r * n);
+        if pack {
+            for i in 0..mr {
+                let src = std::slice::from_raw_parts(xr.add(i * k), k);
+                for (kk, &v) in src.iter().enumerate() {
+                    *panel.get_unchecked_mut(kk * MR_MAX + i) = v;
+                }
+            }
+        }
+        let a = if pack { panel.as_ptr() } else { xr };
+        let mut p = 0;
+        while p < np {
+            let two = p + 1 < np;
+            macro_rules! go {
+                ($($mr:literal)*) => {
+                    match (mr, two, pack) {
+                        $(($mr, true, true) => micro_avx512::<$mr, 2, true>(k, n, p, a, w, bias, yr),
+                          ($mr, false, true) => micro_avx512::<$mr, 1, true>(k, n, p, a, w, bias, yr),
+                          ($mr, true, false) => micro_avx512::<$mr, 2, false>(k, n, p, a, w, bias, yr),
+                          ($mr, false, false) => micro_avx512::<$mr, 1, false>(k, n, p, a, w, bias, yr),)*
+                        _ => unreachable!(),
+                    }
+                };
+            }
+            go!(1 2 3 4 5 6 7 8 9 10 11 12);
+            p += if two { 2 } else { 1 };
+        }
+        r += mr;
+    }
+}
+
+/// `MR` rows × `NP` panels of [`gemm_packed`], starting at panel `p`: `MR·NP` zmm
+/// accumulators initialised with the bias, one broadcast of `a` per row and one panel load
+/// per panel at each `kk` (FMA-bound for `MR = 12, NP = 2`), masked stores on the last,
+/// partial panel. `a` is the `kk`-major row panel if `PACKED`, else the row-major rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_avx512<const MR: usize, const NP: usize, const PACKED: bool>(
+    k: usize,
+    n: usize,
+    p: usize,
+    a: *const f32,
+    w: *const f32,
+    bias: *const f32,
+    y: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); NP]; MR];
+    let mut wp = [w; NP];
+    for j in 0..NP {
+        let bj = _mm512_loadu_ps(bias.add((p + j) * PANEL));
+        for row in acc.iter_mut() {
+            row[j] = bj;
+        }
+        wp[j] = w.add((p + j) * PANEL * k);
+    }
+    for kk in 0..k {
+        let mut b = [_mm512_setzero_ps(); NP];
+        for j in 0..NP {
+            b[j] = _mm512_loadu_ps(wp[j].add(kk * PANEL));
+        }
+        for (i, row) in acc.iter_mut().enumerate() {
+            let v = if PACKED {
+                *a.add(kk * MR_MAX + i)
+            } else {
+                *a.add(i * k + kk)
+            };
+            let av = _mm512_set1_ps(v);
+            for j in 0..NP {
+                row[j] = _mm512_fmadd_ps(av, b[j], row[j]);
+            }
+        }
+    }
+    for j in 0..NP {
+        let col = (p + j) * PANEL;
+        let width = (n - col).min(PANEL);
+        let mask: __mmask16 = if width == PANEL {
+            0xffff
+        } else {
+            (1u16 << width) - 1
+        };
+        for (i, row) in acc.iter().enumerate() {
+            _mm512_mask_storeu_ps(y.add(i * n + col), mask, row[j]);
+        }
+    }
+}
+
 /// Reusable buffers of [`run_batched`]: per member `cap` rows of input, two hidden
-/// scratch buffers and the output. Grows on demand, never shrinks.
+/// scratch buffers and the output, and optionally the members' packed weights. Grows on
+/// demand, never shrinks.
 #[derive(Debug, Clone, Default)]
 pub struct BatchWorkspace {
     cap: usize,
@@ -854,6 +1103,8 @@ pub struct BatchWorkspace {
     buf_a: Vec<f32>,
     buf_b: Vec<f32>,
     out: Vec<f32>,
+    packed: PackedNets,
+    use_packed: bool,
 }
 
 impl BatchWorkspace {
@@ -884,6 +1135,19 @@ impl BatchWorkspace {
                 v.resize(e * cap * width, 0.0);
             }
         }
+    }
+
+    /// Packs `members`' weights so that the following [`run_batched`] calls use the packed
+    /// AVX-512 kernel (where the CPU has it) instead of sgemm. Call again whenever the
+    /// weights may have changed; [`BatchWorkspace::unpack`] goes back to sgemm.
+    pub fn pack(&mut self, members: &[Mlp]) {
+        self.packed.pack(members);
+        self.use_packed = self.packed.ready;
+    }
+
+    /// Stops using the packed weights (e.g. before running other members).
+    pub fn unpack(&mut self) {
+        self.use_packed = false;
     }
 
     /// Output of member `k` after [`run_batched`]: `cap × out` rows (only the first
@@ -974,6 +1238,7 @@ pub fn run_batched<G, P>(
         assert!(v.len() >= e * cap * width, "BatchWorkspace::reserve first");
     }
     let tasks = task_count(total, rayon::current_num_threads());
+    let packed = ws.use_packed.then_some(&ws.packed);
     let (input, buf_a, buf_b, out) = (
         SharedBuf(ws.input.as_mut_ptr()),
         SharedBuf(ws.buf_a.as_mut_ptr()),
@@ -1007,7 +1272,10 @@ pub fn run_batched<G, P>(
                     )
                 };
                 gather(k, r0, inp);
-                members[k].forward(rows, inp, a, b, o);
+                match packed {
+                    Some(pk) => pk.forward(&members[k], k, rows, inp, a, b, o),
+                    None => members[k].forward(rows, inp, a, b, o),
+                }
                 post(k, r0, o);
             }
         }
@@ -1131,6 +1399,80 @@ mod tests {
             c.abs() < 5.0 / 50_000f64.sqrt(),
             "adjacent keys correlate: {c}"
         );
+    }
+
+    /// The packed kernel agrees with sgemm + bias + activation for every shape class
+    /// (row blocks of 1–12 rows, partial panels, `k` above the stack-panel limit), and its
+    /// rows do not depend on how many rows a call has.
+    #[test]
+    fn packed_forward_matches_sgemm_forward() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for sizes in [
+            vec![24usize, 200, 200, 36],
+            vec![3, 5, 17],
+            vec![600, 33, 16, 1],
+            vec![7, 64],
+        ] {
+            let members: Vec<Mlp> = (0..3)
+                .map(|_| {
+                    let mut m = Mlp::new(&sizes, Activation::Silu, &mut rng);
+                    for l in &mut m.layers {
+                        l.bias
+                            .iter_mut()
+                            .for_each(|b| *b = rng.random_range(-0.5..0.5));
+                    }
+                    m
+                })
+                .collect();
+            let (din, dout) = (sizes[0], *sizes.last().unwrap());
+            for rows in [1usize, 5, 12, 13, 40] {
+                let x: Vec<f32> = (0..rows * din)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect();
+                let counts = vec![rows; 3];
+                let run = |packed: bool| {
+                    let mut ws = BatchWorkspace::default();
+                    ws.reserve(&members, rows);
+                    if packed {
+                        ws.pack(&members);
+                    }
+                    run_batched(
+                        &members,
+                        &counts,
+                        &mut ws,
+                        |_, r0, inp| inp.copy_from_slice(&x[r0 * din..r0 * din + inp.len()]),
+                        |_, _, _| {},
+                    );
+                    (0..3)
+                        .flat_map(|k| ws.output(&members, k)[..rows * dout].to_vec())
+                        .collect::<Vec<f32>>()
+                };
+                let (p, u) = (run(true), run(false));
+                for (a, b) in p.iter().zip(&u) {
+                    assert!(
+                        (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                        "{sizes:?} rows {rows}: {a} vs {b}"
+                    );
+                }
+                // Row 0 alone gives the same bits as row 0 of the batch.
+                if rows > 1 {
+                    let mut ws = BatchWorkspace::default();
+                    ws.reserve(&members, 1);
+                    ws.pack(&members);
+                    run_batched(
+                        &members,
+                        &[1, 1, 1],
+                        &mut ws,
+                        |_, _, inp| inp.copy_from_slice(&x[..din]),
+                        |_, _, _| {},
+                    );
+                    assert_eq!(
+                        ws.output(&members, 1)[..dout],
+                        p[rows * dout..rows * dout + dout]
+                    );
+                }
+            }
+        }
     }
 
     #[test]
