@@ -916,6 +916,7 @@ impl PackedNets {
     /// Forward pass of member `k` like [`Mlp::forward`], through [`gemm_packed`] with the
     /// bias folded into the accumulators. Results depend only on each row's input (not on
     /// `rows`).
+    #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
         net: &Mlp,

@@ -53,7 +53,7 @@ impl ColoredNoise {
             .map(|k| (k as f64 / n).max(1.0 / n).powf(-(beta as f64) / 2.0))
             .collect();
         // Exact variance of every output sample of the unnormalised inverse transform.
-        let nyquist = len % 2 == 0 && len > 1;
+        let nyquist = len.is_multiple_of(2) && len > 1;
         let mut var = 2.0 * amp[0] * amp[0];
         for (k, a) in amp.iter().enumerate().skip(1) {
             var += if nyquist && k == bins - 1 {
@@ -111,7 +111,7 @@ impl ColoredNoise {
         }
         let s = &mut scratch.spectrum;
         let bins = n / 2 + 1;
-        let nyquist = n % 2 == 0 && n > 1;
+        let nyquist = n.is_multiple_of(2) && n > 1;
         let sqrt2 = std::f32::consts::SQRT_2;
         let mut normal = || -> f32 { StandardNormal.sample(&mut *rng) };
         s[0] = Complex::new(self.amp[0] * sqrt2 * normal(), 0.0);
