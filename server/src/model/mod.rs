@@ -84,17 +84,22 @@
 //!
 //! # Performance
 //!
-//! Each layer of each member is one `matrixmultiply::sgemm` call on a chunk of up to 256
-//! rows (row-major `[rows, in] · [in, out]`), followed by a fused bias + activation pass
-//! whose `exp` is a branch-free polynomial that LLVM vectorises (AVX-512+FMA / AVX2+FMA
-//! builds are selected at run time; results are reproducible on a given machine, and,
-//! as with any BLAS, may differ in the last bits between CPU generations). sgemm is
+//! Predictions and rollouts pack the members' weights once per call
+//! ([`kernel::PackedNets`]) and run each layer as one call of a 12×32 AVX-512 micro-kernel
+//! over a member segment of up to [`kernel::ROW_CHUNK`] rows, the bias folded into the
+//! accumulators, followed by a vectorised activation pass whose `exp` is a branch-free
+//! polynomial. Without AVX-512F+FMA, and in training, each layer is one
+//! `matrixmultiply::sgemm` call followed by a fused bias + activation pass (AVX-512+FMA /
+//! AVX2+FMA builds of the activation are selected at run time; results are reproducible on
+//! a given machine and may differ in the last bits between CPU generations). sgemm is
 //! single-threaded — the workspace depends on `matrixmultiply` **without** its
 //! `threading` feature, which is the `MATMUL_NUM_THREADS=1` behaviour; do not enable it —
-//! and rayon parallelises over members × row chunks. Task sizes adapt to the batch (64 to
-//! 256 rows), results never depend on them or on the thread count. The only allocation on
-//! the hot path is matrixmultiply's own packing buffer inside each sgemm call.
-//!
+//! and rayon parallelises: [`kernel::run_batched`] cuts the rows of all members into equal
+//! contiguous ranges, one task per thread (more when there are many rows). Results never
+//! depend on the split or the thread count; rollout noise is counter-based for that
+//! reason ([`kernel::counter_normal`]). The hot path does not allocate except
+//! matrixmultiply's own packing buffer inside each sgemm call (training, non-AVX-512).
+
 //! # Benchmark
 //!
 //! [`bench::run`] measures this machine's sgemm peak and the ensemble forward pass,
