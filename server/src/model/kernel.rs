@@ -22,6 +22,8 @@ pub const ROW_CHUNK: usize = 512;
 /// Target number of rows of one parallel task of [`run_batched`] when there are many
 /// more rows than threads (extra tasks let idle threads steal work).
 pub const TASK_ROWS: usize = 768;
+/// Parallel tasks per rayon thread of [`run_batched`] (at least, when rows allow).
+pub const TASKS_PER_THREAD: usize = 4;
 /// Granularity of [`BatchWorkspace`] capacities, rows.
 const CAP_ROUND: usize = 64;
 
@@ -1186,20 +1188,31 @@ impl SharedBuf {
     }
 }
 
+/// Smallest number of rows of one parallel task (below it, fork/join costs more than
+/// balancing gains).
+const MIN_TASK_ROWS: usize = 48;
+
 /// Number of parallel tasks of [`run_batched`] for `total` rows on `threads` threads: a
-/// multiple of the thread count (so that equal tasks keep every thread equally busy), one
-/// per thread unless there are more than [`TASK_ROWS`] rows per thread.
+/// multiple of the thread count (so that equal tasks keep every thread equally busy),
+/// [`TASKS_PER_THREAD`] per thread, or more when a thread has more than that many
+/// [`TASK_ROWS`], or fewer when tasks would have fewer than `MIN_TASK_ROWS` (48) rows.
+/// Several tasks per thread let the others steal when a thread is preempted (the trainer
+/// or other processes share the cores); with the packed kernel smaller calls cost little.
 pub fn task_count(total: usize, threads: usize) -> usize {
     let threads = threads.max(1);
-    let per_thread = total.div_ceil(threads * TASK_ROWS).max(1);
+    let per_thread = total
+        .div_ceil(threads * TASK_ROWS)
+        .max(TASKS_PER_THREAD)
+        .min(total / (threads * MIN_TASK_ROWS))
+        .max(1);
     (threads * per_thread).min(total.max(1))
 }
 
 /// Evaluates `counts[k]` rows on member `k`, for all members at once, in parallel.
 ///
 /// The rows of all members, concatenated, are cut into [`task_count`] equal contiguous
-/// ranges, one rayon task each (so every thread gets the same number of rows, whatever the
-/// member count); inside a task every member's segment goes through the network in calls
+/// ranges, one rayon task each (a multiple of the thread count, so every thread gets the
+/// same number of rows, whatever the member count); inside a task every member's segment goes through the network in calls
 /// of at most [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
 /// input rows (`input.len() / in_dim` rows starting at member row `row0`), the rows are
 /// pushed through member `k`, and `post(k, row0, out)` may transform the output rows in

@@ -95,8 +95,8 @@
 //! single-threaded — the workspace depends on `matrixmultiply` **without** its
 //! `threading` feature, which is the `MATMUL_NUM_THREADS=1` behaviour; do not enable it —
 //! and rayon parallelises: [`kernel::run_batched`] cuts the rows of all members into equal
-//! contiguous ranges, one task per thread (more when there are many rows). Results never
-//! depend on the split or the thread count; rollout noise is counter-based for that
+//! contiguous ranges, a few tasks per thread (so that the others can steal from a
+//! preempted thread). Results never depend on the split or the thread count; rollout noise is counter-based for that
 //! reason ([`kernel::counter_normal`]). The hot path does not allocate except
 //! matrixmultiply's own packing buffer inside each sgemm call (training, non-AVX-512).
 
