@@ -140,6 +140,10 @@ enum BenchCommand {
         /// Run the daemon's training threads in SCHED_IDLE (Linux; `trainer_sched_idle`).
         #[arg(long)]
         trainer_sched_idle: bool,
+        /// Planning threads of the embedded daemon (`compute_threads`; 0 = all cores but
+        /// the one kept for training, `training_cores`).
+        #[arg(long, default_value_t = 0)]
+        compute_threads: usize,
     },
     /// iCEM planning steps on the learned ensemble at HalfCheetah sizes.
     Plan {
@@ -410,11 +414,13 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
         BenchCommand::Serve {
             queries,
             trainer_sched_idle,
+            compute_threads,
         } => {
             use foresight_client::bench_serve::{run, BenchServeOptions};
             let r = run(BenchServeOptions {
                 queries: *queries,
                 trainer_sched_idle: *trainer_sched_idle,
+                compute_threads: *compute_threads,
                 ..BenchServeOptions::default()
             })
             .await?;

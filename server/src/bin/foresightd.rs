@@ -36,9 +36,12 @@ struct Args {
     /// Logs as JSON lines.
     #[arg(long)]
     log_json: bool,
-    /// Planning threads (0 = all cores).
+    /// Planning threads (0 = all cores but `--training-cores`).
     #[arg(long)]
     compute_threads: Option<usize>,
+    /// Cores kept free of planning for the training workers (with compute_threads = 0).
+    #[arg(long)]
+    training_cores: Option<usize>,
     /// `nice` increment of the training threads (0 = same priority as acting).
     #[arg(long)]
     trainer_nice: Option<i32>,
@@ -79,6 +82,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(t) = args.compute_threads {
         cfg.compute_threads = t;
+    }
+    if let Some(t) = args.training_cores {
+        cfg.training_cores = t;
     }
     if let Some(n) = args.trainer_nice {
         cfg.trainer_nice = n;

@@ -56,7 +56,8 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// multicast_scouting = false
 /// prefix = "foresight"
 /// data_dir = "foresight-data"
-/// compute_threads = 0        # 0 = all cores
+/// compute_threads = 0        # 0 = all cores but training_cores
+/// training_cores = 1         # cores kept for the training workers
 /// trainer_nice = 10          # training threads run at lower priority than acting
 /// trainer_sched_idle = false # Linux: SCHED_IDLE instead (starves on a loaded machine)
 ///
@@ -84,8 +85,15 @@ pub struct DaemonConfig {
     pub prefix: String,
     /// Data directory (one sub-directory per agent).
     pub data_dir: PathBuf,
-    /// Planning threads (0 = all cores).
+    /// Planning threads (0 = all cores but `training_cores`, see
+    /// [`DaemonConfig::planning_threads`]).
     pub compute_threads: usize,
+    /// Cores kept free of planning for the training workers when `compute_threads` is 0.
+    /// Training on the cores that plan slows acting by far more than its CPU share (it
+    /// evicts the planner's weights from the core's L2 cache), so by default one core is
+    /// the trainer's. 0 lets planning use every core (e.g. a daemon hosting only
+    /// ground-truth agents).
+    pub training_cores: usize,
     /// Threads for ingest, status, config and admin queries.
     pub io_threads: usize,
     /// Largest number of `act` queries queued or running before new ones are refused with
@@ -121,6 +129,7 @@ impl Default for DaemonConfig {
             prefix: foresight_proto::keys::DEFAULT_PREFIX.to_string(),
             data_dir: PathBuf::from("foresight-data"),
             compute_threads: 0,
+            training_cores: 1,
             io_threads: 2,
             max_inflight_acts: 1024,
             trainer_nice: 10,
@@ -147,6 +156,18 @@ impl DaemonConfig {
                 .map_err(|e| anyhow::anyhow!("config {} (TOML): {e}", path.display()))?
         };
         Ok(cfg)
+    }
+
+    /// Threads of the planning pool: `compute_threads`, or if that is 0, the cores of this
+    /// machine minus `training_cores` (at least 1).
+    pub fn planning_threads(&self) -> usize {
+        if self.compute_threads > 0 {
+            return self.compute_threads;
+        }
+        let cores = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        cores.saturating_sub(self.training_cores).max(1)
     }
 
     /// The Zenoh configuration: explicit endpoints, multicast scouting as configured.
@@ -179,6 +200,20 @@ impl DaemonConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn planning_threads_keep_the_training_cores_free() {
+        let cores = std::thread::available_parallelism().unwrap().get();
+        let mut c = DaemonConfig::default();
+        assert_eq!(c.training_cores, 1);
+        assert_eq!(c.planning_threads(), (cores - 1).max(1));
+        c.training_cores = 0;
+        assert_eq!(c.planning_threads(), cores);
+        c.training_cores = cores + 5;
+        assert_eq!(c.planning_threads(), 1);
+        c.compute_threads = 3;
+        assert_eq!(c.planning_threads(), 3);
+    }
 
     #[test]
     fn toml_and_json5_agree() {

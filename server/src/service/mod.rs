@@ -283,13 +283,7 @@ impl Daemon {
     /// then those of the config not persisted yet) and declares the queryables.
     pub async fn start(cfg: DaemonConfig) -> anyhow::Result<Self> {
         let keys = Keys::new(&cfg.prefix)?;
-        let threads = if cfg.compute_threads == 0 {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        } else {
-            cfg.compute_threads
-        };
+        let threads = cfg.planning_threads();
         let compute = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("foresight-plan-{i}"))
