@@ -8,7 +8,7 @@ use foresight_client::{Client, ClientError};
 use foresight_e2e::{foresight_cli, free_port, pendulum_config, DaemonProcess};
 use foresight_proto::{
     encode, ActRequest, AgentSpec, ConfigPatch, ErrorCode, Transition, TransitionBatch,
-    MAX_BATCH_TRANSITIONS,
+    MAX_BATCH_TRANSITIONS, PROTOCOL_VERSION,
 };
 
 fn start(budget: u32) -> (tempfile::TempDir, DaemonProcess) {
@@ -80,10 +80,10 @@ async fn undecodable_bytes_are_rejected() {
     let (_dir, daemon) = start(100);
     let client = daemon.client().await;
     let key = client.keys().act("pendulum");
-    let e = client
-        .query_raw(&key, vec![1, 0, 0xff, 0xff, 3])
-        .await
-        .unwrap_err();
+    // The right version header, then bytes that are no ActRequest.
+    let mut payload = PROTOCOL_VERSION.to_le_bytes().to_vec();
+    payload.extend([0xff, 0xff, 3]);
+    let e = client.query_raw(&key, payload).await.unwrap_err();
     assert_eq!(rejected_code(&e), ErrorCode::Decode.as_u16());
     assert!(
         e.to_string().contains("does not decode as ActRequest"),
