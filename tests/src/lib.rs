@@ -79,7 +79,7 @@ impl DaemonProcess {
             .arg("--data-dir")
             .arg(data_dir)
             .arg("--log-level")
-            .arg("warn,zenoh=error")
+            .arg(std::env::var("FORESIGHT_TEST_LOG").unwrap_or_else(|_| "warn,zenoh=error".into()))
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())

@@ -7,7 +7,7 @@ mod daemon_util;
 
 use std::time::Duration;
 
-use daemon_util::{batch, transition, Daemon, Peer};
+use daemon_util::{batch, start_daemon, transition, Peer};
 use foresight_proto::{encode, ActReply, ActRequest, EventKind, IngestAck};
 use foresight_server::store::LOG_FILE;
 use foresight_server::trainer::{checkpoint_name, CURRENT_FILE, MODEL_DIR};
@@ -43,7 +43,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     let log = dir.join(LOG_FILE);
 
     // 1. 48 transitions, at least one trained model with a checkpoint, clean stop.
-    let mut d = Daemon::start(&data, CONFIG);
+    let mut d = start_daemon(&data, CONFIG);
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     for ep in 0..3u64 {
@@ -61,14 +61,14 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     assert!(trained.model_version >= 1 && trained.trainings_done >= 1);
     assert!(trained.last_train_loss.is_some());
     peer.close();
-    assert!(d.terminate(PATIENCE));
+    assert!(d.terminate(PATIENCE).is_some_and(|s| s.success()));
     let full = std::fs::read(&log).unwrap();
     let rec = full.len() / 48;
     assert_eq!(full.len() % 48, 0, "equal-size records");
 
     // 2. Torn write: the last record cut in half.
     std::fs::write(&log, &full[..full.len() - rec / 2]).unwrap();
-    let mut d = Daemon::start(&data, CONFIG);
+    let mut d = start_daemon(&data, CONFIG);
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events
@@ -84,14 +84,14 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     );
     act_works(&peer);
     peer.close();
-    assert!(d.terminate(PATIENCE));
+    assert!(d.terminate(PATIENCE).is_some_and(|s| s.success()));
 
     // 3. A flipped byte inside the 10th record.
     let mut bytes = std::fs::read(&log).unwrap();
     assert_eq!(bytes.len(), 47 * rec);
     bytes[9 * rec + 8 + 5] ^= 0x20;
     std::fs::write(&log, &bytes).unwrap();
-    let mut d = Daemon::start(&data, CONFIG);
+    let mut d = start_daemon(&data, CONFIG);
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events
@@ -115,7 +115,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     assert_eq!(quarantined.len(), 2, "both damaged tails are kept aside");
     act_works(&peer);
     peer.close();
-    assert!(d.terminate(PATIENCE));
+    assert!(d.terminate(PATIENCE).is_some_and(|s| s.success()));
 
     // 4. A corrupt checkpoint: quarantined, the previous one (or none) is used.
     let model_dir = dir.join(MODEL_DIR);
@@ -126,7 +126,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     let n = w.len();
     w[n - 7] ^= 0x01;
     std::fs::write(&weights, &w).unwrap();
-    let mut d = Daemon::start(&data, CONFIG);
+    let mut d = start_daemon(&data, CONFIG);
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events
@@ -145,13 +145,13 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
             .starts_with(&format!("{current}.quarantine"))));
     act_works(&peer);
     peer.close();
-    assert!(d.terminate(PATIENCE));
+    assert!(d.terminate(PATIENCE).is_some_and(|s| s.success()));
     assert_ne!(checkpoint_name(0), current);
 
     // 5. An unreadable spec file: moved aside with an event; the agent comes back from
     //    the daemon's config with its data.
     std::fs::write(dir.join("spec.json"), b"{ not json").unwrap();
-    let mut d = Daemon::start(&data, CONFIG);
+    let mut d = start_daemon(&data, CONFIG);
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events
@@ -160,5 +160,5 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     assert!(ev.message.contains("spec.json"), "{}", ev.message);
     assert_eq!(peer.status("rec").transitions, 9);
     peer.close();
-    assert!(d.terminate(PATIENCE));
+    assert!(d.terminate(PATIENCE).is_some_and(|s| s.success()));
 }

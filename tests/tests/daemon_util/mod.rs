@@ -1,104 +1,21 @@
 //! Shared helpers of the `daemon_*` tests: spawn the real `foresightd` binary on a free
-//! loopback port (multicast scouting off), talk to it over a plain Zenoh peer session,
-//! collect its events, and generate deterministic transitions.
+//! loopback port ([`DaemonProcess`]), talk to it over a plain Zenoh peer session, collect
+//! its events, and generate deterministic transitions.
 
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use foresight_proto::{decode, encode, ErrorReply, Event, Keys, Message, Transition};
 use zenoh::Wait;
 
-/// Path of the `foresightd` binary cargo built for these tests.
-pub fn foresightd() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_foresightd"))
-}
+pub use foresight_e2e::{free_port, DaemonProcess};
 
-/// A free TCP port on 127.0.0.1.
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("free port")
-}
-
-/// A `foresightd` child process, SIGKILLed on drop.
-pub struct Daemon {
-    child: Option<Child>,
-    /// `tcp/127.0.0.1:PORT`.
-    pub endpoint: String,
-}
-
-impl Daemon {
-    /// Starts `foresightd` with `config` (TOML, written next to `data_dir`) on a free port.
-    pub fn start(data_dir: &Path, config: &str) -> Self {
-        let port = free_port();
-        let cfg = data_dir.with_extension("toml");
-        std::fs::write(&cfg, config).expect("write config");
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        let child = Command::new(foresightd())
-            .arg("--config")
-            .arg(&cfg)
-            .arg("--listen")
-            .arg(&endpoint)
-            .arg("--data-dir")
-            .arg(data_dir)
-            .arg("--log-level")
-            .arg(std::env::var("FORESIGHT_TEST_LOG").unwrap_or_else(|_| "warn".into()))
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn foresightd");
-        Self {
-            child: Some(child),
-            endpoint,
-        }
-    }
-
-    /// The process id.
-    pub fn pid(&self) -> u32 {
-        self.child.as_ref().expect("running").id()
-    }
-
-    /// `kill -9`.
-    pub fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-
-    /// SIGTERM, then wait (SIGKILL after `grace`). Returns whether it exited by itself with
-    /// status 0.
-    pub fn terminate(&mut self, grace: Duration) -> bool {
-        let Some(mut c) = self.child.take() else {
-            return false;
-        };
-        let _ = Command::new("kill")
-            .arg("-TERM")
-            .arg(c.id().to_string())
-            .status();
-        let until = Instant::now() + grace;
-        while Instant::now() < until {
-            if let Ok(Some(st)) = c.try_wait() {
-                return st.success();
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = c.kill();
-        let _ = c.wait();
-        false
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        self.kill();
-    }
+/// Starts `foresightd` with `config` (TOML, written next to `data_dir`) on a free port.
+pub fn start_daemon(data_dir: &Path, config: &str) -> DaemonProcess {
+    DaemonProcess::start(config, data_dir, free_port())
 }
 
 /// A Zenoh peer connected to one daemon.

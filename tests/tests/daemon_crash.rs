@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use daemon_util::{batch, transition, Daemon, Peer};
+use daemon_util::{batch, start_daemon, transition, Peer};
 use foresight_proto::{EventKind, IngestAck, ModelSpec, Transition};
 use foresight_server::store::ReplayStore;
 use foresight_server::trainer;
@@ -82,7 +82,7 @@ fn crash_run(store: &str, senders: u64) {
     let mut next_episode = 0u64;
     let mut kill_delays = Vec::new();
     for rep in 0..5u32 {
-        let mut daemon = Daemon::start(&data, config);
+        let mut daemon = start_daemon(&data, config);
         let peer = Peer::connect(&daemon.endpoint);
         let events = peer.events("crash");
         // Everything acknowledged before, and the last announced checkpoint, survived.
@@ -203,14 +203,19 @@ fn crash_run(store: &str, senders: u64) {
         );
     }
     // A last restart, then a graceful stop: everything is still there.
-    let mut daemon = Daemon::start(&data, config);
+    let mut daemon = start_daemon(&data, config);
     let peer = Peer::connect(&daemon.endpoint);
     let st = peer.status("crash");
     assert!(st.transitions >= acked.len() as u64);
     assert!(st.model_version >= last_checkpoint);
     assert!(last_checkpoint > 0, "no checkpoint was ever announced");
     peer.close();
-    assert!(daemon.terminate(Duration::from_secs(30)), "graceful stop");
+    assert!(
+        daemon
+            .terminate(Duration::from_secs(30))
+            .is_some_and(|s| s.success()),
+        "graceful stop"
+    );
     let (store, rec) = ReplayStore::open(&data.join("agents").join("crash"), u64::MAX).unwrap();
     assert!(
         rec.problem.is_none(),
