@@ -30,10 +30,7 @@ fn mean_return_h(
     horizon: u32,
 ) -> f64 {
     let mut s = spec(env, kind, budget, beta);
-    s.planner.horizon = std::env::var("H")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(horizon);
+    s.planner.horizon = env_or("H", horizon);
     let planner = Planner::new(&s).unwrap();
     let model = GroundTruthModel::new(foresight_envs::make(env).unwrap()).unwrap();
     let rets: Vec<f64> = (0..seeds)
@@ -82,18 +79,9 @@ fn explore() {
         Ok("cem_mpc") => PlannerKind::CemMpc,
         _ => PlannerKind::Icem,
     };
-    let b: u32 = std::env::var("B")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(100);
-    let n: u64 = std::env::var("N")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(5);
-    let steps: u32 = std::env::var("S")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(50);
+    let b: u32 = env_or("B", 100);
+    let n: u64 = env_or("N", 5);
+    let steps: u32 = env_or("S", 50);
     for beta in std::env::var("BETA")
         .unwrap_or("0.5,1,2,3".into())
         .split(',')

@@ -48,9 +48,7 @@ fn success_rate(
 ) -> (f64, f64) {
     let mut s = spec(env, PlannerKind::Icem, budget, 2.0);
     s.cost.aleatoric_weight = w_alea;
-    if let Some(h) = std::env::var("H").ok().and_then(|v| v.parse().ok()) {
-        s.planner.horizon = h;
-    }
+    s.planner.horizon = env_or("H", s.planner.horizon);
     let planner = Planner::new(&s).unwrap();
     let model = GroundTruthModel::new(foresight_envs::make(env).unwrap())
         .unwrap()
@@ -88,22 +86,10 @@ fn success_rate(
 #[test]
 #[ignore]
 fn explore() {
-    let budget: u32 = std::env::var("B")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(100);
-    let p: usize = std::env::var("P")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(5);
-    let n: u64 = std::env::var("N")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(10);
-    let steps: u32 = std::env::var("S")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(80);
+    let budget: u32 = env_or("B", 100);
+    let p: usize = env_or("P", 5);
+    let n: u64 = env_or("N", 10);
+    let steps: u32 = env_or("S", 80);
     let ws: Vec<f32> = std::env::var("W")
         .unwrap_or("0,0.1,0.3,1".into())
         .split(',')

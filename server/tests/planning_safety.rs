@@ -120,18 +120,9 @@ fn run(mode: SafetyMode, weight: f32, delta: f32, particles: usize, seeds: u64) 
 #[test]
 #[ignore]
 fn explore() {
-    let n: u64 = std::env::var("N")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(10);
-    let p: usize = std::env::var("P")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(4);
-    let delta: f32 = std::env::var("D")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0.05);
+    let n: u64 = env_or("N", 10);
+    let p: usize = env_or("P", 4);
+    let delta: f32 = env_or("D", 0.05);
     for w in std::env::var("W").unwrap_or("1".into()).split(',') {
         let w: f32 = w.parse().unwrap();
         for mode in [SafetyMode::ParticlePenalty, SafetyMode::Probabilistic] {

@@ -103,3 +103,12 @@ pub fn run_episode_until(
 pub fn mean(x: &[f64]) -> f64 {
     x.iter().sum::<f64>() / x.len().max(1) as f64
 }
+
+/// The environment variable `name` parsed as a `T`, or `default` if unset or unparsable
+/// (knobs of the ignored `explore` tests).
+pub fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
