@@ -13,6 +13,12 @@
 //!    answers a payload of the size of an `ActReply` immediately from Zenoh's callback —
 //!    the floor any query pays on this machine and network path.
 //!
+//! Two diagnostic baselines follow the raw one: the same reply sent from another thread
+//! the query was handed to (the hop every `act` makes), and from that thread after it
+//! busy-waits as long as the idle phase's median planning time (what any reply costs once
+//! the client and network threads have been idle as long as during an `act`). On the 2-vCPU
+//! development VM the second is ≈ 0.65–0.8 ms, about what the daemon's overhead measures.
+//!
 //! The daemon's overhead per query is the round trip minus the planner's own time
 //! (`ActReply::planning_us`): decoding, validation, the hop to the compute pool, encoding
 //! and the reply. Goals ([`Goals`]): busy/idle p99 ≤ 1.5 and overhead ≤ 1.5 × the raw
@@ -140,6 +146,15 @@ pub struct Report {
     pub raw_p50_us: u64,
     /// Raw Zenoh round trip: 99th percentile, µs.
     pub raw_p99_us: u64,
+    /// Diagnostic: median round trip, µs, to a queryable that hands each query to another
+    /// (parked) thread, which replies — the hop every daemon `act` makes, without any of
+    /// the daemon's work.
+    pub handoff_p50_us: u64,
+    /// Diagnostic: median of (round trip − delay), µs, when that other thread first spins
+    /// for the idle phase's median planning time: what a reply costs after the client and
+    /// the network threads have been idle as long as during a real `act`, without any of
+    /// the daemon's work.
+    pub handoff_delayed_overhead_p50_us: u64,
     /// Training jobs completed during the busy phase.
     pub busy_trainings: u64,
     /// Goals.
@@ -321,9 +336,39 @@ async fn run_in(
         })
         .await
         .map_err(|e| anyhow::anyhow!("echo queryable: {e}"))?;
+    // The same reply from another thread: the query crosses a channel to a parked thread.
+    let handoff_key = "foresight-bench/handoff";
+    let (tx, rx) = std::sync::mpsc::channel::<zenoh::query::Query>();
+    let delay_us = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let delay = delay_us.clone();
+    let replier = std::thread::spawn(move || {
+        for q in rx {
+            // Busy like a planning thread (a sleep would add its own wake-up).
+            let until = Instant::now()
+                + Duration::from_micros(delay.load(std::sync::atomic::Ordering::Relaxed));
+            while Instant::now() < until {
+                std::hint::spin_loop();
+            }
+            let _ = q.reply(q.key_expr().clone(), vec![0u8; reply_len]).wait();
+        }
+    });
+    let tx = std::sync::Mutex::new(tx);
+    let handoff = daemon
+        .session()
+        .declare_queryable(handoff_key)
+        .callback(move |q| {
+            if let Ok(t) = tx.lock() {
+                // The replier only stops after this queryable is undeclared.
+                let _ = t.send(q);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("handoff queryable: {e}"))?;
 
-    let outcome = measure(opts, endpoint, agent, echo_key).await;
+    let outcome = measure(opts, endpoint, agent, echo_key, (handoff_key, &delay_us)).await;
     let _ = echo.undeclare().await;
+    let _ = handoff.undeclare().await; // drops the sender: the replier's loop ends
+    let _ = replier.join();
     daemon.shutdown(Duration::from_secs(30)).await?;
     outcome
 }
@@ -333,6 +378,7 @@ async fn measure(
     endpoint: &str,
     agent: &str,
     echo_key: &str,
+    (handoff_key, delay_us): (&str, &std::sync::atomic::AtomicU64),
 ) -> anyhow::Result<Report> {
     let client = Client::connect(&ClientConfig {
         connect: vec![endpoint.to_string()],
@@ -404,6 +450,28 @@ async fn measure(
     }
     raw.sort_unstable();
     let (raw_p50_us, raw_p99_us) = (percentile(&raw, 0.5), percentile(&raw, 0.99));
+    let mut hop = Vec::with_capacity(opts.raw_queries as usize);
+    for k in 0..(opts.raw_queries + opts.warmup) {
+        let t = Instant::now();
+        client.query_raw(handoff_key, vec![0u8; 32]).await?;
+        if k >= opts.warmup {
+            hop.push(t.elapsed().as_micros() as u64);
+        }
+    }
+    hop.sort_unstable();
+    let handoff_p50_us = percentile(&hop, 0.5);
+    let delay = idle.planning_p50_us;
+    delay_us.store(delay, std::sync::atomic::Ordering::Relaxed);
+    let mut late = Vec::with_capacity(opts.warmup as usize * 3);
+    for k in 0..opts.warmup * 4 {
+        let t = Instant::now();
+        client.query_raw(handoff_key, vec![0u8; 32]).await?;
+        if k >= opts.warmup {
+            late.push((t.elapsed().as_micros() as u64).saturating_sub(delay));
+        }
+    }
+    late.sort_unstable();
+    let handoff_delayed_overhead_p50_us = percentile(&late, 0.5);
     client.close().await?;
 
     let store = |fsync| StoreConfig {
@@ -429,6 +497,8 @@ async fn measure(
         busy,
         raw_p50_us,
         raw_p99_us,
+        handoff_p50_us,
+        handoff_delayed_overhead_p50_us,
         busy_trainings,
         store_always,
         store_group,

@@ -452,9 +452,12 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                     );
                 }
                 println!(
-                    "raw zenoh round trip: p50 {:.3} ms, p99 {:.3} ms",
+                    "raw zenoh round trip: p50 {:.3} ms, p99 {:.3} ms; replying from another \
+                     thread: p50 {:.3} ms; beyond a busy wait as long as planning: p50 {:.3} ms",
                     r.raw_p50_us as f64 / 1e3,
-                    r.raw_p99_us as f64 / 1e3
+                    r.raw_p99_us as f64 / 1e3,
+                    r.handoff_p50_us as f64 / 1e3,
+                    r.handoff_delayed_overhead_p50_us as f64 / 1e3
                 );
                 println!(
                     "replay store, {} concurrent ingests of 16: fsync=always {:.0}/s ({} fsyncs), \
