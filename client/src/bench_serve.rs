@@ -440,38 +440,14 @@ async fn measure(
         .await?;
 
     // Phase 3: raw Zenoh round trips on the same path.
-    let mut raw = Vec::with_capacity(opts.raw_queries as usize);
-    for k in 0..(opts.raw_queries + opts.warmup) {
-        let t = Instant::now();
-        client.query_raw(echo_key, vec![0u8; 32]).await?;
-        if k >= opts.warmup {
-            raw.push(t.elapsed().as_micros() as u64);
-        }
-    }
-    raw.sort_unstable();
+    let raw = round_trips(&client, echo_key, opts.raw_queries, opts.warmup).await?;
     let (raw_p50_us, raw_p99_us) = (percentile(&raw, 0.5), percentile(&raw, 0.99));
-    let mut hop = Vec::with_capacity(opts.raw_queries as usize);
-    for k in 0..(opts.raw_queries + opts.warmup) {
-        let t = Instant::now();
-        client.query_raw(handoff_key, vec![0u8; 32]).await?;
-        if k >= opts.warmup {
-            hop.push(t.elapsed().as_micros() as u64);
-        }
-    }
-    hop.sort_unstable();
+    let hop = round_trips(&client, handoff_key, opts.raw_queries, opts.warmup).await?;
     let handoff_p50_us = percentile(&hop, 0.5);
     let delay = idle.planning_p50_us;
     delay_us.store(delay, std::sync::atomic::Ordering::Relaxed);
-    let mut late = Vec::with_capacity(opts.warmup as usize * 3);
-    for k in 0..opts.warmup * 4 {
-        let t = Instant::now();
-        client.query_raw(handoff_key, vec![0u8; 32]).await?;
-        if k >= opts.warmup {
-            late.push((t.elapsed().as_micros() as u64).saturating_sub(delay));
-        }
-    }
-    late.sort_unstable();
-    let handoff_delayed_overhead_p50_us = percentile(&late, 0.5);
+    let late = round_trips(&client, handoff_key, 3 * opts.warmup, opts.warmup).await?;
+    let handoff_delayed_overhead_p50_us = percentile(&late, 0.5).saturating_sub(delay);
     client.close().await?;
 
     let store = |fsync| StoreConfig {
@@ -509,6 +485,21 @@ async fn measure(
             overhead_ok: over <= 1.5,
         },
     })
+}
+
+/// `n` timed round trips of a 32-byte query to `key` after `warmup` untimed ones, in µs,
+/// sorted.
+async fn round_trips(client: &Client, key: &str, n: u32, warmup: u32) -> anyhow::Result<Vec<u64>> {
+    let mut us = Vec::with_capacity(n as usize);
+    for k in 0..n + warmup {
+        let t = Instant::now();
+        client.query_raw(key, vec![0u8; 32]).await?;
+        if k >= warmup {
+            us.push(t.elapsed().as_micros() as u64);
+        }
+    }
+    us.sort_unstable();
+    Ok(us)
 }
 
 /// One phase of `act` queries on fresh episodes of 50 steps each (iCEM carries its memory

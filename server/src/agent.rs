@@ -636,7 +636,7 @@ mod tests {
             let model = build_model(&s).unwrap();
             let planner = Planner::new(&s).unwrap();
             let on_bridge = [-1.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
-            let input = crate::planning::PlanInput {
+            let input = PlanInput {
                 observation: &on_bridge,
                 goal: None,
                 deadline: None,
