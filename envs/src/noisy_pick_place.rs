@@ -35,6 +35,14 @@
 //! snapshot. With σ = 1 a gripper held closed with `g = 1` opens enough to drop the cube in
 //! ≈ 5 % of the steps spent in the noisy zone.
 //!
+//! ## Motion noise (option `motion_noise`, default 0)
+//!
+//! With `motion_noise = σ_m > 0` the end-effector's move becomes
+//! `p' = clip(p + 0.05·(a_xyz + σ_m·ε_xyz))`, three more standard normals drawn per step
+//! (everywhere on the table) from the same RNG after the grip noise's ε. A held cube follows.
+//! This is continuous position noise, the kind whose spread the probabilistic safety
+//! constraint (thesis eq. 5.18) moment-matches; the grip noise alone is a rare discrete drop.
+//!
 //! ## Spaces
 //!
 //! - **Observation / state** (21): `[ee_x, ee_y, ee_z, w, attached, cube_x, cube_y,
@@ -132,6 +140,9 @@ pub struct Config {
     pub box_center: [f32; 3],
     /// Half extents of the forbidden box (all 0: none).
     pub box_half: [f32; 3],
+    /// Standard deviation of the end-effector's motion noise, relative to a full step
+    /// (0 disables; see the module docs).
+    pub motion_noise: f32,
 }
 
 impl Default for Config {
@@ -143,6 +154,7 @@ impl Default for Config {
             jitter: 0.0,
             box_center: [0.0, 0.0, 0.06],
             box_half: [0.1, 0.03, 0.06],
+            motion_noise: 0.0,
         }
     }
 }
@@ -211,7 +223,7 @@ impl NoisyPickPlace {
 
     /// Registry constructor; options `max_steps=50`, `noise=1.0`, `noise_line=0.2`,
     /// `jitter=0`, `box_x=0`, `box_y=0`, `box_z=0.06`, `box_hx=0.1`, `box_hy=0.03`,
-    /// `box_hz=0.06`.
+    /// `box_hz=0.06`, `motion_noise=0`.
     pub fn from_options(mut o: Options) -> Result<Box<dyn Env>, EnvError> {
         let d = Config::default();
         let max_steps = o.take("max_steps", d.max_steps as f64);
@@ -230,6 +242,7 @@ impl NoisyPickPlace {
                 o.take("box_hy", d.box_half[1] as f64) as f32,
                 o.take("box_hz", d.box_half[2] as f64) as f32,
             ],
+            motion_noise: o.take("motion_noise", d.motion_noise as f64) as f32,
         };
         o.finish("noisy_pick_place")?;
         if !(1.0..=1e9).contains(&max_steps) {
@@ -239,6 +252,9 @@ impl NoisyPickPlace {
         }
         if !(cfg.noise >= 0.0 && cfg.noise.is_finite()) {
             return Err(EnvError::Option("noise must be >= 0".into()));
+        }
+        if !(0.0..=10.0).contains(&cfg.motion_noise) {
+            return Err(EnvError::Option("motion_noise must be in [0, 10]".into()));
         }
         if !(0.0..=0.2).contains(&cfg.jitter) {
             return Err(EnvError::Option("jitter must be in [0, 0.2]".into()));
@@ -319,9 +335,17 @@ impl Env for NoisyPickPlace {
         if self.cfg.noise > 0.0 && self.ee[1] < self.cfg.noise_line {
             g += self.cfg.noise * eps;
         }
+        let mut m = [0.0f32; 3];
+        if self.cfg.motion_noise > 0.0 {
+            // Drawn only when enabled, so the default random stream is unchanged.
+            for mk in &mut m {
+                let e: f32 = StandardNormal.sample(&mut self.rng);
+                *mk = self.cfg.motion_noise * e;
+            }
+        }
         let old_ee = self.ee;
         for k in 0..3 {
-            self.ee[k] = (self.ee[k] + STEP * a[k]).clamp(EE_LOW[k], EE_HIGH[k]);
+            self.ee[k] = (self.ee[k] + STEP * (a[k] + m[k])).clamp(EE_LOW[k], EE_HIGH[k]);
         }
         let ee_vel = Vector::new(
             (self.ee[0] - old_ee[0]) / DT,
@@ -659,5 +683,31 @@ mod tests {
         assert_eq!(r[0].low[0], 0.05);
         assert!((r[0].high[0] - 0.15).abs() < 1e-6);
         assert_eq!(r[1].dims, vec![5, 6, 7]);
+    }
+
+    #[test]
+    fn motion_noise_spreads_the_end_effector_with_the_stated_sigma() {
+        // Without it the move is exact; with σ_m the per-step displacement along each axis
+        // has mean 0.05·a and standard deviation 0.05·σ_m (away from the workspace walls).
+        let mut exact = crate::make("noisy_pick_place:noise=0").unwrap();
+        let mut o = exact.reset(3);
+        let x0 = o[0];
+        exact.step_into(&[0.2, 0.0, 0.0, 0.0], &mut o);
+        assert!((o[0] - x0 - 0.01).abs() < 1e-6);
+        let sigma = 0.4f64;
+        let mut env = crate::make("noisy_pick_place:noise=0,motion_noise=0.4").unwrap();
+        let mut d = Vec::new();
+        for seed in 0..400 {
+            let o0 = env.reset(seed);
+            let mut o = o0.clone();
+            env.step_into(&[0.0, 0.0, 0.0, 0.0], &mut o);
+            d.extend((0..3).map(|k| (o[k] - o0[k]) as f64 / 0.05));
+        }
+        let n = d.len() as f64;
+        let mean = d.iter().sum::<f64>() / n;
+        let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+        assert!(mean.abs() < 0.05, "mean {mean}");
+        assert!((sd - sigma).abs() < 0.05, "sd {sd} vs {sigma}");
+        assert!(crate::make("noisy_pick_place:motion_noise=-1").is_err());
     }
 }

@@ -36,6 +36,24 @@
 //! from a learned model whose particles spread because of predicted variance; reproducing
 //! it needs this experiment on a learned ensemble.
 //!
+//! Continuous position noise instead (option `motion_noise`, σ_m = 0.3: 1.5 cm per step on
+//! each axis), grip noise off, a tall wall across the carrying path (`box_z=0.15,
+//! box_hz=0.15`: top at 0.30, above the target's 0.15, so going over or around costs return),
+//! P = 4, 20 episodes (entries / steps inside / return):
+//!
+//! | w_C | penalty | probabilistic δ = 0.05 | δ = 0.2 | δ = 0.4 |
+//! | --- | --- | --- | --- | --- |
+//! | 0.3 | 7 / 11 / −14.1 | 2 / 2 / −17.7 | 5 / 6 / −17.1 | 7 / 10 / −15.7 |
+//! | 1 | 6 / 10 / −15.5 | 2 / 27 / −20.1 | 5 / 6 / −19.4 | 4 / 4 / −16.3 |
+//! | 3 | 1 / 1 / −16.9 | | | |
+//! | 10 | 1 / 2 / −17.0 | | | |
+//!
+//! At equal w_C the probabilistic cost enters less, but a penalty of 3 or more matches it at a
+//! better return: with a ground-truth model the particles' spread is the whole predictive
+//! distribution, and a high penalty on those same particles sees the same risk. The Iverson
+//! bracket also gives no gradient out of the box once every candidate's probability exceeds
+//! δ (27 steps inside at w_C = 1).
+//!
 //! Any penalty already removes almost all entries: the end-effector and a held cube move
 //! deterministically, so both costs see a planned entry in every particle and penalise it
 //! alike; the two only differ when particles spread (a cube dropped by the grip noise), and
@@ -125,7 +143,16 @@ fn explore() {
     let delta: f32 = env_or("D", 0.05);
     for w in std::env::var("W").unwrap_or("1".into()).split(',') {
         let w: f32 = w.parse().unwrap();
+        let modes = std::env::var("MODES").unwrap_or("penalty,prob".into());
         for mode in [SafetyMode::ParticlePenalty, SafetyMode::Probabilistic] {
+            let name = if mode == SafetyMode::ParticlePenalty {
+                "penalty"
+            } else {
+                "prob"
+            };
+            if !modes.split(',').any(|m| m == name) {
+                continue;
+            }
             let t = std::time::Instant::now();
             let o = run(mode, w, delta, p, n);
             println!(

@@ -452,12 +452,24 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                     );
                 }
                 println!(
-                    "raw zenoh round trip: p50 {:.3} ms, p99 {:.3} ms; replying from another \
-                     thread: p50 {:.3} ms; beyond a busy wait as long as planning: p50 {:.3} ms",
+                    "raw zenoh round trip, instant echo: p50 {:.3} ms, p99 {:.3} ms; \
+                     replying from another thread: p50 {:.3} ms",
                     r.raw_p50_us as f64 / 1e3,
                     r.raw_p99_us as f64 / 1e3,
                     r.handoff_p50_us as f64 / 1e3,
-                    r.handoff_delayed_overhead_p50_us as f64 / 1e3
+                );
+                println!(
+                    "raw zenoh round trip after the same wait ({:.3} ms, as long as planning), \
+                     beyond the wait: p50 {:.3} ms, p99 {:.3} ms",
+                    r.raw_wait_us as f64 / 1e3,
+                    r.raw_after_wait_p50_us as f64 / 1e3,
+                    r.raw_after_wait_p99_us as f64 / 1e3
+                );
+                println!(
+                    "plain loopback TCP ping-pong: p50 {:.3} ms back to back, {:.3} ms beyond the \
+                     same wait",
+                    r.tcp_loopback_p50_us.0 as f64 / 1e3,
+                    r.tcp_loopback_p50_us.1 as f64 / 1e3
                 );
                 println!(
                     "replay store, {} concurrent ingests of 16: fsync=always {:.0}/s ({} fsyncs), \
@@ -469,11 +481,13 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                     r.store_group.fsyncs
                 );
                 println!(
-                    "busy/idle p99 {:.2} (goal <= 1.5: {}) · daemon overhead / raw zenoh {:.2} (goal <= 1.5: {})",
+                    "busy/idle p99 {:.2} (goal <= 1.5: {}) · daemon overhead / raw zenoh after the \
+                     same wait {:.2} (goal <= 1.5: {}) · / instant echo {:.2}",
                     r.goals.busy_idle_p99_ratio,
                     if r.goals.busy_idle_ok { "met" } else { "missed" },
                     r.goals.overhead_vs_raw,
-                    if r.goals.overhead_ok { "met" } else { "missed" }
+                    if r.goals.overhead_ok { "met" } else { "missed" },
+                    r.goals.overhead_vs_instant_echo
                 );
             }
         }
