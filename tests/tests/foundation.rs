@@ -64,8 +64,11 @@ async fn two_simulator_clients_balance_the_pendulum_at_once() {
     let (r1, r2) = tokio::join!(run(c1.clone(), 10), run(c2.clone(), 20));
     for r in r1.iter().chain(&r2) {
         assert_eq!(r.steps, 200);
-        // Random actions score about -1200; planning on the ground truth swings up.
-        assert!(r.episode_return > -400.0, "return {}", r.episode_return);
+        // Random actions score about -1200; planning on the ground truth swings up. Random
+        // shooting at budget 600 occasionally needs a second swing (≈ -480 seen once in
+        // CI; episode ids, and so the planner's seeds, differ per run), so each episode is
+        // held to -600 here; the demo test holds the mean to -400.
+        assert!(r.episode_return > -600.0, "return {}", r.episode_return);
     }
     // Both clients' transitions were acknowledged and stored.
     let status = c1.agent("pendulum").status().await.unwrap();
