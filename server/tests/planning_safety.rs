@@ -48,6 +48,13 @@
 //! | 3 | 1 / 1 / −16.9 | | | |
 //! | 10 | 1 / 2 / −17.0 | | | |
 //!
+//! A box right under the target instead (`box_y=0.25,box_z=0.07,box_hy=0.1,box_hz=0.07`, top
+//! 1 cm below the target's centre, so holding the cube at the target risks a dip each step),
+//! same noise, 10 episodes: penalty 1 / 1 / −15.6 (w_C = 1), 0 / 0 / −16.4 (w_C = 10);
+//! probabilistic 0 / 0 / −15.6 and 0 / 0 / −15.9. Open-loop particles spread with √h over
+//! the horizon, so both costs keep the whole plan, and with it the executed first step, far
+//! from the box (`H=5` is too short to find the cube at all: return −25.8).
+//!
 //! At equal w_C the probabilistic cost enters less, but a penalty of 3 or more matches it at a
 //! better return: with a ground-truth model the particles' spread is the whole predictive
 //! distribution, and a high penalty on those same particles sees the same risk. The Iverson
@@ -84,7 +91,7 @@ struct Outcome {
 
 fn run(mode: SafetyMode, weight: f32, delta: f32, particles: usize, seeds: u64) -> Outcome {
     let mut s = spec(&env_name(), PlannerKind::Icem, 100, 1.0);
-    s.planner.horizon = 15;
+    s.planner.horizon = env_or("H", 15);
     s.cost.env_safety_regions = true;
     s.cost.safety_weight = weight;
     s.cost.safety_delta = delta;
