@@ -916,8 +916,8 @@ impl PackedNets {
     }
 
     /// Forward pass of member `k` like [`Mlp::forward`], through [`gemm_packed`] with the
-    /// bias folded into the accumulators. Results depend only on each row's input (not on
-    /// `rows`).
+    /// bias folded into the accumulators and the hidden activation applied in registers
+    /// before the store. Results depend only on each row's input (not on `rows`).
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
@@ -948,17 +948,29 @@ impl PackedNets {
                     (false, false) => (&*buf_b, &mut *buf_a),
                 }
             };
-            gemm_packed(rows, l.in_dim, l.out_dim, src, w, b, &mut dst[..len]);
-            if i + 1 < n {
-                activate(&mut dst[..len], l.activation);
-            }
+            let act = if i + 1 < n {
+                l.activation
+            } else {
+                Activation::Identity
+            };
+            gemm_packed(rows, l.in_dim, l.out_dim, src, w, b, act, &mut dst[..len]);
         }
     }
 }
 
-/// `y (m×n) = x (m×k) · W + bias` with `W` packed by [`PackedNets::pack`], row-major `x`
-/// and `y`. AVX-512F + FMA only (the caller checks [`PackedNets`] is ready).
-fn gemm_packed(m: usize, k: usize, n: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+/// `y (m×n) = act(x (m×k) · W + bias)` with `W` packed by [`PackedNets::pack`], row-major
+/// `x` and `y`. AVX-512F + FMA only (the caller checks [`PackedNets`] is ready).
+#[allow(clippy::too_many_arguments)]
+fn gemm_packed(
+    m: usize,
+    k: usize,
+    n: usize,
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    act: Activation,
+    y: &mut [f32],
+) {
     let np = n.div_ceil(PANEL);
     assert!(x.len() >= m * k && y.len() >= m * n);
     assert!(w.len() >= np * PANEL * k && bias.len() >= np * PANEL);
@@ -974,6 +986,7 @@ fn gemm_packed(m: usize, k: usize, n: usize, x: &[f32], w: &[f32], bias: &[f32],
                 x.as_ptr(),
                 w.as_ptr(),
                 bias.as_ptr(),
+                act,
                 y.as_mut_ptr(),
             )
         }
@@ -984,11 +997,10 @@ fn gemm_packed(m: usize, k: usize, n: usize, x: &[f32], w: &[f32], bias: &[f32],
 
 /// Rows of one micro-kernel block of [`gemm_packed`].
 const MR_MAX: usize = 12;
-/// Largest `k` whose row block [`gemm_packed`] copies into a contiguous stack panel.
-const K_PANEL_MAX: usize = 512;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn gemm_packed_avx512(
     m: usize,
     k: usize,
@@ -996,37 +1008,26 @@ unsafe fn gemm_packed_avx512(
     x: *const f32,
     w: *const f32,
     bias: *const f32,
+    act: Activation,
     y: *mut f32,
 ) {
     let np = n.div_ceil(PANEL);
-    let pack = k <= K_PANEL_MAX;
-    // The row block, `kk`-major (`a[kk·MR_MAX + i]`), so that the broadcasts read one
-    // contiguous L1-resident panel while the weight panels stream.
-    let mut panel = [0.0f32; MR_MAX * K_PANEL_MAX];
     let mut r = 0;
     while r < m {
         let mr = (m - r).min(MR_MAX);
-        let xr = x.add(r * k);
+        // The broadcasts read the row-major rows directly (12 rows of `k` values stay in
+        // L1 while the weight panels stream); copying the block into a `k`-major panel
+        // first costs more than it saves, most of all for narrow layers.
+        let a = x.add(r * k);
         let yr = y.add(r * n);
-        if pack {
-            for i in 0..mr {
-                let src = std::slice::from_raw_parts(xr.add(i * k), k);
-                for (kk, &v) in src.iter().enumerate() {
-                    *panel.get_unchecked_mut(kk * MR_MAX + i) = v;
-                }
-            }
-        }
-        let a = if pack { panel.as_ptr() } else { xr };
         let mut p = 0;
         while p < np {
             let two = p + 1 < np;
             macro_rules! go {
                 ($($mr:literal)*) => {
-                    match (mr, two, pack) {
-                        $(($mr, true, true) => micro_avx512::<$mr, 2, true>(k, n, p, a, w, bias, yr),
-                          ($mr, false, true) => micro_avx512::<$mr, 1, true>(k, n, p, a, w, bias, yr),
-                          ($mr, true, false) => micro_avx512::<$mr, 2, false>(k, n, p, a, w, bias, yr),
-                          ($mr, false, false) => micro_avx512::<$mr, 1, false>(k, n, p, a, w, bias, yr),)*
+                    match (mr, two) {
+                        $(($mr, true) => micro_avx512::<$mr, 2>(k, n, p, a, w, bias, act, yr),
+                          ($mr, false) => micro_avx512::<$mr, 1>(k, n, p, a, w, bias, act, yr),)*
                         _ => unreachable!(),
                     }
                 };
@@ -1040,19 +1041,21 @@ unsafe fn gemm_packed_avx512(
 
 /// `MR` rows × `NP` panels of [`gemm_packed`], starting at panel `p`: `MR·NP` zmm
 /// accumulators initialised with the bias, one broadcast of `a` per row and one panel load
-/// per panel at each `kk` (FMA-bound for `MR = 12, NP = 2`), masked stores on the last,
-/// partial panel. `a` is the `kk`-major row panel if `PACKED`, else the row-major rows.
+/// per panel at each `kk` (FMA-bound for `MR = 12, NP = 2`), then the activation in
+/// registers ([`act_avx512`]) and stores (masked on the last, partial panel). `a` is the
+/// first of `MR` row-major rows of `k` values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
-unsafe fn micro_avx512<const MR: usize, const NP: usize, const PACKED: bool>(
+unsafe fn micro_avx512<const MR: usize, const NP: usize>(
     k: usize,
     n: usize,
     p: usize,
     a: *const f32,
     w: *const f32,
     bias: *const f32,
+    act: Activation,
     y: *mut f32,
 ) {
     use std::arch::x86_64::*;
@@ -1071,16 +1074,20 @@ unsafe fn micro_avx512<const MR: usize, const NP: usize, const PACKED: bool>(
             b[j] = _mm512_loadu_ps(wp[j].add(kk * PANEL));
         }
         for (i, row) in acc.iter_mut().enumerate() {
-            let v = if PACKED {
-                *a.add(kk * MR_MAX + i)
-            } else {
-                *a.add(i * k + kk)
-            };
-            let av = _mm512_set1_ps(v);
+            let av = _mm512_set1_ps(*a.add(i * k + kk));
             for j in 0..NP {
                 row[j] = _mm512_fmadd_ps(av, b[j], row[j]);
             }
         }
+    }
+    match act {
+        Activation::Identity => {}
+        Activation::Silu => acc.iter_mut().flatten().for_each(|v| *v = silu_avx512(*v)),
+        Activation::Relu => acc
+            .iter_mut()
+            .flatten()
+            .for_each(|v| *v = _mm512_max_ps(*v, _mm512_setzero_ps())),
+        Activation::Tanh => acc.iter_mut().flatten().for_each(|v| *v = tanh_avx512(*v)),
     }
     for j in 0..NP {
         let col = (p + j) * PANEL;
@@ -1094,6 +1101,61 @@ unsafe fn micro_avx512<const MR: usize, const NP: usize, const PACKED: bool>(
             _mm512_mask_storeu_ps(y.add(i * n + col), mask, row[j]);
         }
     }
+}
+
+/// `eˣ` of 16 lanes for the fused activations: `x` clamped to `[-87, 88]` like
+/// [`exp_approx`], `x = n·ln 2 + r` with `n` rounded to nearest by the 1.5·2²³ trick and
+/// `r` by two-constant Cody–Waite, `eʳ = 1 + r·q(r)` with a degree-4 near-minimax `q`
+/// (relative error ≈ 2e-7 in single precision, a few ulp), and `vscalefps` for `2ⁿ`.
+/// Twelve vector operations, against sixteen for the Cephes form of [`exp_approx`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+pub(crate) unsafe fn exp_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let c = _mm512_set1_ps;
+    let x = _mm512_min_ps(_mm512_max_ps(x, c(-87.0)), c(88.0));
+    let t = _mm512_fmadd_ps(x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
+    let n = _mm512_sub_ps(t, c(12_582_912.0));
+    let r = _mm512_fnmadd_ps(n, c(0.693_359_4), x);
+    let r = _mm512_fnmadd_ps(n, c(-2.121_944_4e-4), r);
+    let mut q = _mm512_fmadd_ps(c(8.363_346e-3), r, c(4.187_685_6e-2));
+    q = _mm512_fmadd_ps(q, r, c(0.166_665_76));
+    q = _mm512_fmadd_ps(q, r, c(0.499_993_65));
+    q = _mm512_fmadd_ps(q, r, c(1.0));
+    _mm512_scalef_ps(_mm512_fmadd_ps(q, r, c(1.0)), n)
+}
+
+/// `1 / d` of 16 lanes: `vrcp14ps` and one Newton step (relative error ≈ 2⁻²⁷).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn recip_avx512(d: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let y = _mm512_rcp14_ps(d);
+    _mm512_mul_ps(y, _mm512_fnmadd_ps(d, y, _mm512_set1_ps(2.0)))
+}
+
+/// `x·σ(x) = x / (1 + e⁻ˣ)` of 16 lanes ([`exp_avx512`], [`recip_avx512`]); agrees with
+/// the scalar SiLU of [`activate`] to a few ulp.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+pub(crate) unsafe fn silu_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let e = exp_avx512(_mm512_sub_ps(_mm512_setzero_ps(), x));
+    _mm512_mul_ps(x, recip_avx512(_mm512_add_ps(e, _mm512_set1_ps(1.0))))
+}
+
+/// `tanh x = 2 / (1 + e⁻²ˣ) − 1` of 16 lanes, as [`activate`] computes it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn tanh_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let e = exp_avx512(_mm512_mul_ps(x, _mm512_set1_ps(-2.0)));
+    let s = recip_avx512(_mm512_add_ps(e, _mm512_set1_ps(1.0)));
+    _mm512_fmsub_ps(s, _mm512_set1_ps(2.0), _mm512_set1_ps(1.0))
 }
 
 /// Reusable buffers of [`run_batched`]: per member `cap` rows of input, two hidden
@@ -1415,21 +1477,80 @@ mod tests {
         );
     }
 
+    /// The vector `exp`, SiLU and tanh of the packed kernel's store stage against f64
+    /// references, on CPUs with AVX-512F + FMA.
+    #[test]
+    fn fused_activations_are_accurate() {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512_fma() {
+            use std::arch::x86_64::*;
+            #[target_feature(enable = "avx512f,fma")]
+            unsafe fn eval(xs: &[f32], f: unsafe fn(__m512) -> __m512) -> Vec<f32> {
+                xs.chunks(16)
+                    .flat_map(|c| {
+                        let mut v = [0.0f32; 16];
+                        v[..c.len()].copy_from_slice(c);
+                        let mut out = [0.0f32; 16];
+                        _mm512_storeu_ps(out.as_mut_ptr(), f(_mm512_loadu_ps(v.as_ptr())));
+                        out[..c.len()].to_vec()
+                    })
+                    .collect()
+            }
+            let xs: Vec<f32> = (0..200_000).map(|i| -100.0 + i as f32 * 0.001).collect();
+            // SAFETY: the CPU has the features.
+            let (e, s, t) = unsafe {
+                (
+                    eval(&xs, exp_avx512),
+                    eval(&xs, silu_avx512),
+                    eval(&xs, tanh_avx512),
+                )
+            };
+            for (i, &x) in xs.iter().enumerate() {
+                let xd = x as f64;
+                let want = xd.clamp(-87.0, 88.0).exp();
+                assert!(
+                    ((e[i] as f64 - want) / want).abs() < 4e-7,
+                    "exp({x}) = {}, want {want}",
+                    e[i]
+                );
+                let want = xd / (1.0 + (-xd).exp());
+                assert!(
+                    (s[i] as f64 - want).abs() < 5e-7 * (1.0 + want.abs()),
+                    "silu({x}) = {}, want {want}",
+                    s[i]
+                );
+                assert!(
+                    (t[i] as f64 - xd.tanh()).abs() < 5e-7,
+                    "tanh({x}) = {}",
+                    t[i]
+                );
+            }
+            let big = [f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30];
+            // SAFETY: as above.
+            let s = unsafe { eval(&big, silu_avx512) };
+            assert_eq!(s[0], f32::INFINITY);
+            assert_eq!(s[2], 1e30);
+            assert!(s[1] <= 0.0 && s[3] <= 0.0 && s[3] > -1e-6, "{s:?}");
+        }
+    }
+
     /// The packed kernel agrees with sgemm + bias + activation for every shape class
     /// (row blocks of 1–12 rows, partial panels, `k` above the stack-panel limit), and its
     /// rows do not depend on how many rows a call has.
     #[test]
     fn packed_forward_matches_sgemm_forward() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        for sizes in [
-            vec![24usize, 200, 200, 36],
-            vec![3, 5, 17],
-            vec![600, 33, 16, 1],
-            vec![7, 64],
+        for (sizes, act) in [
+            (vec![24usize, 200, 200, 36], Activation::Silu),
+            (vec![3, 5, 17], Activation::Silu),
+            (vec![600, 33, 16, 1], Activation::Silu),
+            (vec![7, 64], Activation::Silu),
+            (vec![24, 40, 40, 36], Activation::Tanh),
+            (vec![24, 40, 40, 36], Activation::Relu),
         ] {
             let members: Vec<Mlp> = (0..3)
                 .map(|_| {
-                    let mut m = Mlp::new(&sizes, Activation::Silu, &mut rng);
+                    let mut m = Mlp::new(&sizes, act, &mut rng);
                     for l in &mut m.layers {
                         l.bias
                             .iter_mut()
