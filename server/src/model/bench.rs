@@ -193,11 +193,12 @@ pub fn run(opts: &BenchOptions) -> Report {
     let mut ws = BatchWorkspace::default();
     ws.reserve(model.networks(), r);
     // The inference path of predictions and rollouts: packed weights where the CPU allows.
-    ws.pack(model.networks());
+    let packed = model.packed();
     let counts = vec![r; e];
     let mut forward = || {
         run_batched(
             model.networks(),
+            packed,
             &counts,
             &mut ws,
             |_, r0, inp| inp.copy_from_slice(&x[r0 * ind..r0 * ind + inp.len()]),

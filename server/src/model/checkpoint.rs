@@ -51,7 +51,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::ensemble::{Ensemble, Normalizer};
-use super::kernel::{Dense, Mlp};
+use super::kernel::{Dense, Members, Mlp};
 use super::ModelError;
 
 /// Name of the weights file inside a checkpoint directory.
@@ -119,7 +119,7 @@ pub fn to_bytes(model: &Ensemble) -> Result<(Vec<u8>, Header), ModelError> {
         let (din, dout) = (l0.in_dim, l0.out_dim);
         let mut w = Vec::with_capacity(e * din * dout);
         let mut b = Vec::with_capacity(e * dout);
-        for m in &model.members {
+        for m in model.members.iter() {
             w.extend_from_slice(&m.layers[i].weight);
             b.extend_from_slice(&m.layers[i].bias);
         }
@@ -250,7 +250,7 @@ pub fn from_bytes(bytes: &[u8], header: &Header) -> Result<Ensemble, ModelError>
         spec: header.spec.clone(),
         obs_dim: header.obs_dim,
         act_dim: header.act_dim,
-        members,
+        members: Members::new(members),
         norm,
         version: header.model_version,
     })

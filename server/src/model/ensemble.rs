@@ -8,7 +8,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::kernel::{
-    exp_approx, run_batched, sigmoid, softplus, AdamW, BatchWorkspace, Mlp, MlpBuffers, TrainCache,
+    exp_approx, run_batched, sigmoid, softplus, AdamW, BatchWorkspace, Members, Mlp, MlpBuffers,
+    PackedNets, TrainCache,
 };
 use super::ModelError;
 
@@ -237,7 +238,9 @@ pub struct Ensemble {
     pub(crate) spec: EnsembleSpec,
     pub(crate) obs_dim: usize,
     pub(crate) act_dim: usize,
-    pub(crate) members: Vec<Mlp>,
+    /// The networks, with their packed copy for predictions and rollouts (dropped by every
+    /// mutable access, so it cannot go stale).
+    pub(crate) members: Members,
     pub(crate) norm: Normalizer,
     pub(crate) version: u64,
 }
@@ -390,9 +393,11 @@ impl Ensemble {
         ));
         sizes.push(2 * dim);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let members = (0..spec.members)
-            .map(|_| Mlp::new(&sizes, spec.activation, &mut rng))
-            .collect();
+        let members = Members::new(
+            (0..spec.members)
+                .map(|_| Mlp::new(&sizes, spec.activation, &mut rng))
+                .collect(),
+        );
         Ok(Self {
             spec: spec.clone(),
             obs_dim,
@@ -451,6 +456,12 @@ impl Ensemble {
     /// The members' networks (read-only).
     pub fn networks(&self) -> &[Mlp] {
         &self.members
+    }
+
+    /// The members' weights packed for the inference kernel (built on first use after the
+    /// last change of the weights), or `None` where the CPU lacks AVX-512F + FMA.
+    pub fn packed(&self) -> Option<&PackedNets> {
+        self.members.packed()
     }
 
     /// Multiply-adds of one row through one member.
@@ -519,11 +530,11 @@ impl Ensemble {
         let dim = self.target_dim();
         let counts = [n; 64];
         ws.reserve(&self.members, n);
-        ws.pack(&self.members);
         let dec = self.decoder();
         let (od, ad, ind) = (self.obs_dim, self.act_dim, self.obs_dim + self.act_dim);
         run_batched(
             &self.members,
+            self.packed(),
             &counts[..e],
             ws,
             |_, r0, inp| {
@@ -780,10 +791,12 @@ impl Ensemble {
         let e = self.members();
         let n = idx.len();
         ws.reserve(&self.members, n);
-        ws.unpack();
         let counts = vec![n; e];
+        // Validation runs between training batches, on weights that change every epoch:
+        // sgemm (packing would be rebuilt for each evaluation).
         run_batched(
             &self.members,
+            None,
             &counts,
             ws,
             |_, r0, inp| {
@@ -843,6 +856,7 @@ impl Ensemble {
     }
 
     /// Mutable access to the members' networks (for tests and custom initialisation).
+    /// Drops the packed copy, which is rebuilt from the changed weights on next use.
     pub fn networks_mut(&mut self) -> &mut [Mlp] {
         &mut self.members
     }

@@ -852,8 +852,9 @@ const PANEL: usize = 16;
 
 /// The members' weights repacked for [`gemm_packed`]: per layer, column panels of
 /// [`PANEL`] columns, each `in × PANEL` contiguous (zero-padded), and the bias padded to
-/// whole panels. Packing once per rollout (instead of sgemm repacking the weights on every
-/// call) is what makes small row batches cheap. Empty unless the CPU has AVX-512F and FMA.
+/// whole panels. Built once per model snapshot ([`Members::packed`]) instead of sgemm
+/// repacking the weights on every call, which is what makes small row batches cheap.
+/// Empty (not [`PackedNets::is_ready`]) unless the CPU has AVX-512F and FMA.
 #[derive(Debug, Clone, Default)]
 pub struct PackedNets {
     data: Vec<f32>,
@@ -864,6 +865,19 @@ pub struct PackedNets {
 }
 
 impl PackedNets {
+    /// `members` packed (see [`PackedNets::pack`]).
+    pub fn new(members: &[Mlp]) -> Self {
+        let mut p = Self::default();
+        p.pack(members);
+        p
+    }
+
+    /// Whether the packing is usable: the CPU has AVX-512F and FMA and the members have
+    /// equally many layers.
+    pub fn is_ready(&self) -> bool {
+        self.ready
+    }
+
     /// Repacks `members` (allocates only when growing). Leaves the packing unused on CPUs
     /// without AVX-512F and FMA.
     pub fn pack(&mut self, members: &[Mlp]) {
@@ -955,6 +969,69 @@ impl PackedNets {
             };
             gemm_packed(rows, l.in_dim, l.out_dim, src, w, b, act, &mut dst[..len]);
         }
+    }
+}
+
+/// An ensemble's member networks with their [`PackedNets`], packed lazily on first use
+/// and dropped by every mutable access ([`DerefMut`](std::ops::DerefMut)), so that the
+/// packed copy can never be stale: it always belongs to the weights it is read with.
+/// A clone starts without a packed copy (clones are made to be trained).
+#[derive(Default)]
+pub struct Members {
+    nets: Vec<Mlp>,
+    packed: std::sync::OnceLock<PackedNets>,
+}
+
+impl Members {
+    /// Wraps `nets` (packed on first [`Members::packed`]).
+    pub fn new(nets: Vec<Mlp>) -> Self {
+        Self {
+            nets,
+            packed: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// The packed weights for the inference kernel, built on the first call after the
+    /// last change of the weights; `None` on CPUs without AVX-512F + FMA (use sgemm).
+    pub fn packed(&self) -> Option<&PackedNets> {
+        let p = self.packed.get_or_init(|| PackedNets::new(&self.nets));
+        p.is_ready().then_some(p)
+    }
+}
+
+impl std::ops::Deref for Members {
+    type Target = Vec<Mlp>;
+    fn deref(&self) -> &Vec<Mlp> {
+        &self.nets
+    }
+}
+
+impl std::ops::DerefMut for Members {
+    /// Drops the packed copy: the caller may change the weights.
+    fn deref_mut(&mut self) -> &mut Vec<Mlp> {
+        self.packed = std::sync::OnceLock::new();
+        &mut self.nets
+    }
+}
+
+impl Clone for Members {
+    fn clone(&self) -> Self {
+        Self::new(self.nets.clone())
+    }
+}
+
+impl PartialEq for Members {
+    fn eq(&self, other: &Self) -> bool {
+        self.nets == other.nets
+    }
+}
+
+impl std::fmt::Debug for Members {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Members")
+            .field("nets", &self.nets)
+            .field("packed", &self.packed.get().is_some())
+            .finish()
     }
 }
 
@@ -1159,8 +1236,7 @@ unsafe fn tanh_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512
 }
 
 /// Reusable buffers of [`run_batched`]: per member `cap` rows of input, two hidden
-/// scratch buffers and the output, and optionally the members' packed weights. Grows on
-/// demand, never shrinks.
+/// scratch buffers and the output. Grows on demand, never shrinks.
 #[derive(Debug, Clone, Default)]
 pub struct BatchWorkspace {
     cap: usize,
@@ -1168,8 +1244,6 @@ pub struct BatchWorkspace {
     buf_a: Vec<f32>,
     buf_b: Vec<f32>,
     out: Vec<f32>,
-    packed: PackedNets,
-    use_packed: bool,
 }
 
 impl BatchWorkspace {
@@ -1200,19 +1274,6 @@ impl BatchWorkspace {
                 v.resize(e * cap * width, 0.0);
             }
         }
-    }
-
-    /// Packs `members`' weights so that the following [`run_batched`] calls use the packed
-    /// AVX-512 kernel (where the CPU has it) instead of sgemm. Call again whenever the
-    /// weights may have changed; [`BatchWorkspace::unpack`] goes back to sgemm.
-    pub fn pack(&mut self, members: &[Mlp]) {
-        self.packed.pack(members);
-        self.use_packed = self.packed.ready;
-    }
-
-    /// Stops using the packed weights (e.g. before running other members).
-    pub fn unpack(&mut self) {
-        self.use_packed = false;
     }
 
     /// Output of member `k` after [`run_batched`]: `cap × out` rows (only the first
@@ -1277,12 +1338,14 @@ pub fn task_count(total: usize, threads: usize) -> usize {
 /// same number of rows, whatever the member count); inside a task every member's segment goes through the network in calls
 /// of at most [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
 /// input rows (`input.len() / in_dim` rows starting at member row `row0`), the rows are
-/// pushed through member `k`, and `post(k, row0, out)` may transform the output rows in
-/// place. Afterwards [`BatchWorkspace::output`] holds the outputs. The result of a row
-/// depends only on its inputs (not on the thread count or the split). Call
-/// [`BatchWorkspace::reserve`] first; does not allocate.
+/// pushed through member `k` (the packed kernel with `packed`, which must be
+/// `members` packed, e.g. [`Members::packed`]; sgemm without), and `post(k, row0, out)`
+/// may transform the output rows in place. Afterwards [`BatchWorkspace::output`] holds the
+/// outputs. The result of a row depends only on its inputs (not on the thread count or the
+/// split). Call [`BatchWorkspace::reserve`] first; does not allocate.
 pub fn run_batched<G, P>(
     members: &[Mlp],
+    packed: Option<&PackedNets>,
     counts: &[usize],
     ws: &mut BatchWorkspace,
     gather: G,
@@ -1314,7 +1377,7 @@ pub fn run_batched<G, P>(
         assert!(v.len() >= e * cap * width, "BatchWorkspace::reserve first");
     }
     let tasks = task_count(total, rayon::current_num_threads());
-    let packed = ws.use_packed.then_some(&ws.packed);
+    let packed = packed.filter(|p| p.is_ready());
     let (input, buf_a, buf_b, out) = (
         SharedBuf(ws.input.as_mut_ptr()),
         SharedBuf(ws.buf_a.as_mut_ptr()),
@@ -1568,11 +1631,10 @@ mod tests {
                 let run = |packed: bool| {
                     let mut ws = BatchWorkspace::default();
                     ws.reserve(&members, rows);
-                    if packed {
-                        ws.pack(&members);
-                    }
+                    let pk = PackedNets::new(&members);
                     run_batched(
                         &members,
+                        packed.then_some(&pk),
                         &counts,
                         &mut ws,
                         |_, r0, inp| inp.copy_from_slice(&x[r0 * din..r0 * din + inp.len()]),
@@ -1593,9 +1655,10 @@ mod tests {
                 if rows > 1 {
                     let mut ws = BatchWorkspace::default();
                     ws.reserve(&members, 1);
-                    ws.pack(&members);
+                    let pk = PackedNets::new(&members);
                     run_batched(
                         &members,
+                        Some(&pk),
                         &[1, 1, 1],
                         &mut ws,
                         |_, _, inp| inp.copy_from_slice(&x[..din]),

@@ -205,8 +205,8 @@ impl Ensemble {
         let per_seq = if sample { p.div_ceil(e) } else { 0 };
         let cap = ns * per_seq + if mean_path { ns } else { 0 };
         ws.batch.reserve(&self.members, cap);
-        // The weights are packed once per rollout for the packed kernel.
-        ws.batch.pack(&self.members);
+        // The weights packed for the inference kernel, once per model snapshot.
+        let packed = self.packed();
         let cap = ws.batch.capacity();
         if ws.rows.len() < e * cap {
             ws.rows.resize(e * cap, 0);
@@ -306,6 +306,7 @@ impl Ensemble {
             };
             run_batched(
                 &self.members,
+                packed,
                 &counts[..],
                 batch,
                 |k, r0, inp| {

@@ -786,3 +786,60 @@ fn rollout_until_stops_early() {
     assert!(done);
     assert_eq!(steps, hz);
 }
+
+/// The packed weights belong to a model snapshot and can never be stale: after the
+/// weights change (direct mutation or training) predictions and rollouts use the new
+/// weights, exactly as a fresh copy of the changed model (packed anew) does.
+#[test]
+fn packed_weights_follow_weight_changes() {
+    let mut m = Ensemble::new(&small_spec(3, 2, 24), 2, 1, 5).unwrap();
+    let obs = [0.3f32, -0.2, 0.1, 0.4];
+    let act = [0.5f32, -0.5];
+    let start = [0.3f32, -0.2];
+    let actions = vec![0.25f32; 2 * 3];
+    let req = RolloutRequest {
+        start_obs: &start,
+        actions: &actions,
+        n_seq: 2,
+        horizon: 3,
+        particles: 4,
+        propagation: Propagation::Ts1,
+        uncertainty: true,
+        seed: 8,
+    };
+    let run = |m: &Ensemble| {
+        (
+            m.predict(&obs, &act).unwrap(),
+            m.rollout_collect(&req).unwrap(),
+        )
+    };
+    let before = run(&m);
+    // A fresh copy (no packed weights yet) agrees.
+    assert_eq!(run(&m.clone()), before);
+    for net in m.networks_mut() {
+        net.layers[0].weight.iter_mut().for_each(|w| *w *= 1.5);
+    }
+    let changed = run(&m);
+    assert_ne!(changed.0, before.0, "the change is seen");
+    assert_eq!(run(&m.clone()), changed);
+    let (x, next) = regression_data(200, -1.0, 1.0, homo_sigma, 3);
+    let x2: Vec<f32> = x.iter().flat_map(|&v| [v, 0.5 * v]).collect();
+    let next2: Vec<f32> = next.iter().flat_map(|&v| [v, 0.5 * v]).collect();
+    let acts = vec![0.1f32; x.len()];
+    m.fit(
+        &Transitions {
+            obs: &x2,
+            act: &acts,
+            next_obs: &next2,
+            reward: None,
+        },
+        &TrainConfig {
+            max_epochs: 2,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let trained = run(&m);
+    assert_ne!(trained.0, changed.0, "training is seen");
+    assert_eq!(run(&m.clone()), trained);
+}
