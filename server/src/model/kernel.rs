@@ -847,18 +847,25 @@ impl AdamW {
     }
 }
 
-/// Column panel width of [`PackedNets`].
-const PANEL: usize = 16;
+/// Output columns of one weight block of [`PackedNets`] (one broadcast each per `k` step
+/// of the micro-kernel).
+const NB: usize = 12;
+/// Rows of one block of [`PackedNets::forward`]: two vectors of 16 rows.
+const RB: usize = 32;
+/// Widest layer (input or output) the packed kernel takes; its two per-block activation
+/// buffers (`RB × MAX_WIDTH` each, 64 KiB) live on the stack. Wider networks use sgemm.
+const MAX_WIDTH: usize = 512;
 
-/// The members' weights repacked for [`gemm_packed`]: per layer, column panels of
-/// [`PANEL`] columns, each `in × PANEL` contiguous (zero-padded), and the bias padded to
-/// whole panels. Built once per model snapshot ([`Members::packed`]) instead of sgemm
-/// repacking the weights on every call, which is what makes small row batches cheap.
-/// Empty (not [`PackedNets::is_ready`]) unless the CPU has AVX-512F and FMA.
+/// The members' weights repacked for the inference kernel: per layer, blocks of 12
+/// output columns, each `in × NB` contiguous (`w[kk·NB + c]`, zero-padded), and the bias
+/// padded to whole blocks. Built once per model snapshot ([`Members::packed`]) instead of
+/// sgemm repacking the weights on every call, which is what makes small row batches cheap.
+/// Empty (not [`PackedNets::is_ready`]) unless the CPU has AVX-512F and FMA and no layer
+/// is wider than 512.
 #[derive(Debug, Clone, Default)]
 pub struct PackedNets {
     data: Vec<f32>,
-    /// Per member and layer: offset of the panels, offset of the padded bias.
+    /// Per member and layer: offset of the blocks, offset of the padded bias.
     offsets: Vec<(usize, usize)>,
     layers: usize,
     ready: bool,
@@ -872,8 +879,8 @@ impl PackedNets {
         p
     }
 
-    /// Whether the packing is usable: the CPU has AVX-512F and FMA and the members have
-    /// equally many layers.
+    /// Whether the packing is usable: the CPU has AVX-512F and FMA, the members have
+    /// equally many layers and none is wider than 512.
     pub fn is_ready(&self) -> bool {
         self.ready
     }
@@ -888,7 +895,12 @@ impl PackedNets {
                 return;
             }
             let layers = members[0].layers.len();
-            if members.iter().any(|m| m.layers.len() != layers) {
+            if members.iter().any(|m| {
+                m.layers.len() != layers
+                    || m.layers
+                        .iter()
+                        .any(|l| l.in_dim > MAX_WIDTH || l.out_dim > MAX_WIDTH || l.in_dim == 0)
+            }) {
                 return;
             }
             self.layers = layers;
@@ -896,9 +908,9 @@ impl PackedNets {
             let mut len = 0;
             for m in members {
                 for l in &m.layers {
-                    let np = l.out_dim.div_ceil(PANEL);
-                    self.offsets.push((len, len + np * PANEL * l.in_dim));
-                    len += np * PANEL * (l.in_dim + 1);
+                    let nb = l.out_dim.div_ceil(NB);
+                    self.offsets.push((len, len + nb * NB * l.in_dim));
+                    len += nb * NB * (l.in_dim + 1);
                 }
             }
             if self.data.len() < len {
@@ -910,17 +922,17 @@ impl PackedNets {
                     let (w0, b0) = self.offsets[i];
                     i += 1;
                     let (k, n) = (l.in_dim, l.out_dim);
-                    for p in 0..n.div_ceil(PANEL) {
+                    let nb = n.div_ceil(NB);
+                    for p in 0..nb {
                         for kk in 0..k {
-                            let dst = &mut self.data[w0 + (p * k + kk) * PANEL..][..PANEL];
+                            let dst = &mut self.data[w0 + (p * k + kk) * NB..][..NB];
                             for (c, d) in dst.iter_mut().enumerate() {
-                                let col = p * PANEL + c;
+                                let col = p * NB + c;
                                 *d = if col < n { l.weight[kk * n + col] } else { 0.0 };
                             }
                         }
                     }
-                    let np = n.div_ceil(PANEL);
-                    for (c, d) in self.data[b0..b0 + np * PANEL].iter_mut().enumerate() {
+                    for (c, d) in self.data[b0..b0 + nb * NB].iter_mut().enumerate() {
                         *d = if c < n { l.bias[c] } else { 0.0 };
                     }
                 }
@@ -929,45 +941,76 @@ impl PackedNets {
         }
     }
 
-    /// Forward pass of member `k` like [`Mlp::forward`], through [`gemm_packed`] with the
-    /// bias folded into the accumulators and the hidden activation applied in registers
-    /// before the store. Results depend only on each row's input (not on `rows`).
-    #[allow(clippy::too_many_arguments)]
-    fn forward(
-        &self,
-        net: &Mlp,
-        k: usize,
-        rows: usize,
-        x: &[f32],
-        buf_a: &mut [f32],
-        buf_b: &mut [f32],
-        out: &mut [f32],
-    ) {
+    /// Forward pass of member `k` like [`Mlp::forward`]: `rows` row-major rows of `x` into
+    /// row-major `out`. Rows go through all layers in blocks of [`RB`], held feature-major
+    /// (`h[f·RB + r]`) in two stack buffers, so that one layer's output is the next one's
+    /// input without any transposition; only the block's input and output are transposed.
+    /// Results depend only on each row's input (not on `rows` or the block).
+    fn forward(&self, net: &Mlp, k: usize, rows: usize, x: &[f32], out: &mut [f32]) {
+        let (din, dout) = (net.in_dim(), net.out_dim());
+        assert!(x.len() >= rows * din && out.len() >= rows * dout);
+        #[cfg(target_arch = "x86_64")]
+        {
+            assert!(self.ready && has_avx512_fma());
+            // SAFETY: the CPU supports the features; `pack` checked every width against
+            // the buffers and the asserts above bound the row-major accesses.
+            unsafe { self.forward_avx512(net, k, rows, x, out) }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!("PackedNets is only used on x86_64")
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn forward_avx512(&self, net: &Mlp, k: usize, rows: usize, x: &[f32], out: &mut [f32]) {
+        let (din, dout) = (net.in_dim(), net.out_dim());
         let n = net.layers.len();
-        for (i, l) in net.layers.iter().enumerate() {
-            let (w0, b0) = self.offsets[k * self.layers + i];
-            let np = l.out_dim.div_ceil(PANEL);
-            let w = &self.data[w0..w0 + np * PANEL * l.in_dim];
-            let b = &self.data[b0..b0 + np * PANEL];
-            let len = rows * l.out_dim;
-            let (src, dst): (&[f32], &mut [f32]) = if i == 0 {
-                (x, if n == 1 { &mut *out } else { &mut *buf_a })
-            } else {
-                let from_a = i % 2 == 1;
-                let last = i + 1 == n;
-                match (from_a, last) {
-                    (true, true) => (&*buf_a, &mut *out),
-                    (true, false) => (&*buf_a, &mut *buf_b),
-                    (false, true) => (&*buf_b, &mut *out),
-                    (false, false) => (&*buf_b, &mut *buf_a),
+        let mut bufs = std::mem::MaybeUninit::<[[f32; RB * MAX_WIDTH]; 2]>::uninit();
+        let base = bufs.as_mut_ptr() as *mut f32;
+        let buf = |i: usize| base.add(i * RB * MAX_WIDTH);
+        let mut r0 = 0;
+        while r0 < rows {
+            let nr = (rows - r0).min(RB);
+            // Input block, feature-major; the lanes past `nr` are zero (computed, never
+            // stored).
+            let xt = buf(0);
+            for f in 0..din {
+                for r in 0..RB {
+                    *xt.add(f * RB + r) = if r < nr {
+                        *x.get_unchecked((r0 + r) * din + f)
+                    } else {
+                        0.0
+                    };
                 }
-            };
-            let act = if i + 1 < n {
-                l.activation
-            } else {
-                Activation::Identity
-            };
-            gemm_packed(rows, l.in_dim, l.out_dim, src, w, b, act, &mut dst[..len]);
+            }
+            let mut src = 0;
+            for (i, l) in net.layers.iter().enumerate() {
+                let (w0, b0) = self.offsets[k * self.layers + i];
+                let act = if i + 1 < n {
+                    l.activation
+                } else {
+                    Activation::Identity
+                };
+                layer_avx512(
+                    nr,
+                    l.in_dim,
+                    l.out_dim,
+                    buf(src),
+                    self.data.as_ptr().add(w0),
+                    self.data.as_ptr().add(b0),
+                    act,
+                    buf(1 - src),
+                );
+                src = 1 - src;
+            }
+            let yt = buf(src);
+            for r in 0..nr {
+                let row = out.get_unchecked_mut((r0 + r) * dout..(r0 + r + 1) * dout);
+                for (c, v) in row.iter_mut().enumerate() {
+                    *v = *yt.add(c * RB + r);
+                }
+            }
+            r0 += nr;
         }
     }
 }
@@ -1035,51 +1078,14 @@ impl std::fmt::Debug for Members {
     }
 }
 
-/// `y (m×n) = act(x (m×k) · W + bias)` with `W` packed by [`PackedNets::pack`], row-major
-/// `x` and `y`. AVX-512F + FMA only (the caller checks [`PackedNets`] is ready).
-#[allow(clippy::too_many_arguments)]
-fn gemm_packed(
-    m: usize,
-    k: usize,
-    n: usize,
-    x: &[f32],
-    w: &[f32],
-    bias: &[f32],
-    act: Activation,
-    y: &mut [f32],
-) {
-    let np = n.div_ceil(PANEL);
-    assert!(x.len() >= m * k && y.len() >= m * n);
-    assert!(w.len() >= np * PANEL * k && bias.len() >= np * PANEL);
-    #[cfg(target_arch = "x86_64")]
-    {
-        assert!(has_avx512_fma());
-        // SAFETY: the CPU supports the features; the asserts above bound every access.
-        unsafe {
-            gemm_packed_avx512(
-                m,
-                k,
-                n,
-                x.as_ptr(),
-                w.as_ptr(),
-                bias.as_ptr(),
-                act,
-                y.as_mut_ptr(),
-            )
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("PackedNets is only used on x86_64")
-}
-
-/// Rows of one micro-kernel block of [`gemm_packed`].
-const MR_MAX: usize = 12;
-
+/// One layer on one feature-major block: `y[c·RB + r] = act(Σ_kk x[kk·RB + r]·w[c, kk] +
+/// b[c])` for the `nr ≤ RB` rows of the block (one or two row vectors; all 16 lanes of a
+/// vector are computed), in blocks of [`NB`] columns.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_packed_avx512(
-    m: usize,
+unsafe fn layer_avx512(
+    nr: usize,
     k: usize,
     n: usize,
     x: *const f32,
@@ -1088,74 +1094,63 @@ unsafe fn gemm_packed_avx512(
     act: Activation,
     y: *mut f32,
 ) {
-    let np = n.div_ceil(PANEL);
-    let mut r = 0;
-    while r < m {
-        let mr = (m - r).min(MR_MAX);
-        // The broadcasts read the row-major rows directly (12 rows of `k` values stay in
-        // L1 while the weight panels stream); copying the block into a `k`-major panel
-        // first costs more than it saves, most of all for narrow layers.
-        let a = x.add(r * k);
-        let yr = y.add(r * n);
-        let mut p = 0;
-        while p < np {
-            let two = p + 1 < np;
-            macro_rules! go {
-                ($($mr:literal)*) => {
-                    match (mr, two) {
-                        $(($mr, true) => micro_avx512::<$mr, 2>(k, n, p, a, w, bias, act, yr),
-                          ($mr, false) => micro_avx512::<$mr, 1>(k, n, p, a, w, bias, act, yr),)*
-                        _ => unreachable!(),
-                    }
-                };
-            }
-            go!(1 2 3 4 5 6 7 8 9 10 11 12);
-            p += if two { 2 } else { 1 };
+    let two = nr > 16;
+    let mut c0 = 0;
+    while c0 < n {
+        let nc = (n - c0).min(NB);
+        let (wb, bb, yb) = (w.add(c0 * k), bias.add(c0), y.add(c0 * RB));
+        macro_rules! go {
+            ($($nc:literal)*) => {
+                match (nc, two) {
+                    $(($nc, true) => micro_avx512::<2, $nc>(k, x, wb, bb, act, yb),
+                      ($nc, false) => micro_avx512::<1, $nc>(k, x, wb, bb, act, yb),)*
+                    _ => unreachable!(),
+                }
+            };
         }
-        r += mr;
+        go!(1 2 3 4 5 6 7 8 9 10 11 12);
+        c0 += nc;
     }
 }
 
-/// `MR` rows × `NP` panels of [`gemm_packed`], starting at panel `p`: `MR·NP` zmm
-/// accumulators initialised with the bias, one broadcast of `a` per row and one panel load
-/// per panel at each `kk` (FMA-bound for `MR = 12, NP = 2`), then the activation in
-/// registers ([`act_avx512`]) and stores (masked on the last, partial panel). `a` is the
-/// first of `MR` row-major rows of `k` values.
+/// `RV` row vectors (16 rows each) × `NC ≤ NB` columns: `RV·NC` zmm accumulators
+/// initialised with the bias; per `kk`, `RV` contiguous loads of the block's inputs and
+/// `NC` broadcasts of the weights at constant offsets (no address arithmetic), `RV·NC`
+/// FMAs (FMA-bound for `RV = 2, NC = 12`: 24 accumulators, 14 loads per 24 FMAs). Then
+/// the activation in registers ([`silu_avx512`]) and contiguous stores, feature-major.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn micro_avx512<const MR: usize, const NP: usize>(
+unsafe fn micro_avx512<const RV: usize, const NC: usize>(
     k: usize,
-    n: usize,
-    p: usize,
-    a: *const f32,
+    x: *const f32,
     w: *const f32,
     bias: *const f32,
     act: Activation,
     y: *mut f32,
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); NP]; MR];
-    let mut wp = [w; NP];
-    for j in 0..NP {
-        let bj = _mm512_loadu_ps(bias.add((p + j) * PANEL));
-        for row in acc.iter_mut() {
-            row[j] = bj;
+    let mut acc = [[_mm512_setzero_ps(); RV]; NC];
+    for (c, a) in acc.iter_mut().enumerate() {
+        let b = _mm512_set1_ps(*bias.add(c));
+        for v in a.iter_mut() {
+            *v = b;
         }
-        wp[j] = w.add((p + j) * PANEL * k);
     }
-    for kk in 0..k {
-        let mut b = [_mm512_setzero_ps(); NP];
-        for j in 0..NP {
-            b[j] = _mm512_loadu_ps(wp[j].add(kk * PANEL));
+    let (mut xp, mut wp) = (x, w);
+    for _ in 0..k {
+        let mut xv = [_mm512_setzero_ps(); RV];
+        for (v, xr) in xv.iter_mut().enumerate() {
+            *xr = _mm512_loadu_ps(xp.add(16 * v));
         }
-        for (i, row) in acc.iter_mut().enumerate() {
-            let av = _mm512_set1_ps(*a.add(i * k + kk));
-            for j in 0..NP {
-                row[j] = _mm512_fmadd_ps(av, b[j], row[j]);
+        for (c, a) in acc.iter_mut().enumerate() {
+            let wv = _mm512_set1_ps(*wp.add(c));
+            for v in 0..RV {
+                a[v] = _mm512_fmadd_ps(xv[v], wv, a[v]);
             }
         }
+        xp = xp.add(RB);
+        wp = wp.add(NB);
     }
     match act {
         Activation::Identity => {}
@@ -1166,16 +1161,9 @@ unsafe fn micro_avx512<const MR: usize, const NP: usize>(
             .for_each(|v| *v = _mm512_max_ps(*v, _mm512_setzero_ps())),
         Activation::Tanh => acc.iter_mut().flatten().for_each(|v| *v = tanh_avx512(*v)),
     }
-    for j in 0..NP {
-        let col = (p + j) * PANEL;
-        let width = (n - col).min(PANEL);
-        let mask: __mmask16 = if width == PANEL {
-            0xffff
-        } else {
-            (1u16 << width) - 1
-        };
-        for (i, row) in acc.iter().enumerate() {
-            _mm512_mask_storeu_ps(y.add(i * n + col), mask, row[j]);
+    for (c, a) in acc.iter().enumerate() {
+        for (v, &val) in a.iter().enumerate() {
+            _mm512_storeu_ps(y.add(c * RB + 16 * v), val);
         }
     }
 }
@@ -1412,7 +1400,7 @@ pub fn run_batched<G, P>(
                 };
                 gather(k, r0, inp);
                 match packed {
-                    Some(pk) => pk.forward(&members[k], k, rows, inp, a, b, o),
+                    Some(pk) => pk.forward(&members[k], k, rows, inp, o),
                     None => members[k].forward(rows, inp, a, b, o),
                 }
                 post(k, r0, o);
@@ -1598,7 +1586,8 @@ mod tests {
     }
 
     /// The packed kernel agrees with sgemm + bias + activation for every shape class
-    /// (row blocks of 1–12 rows, partial panels, `k` above the stack-panel limit), and its
+    /// (one or two row vectors, partial row blocks and column blocks, several blocks per
+    /// call, inputs wider than the packed kernel takes, which fall back to sgemm), and its
     /// rows do not depend on how many rows a call has.
     #[test]
     fn packed_forward_matches_sgemm_forward() {
@@ -1606,7 +1595,8 @@ mod tests {
         for (sizes, act) in [
             (vec![24usize, 200, 200, 36], Activation::Silu),
             (vec![3, 5, 17], Activation::Silu),
-            (vec![600, 33, 16, 1], Activation::Silu),
+            (vec![300, 33, 16, 1], Activation::Silu),
+            (vec![600, 8, 3], Activation::Silu),
             (vec![7, 64], Activation::Silu),
             (vec![24, 40, 40, 36], Activation::Tanh),
             (vec![24, 40, 40, 36], Activation::Relu),
@@ -1623,7 +1613,7 @@ mod tests {
                 })
                 .collect();
             let (din, dout) = (sizes[0], *sizes.last().unwrap());
-            for rows in [1usize, 5, 12, 13, 40] {
+            for rows in [1usize, 5, 12, 13, 16, 17, 40, 70] {
                 let x: Vec<f32> = (0..rows * din)
                     .map(|_| rng.random_range(-1.0..1.0))
                     .collect();

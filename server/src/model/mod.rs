@@ -84,11 +84,16 @@
 //!
 //! # Performance
 //!
-//! Predictions and rollouts pack the members' weights once per call
-//! ([`kernel::PackedNets`]) and run each layer as one call of a 12×32 AVX-512 micro-kernel
-//! over a member segment of up to [`kernel::ROW_CHUNK`] rows, the bias folded into the
-//! accumulators, followed by a vectorised activation pass whose `exp` is a branch-free
-//! polynomial. Without AVX-512F+FMA, and in training, each layer is one
+//! Predictions and rollouts use the members' weights packed once per model snapshot
+//! ([`kernel::Members::packed`], dropped whenever the weights may change) into blocks of 12
+//! output columns ([`kernel::PackedNets`]). Rows go through all layers in blocks of 32,
+//! held feature-major on the stack, so that one layer's output is the next one's input
+//! without transposition: a micro-kernel of 2 row vectors × 12 columns (24 zmm
+//! accumulators initialised with the bias, 2 loads + 12 broadcasts at constant offsets per
+//! 24 FMAs) with the hidden activation applied in registers before the store (vector
+//! `exp` by `vscalefps`, `rcp14` + one Newton step). A member segment of up to
+//! [`kernel::ROW_CHUNK`] rows is one call; only the block's input and output are
+//! transposed. Without AVX-512F+FMA, for layers wider than 512, and in training, each layer is one
 //! `matrixmultiply::sgemm` call followed by a fused bias + activation pass (AVX-512+FMA /
 //! AVX2+FMA builds of the activation are selected at run time; results are reproducible on
 //! a given machine and may differ in the last bits between CPU generations). sgemm is
