@@ -1299,6 +1299,10 @@ impl SharedBuf {
     }
 }
 
+/// Alignment of the task boundaries inside a member's rows in [`run_batched`]: one row
+/// vector of the packed kernel.
+const SPLIT_ALIGN: usize = 16;
+
 /// Smallest number of rows of one parallel task (below it, fork/join costs more than
 /// balancing gains).
 const MIN_TASK_ROWS: usize = 48;
@@ -1323,8 +1327,10 @@ pub fn task_count(total: usize, threads: usize) -> usize {
 ///
 /// The rows of all members, concatenated, are cut into [`task_count`] equal contiguous
 /// ranges, one rayon task each (a multiple of the thread count, so every thread gets the
-/// same number of rows, whatever the member count); inside a task every member's segment goes through the network in calls
-/// of at most [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
+/// same number of rows, whatever the member count), each boundary moved to a multiple of
+/// 16 rows of the member it falls in (full row vectors for the packed kernel); inside a
+/// task every member's segment goes through the network in calls of at most
+/// [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
 /// input rows (`input.len() / in_dim` rows starting at member row `row0`), the rows are
 /// pushed through member `k` (the packed kernel with `packed`, which must be
 /// `members` packed, e.g. [`Members::packed`]; sgemm without), and `post(k, row0, out)`
@@ -1372,21 +1378,25 @@ pub fn run_batched<G, P>(
         SharedBuf(ws.buf_b.as_mut_ptr()),
         SharedBuf(ws.out.as_mut_ptr()),
     );
+    // A task's share of member `k` starts and ends at a multiple of [`SPLIT_ALIGN`] rows
+    // of the member (or at its end), so that the packed kernel's row vectors are full
+    // except at the end of each member.
+    let cut = |t: usize, start: usize, count: usize| -> usize {
+        let x = (total * t / tasks).saturating_sub(start);
+        if x >= count {
+            count
+        } else {
+            (x.div_ceil(SPLIT_ALIGN) * SPLIT_ALIGN).min(count)
+        }
+    };
     let run = |t: usize| {
-        let (lo, hi) = (total * t / tasks, total * (t + 1) / tasks);
-        let mut base = 0;
+        let mut start = 0;
         for (k, &count) in counts.iter().enumerate() {
-            let (start, end) = (base, base + count);
-            base = end;
-            let (a0, a1) = (lo.max(start), hi.min(end));
-            if a0 >= a1 {
-                continue;
-            }
-            let (seg0, seg) = (a0 - start, a1 - a0);
-            let calls = seg.div_ceil(ROW_CHUNK);
-            for c in 0..calls {
-                let r0 = seg0 + seg * c / calls;
-                let rows = seg0 + seg * (c + 1) / calls - r0;
+            let (seg0, seg1) = (cut(t, start, count), cut(t + 1, start, count));
+            start += count;
+            let mut r0 = seg0;
+            while r0 < seg1 {
+                let rows = (seg1 - r0).min(ROW_CHUNK);
                 // SAFETY: tasks cover disjoint global row ranges, hence disjoint member row
                 // ranges `r0..r0 + rows` (< counts[k] ≤ cap) of every buffer, whose sizes
                 // were checked above.
@@ -1404,6 +1414,7 @@ pub fn run_batched<G, P>(
                     None => members[k].forward(rows, inp, a, b, o),
                 }
                 post(k, r0, o);
+                r0 += rows;
             }
         }
     };

@@ -113,6 +113,38 @@ fn grow(v: &mut Vec<f32>, n: usize) {
     }
 }
 
+/// A rollout buffer that the parallel tasks of one step write row by row: each particle
+/// and each mean-path (sequence, member) row is evaluated exactly once per step, so the
+/// rows written are pairwise disjoint.
+#[derive(Clone, Copy)]
+struct RowsOut {
+    ptr: *mut f32,
+    len: usize,
+}
+// SAFETY: only used inside one step's `run_batched`, whose tasks write disjoint rows.
+unsafe impl Send for RowsOut {}
+// SAFETY: as above.
+unsafe impl Sync for RowsOut {}
+
+impl RowsOut {
+    fn new(v: &mut [f32]) -> Self {
+        Self {
+            ptr: v.as_mut_ptr(),
+            len: v.len(),
+        }
+    }
+
+    /// Row `i` of width `w`.
+    ///
+    /// # Safety
+    /// No other live slice may overlap the row (bounds are checked).
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn row(&self, i: usize, w: usize) -> &mut [f32] {
+        assert!((i + 1) * w <= self.len);
+        std::slice::from_raw_parts_mut(self.ptr.add(i * w), w)
+    }
+}
+
 /// SplitMix64 finaliser, to derive independent stream seeds.
 #[inline]
 fn mix(mut z: u64) -> u64 {
@@ -304,6 +336,38 @@ impl Ensemble {
                     (&mean_cur_r[(s * e + k) * od..(s * e + k + 1) * od], s)
                 }
             };
+            // Every task writes its rows straight into particle order (no serial scatter).
+            let (next_w, reward_w) = (
+                RowsOut::new(&mut next[..n * od]),
+                RowsOut::new(&mut reward[..n]),
+            );
+            let (mnext_w, mvar_w, mreward_w) = (
+                RowsOut::new(&mut mean_next[..ns * e * od]),
+                RowsOut::new(&mut mean_var[..ns * e * dim]),
+                RowsOut::new(&mut mean_reward[..ns * e]),
+            );
+            let scatter = |k: usize, r0: usize, o: &[f32]| {
+                for (j, row) in o.chunks_exact(2 * dim).enumerate() {
+                    let idx = rows_r[k * cap + r0 + j] as usize;
+                    // SAFETY: `idx` (a particle) or `m` (a mean-path row) is evaluated by
+                    // exactly one task at this step; `RowsOut` checks the bounds.
+                    unsafe {
+                        if idx < n {
+                            next_w.row(idx, od).copy_from_slice(&row[..od]);
+                            if has_reward {
+                                reward_w.row(idx, 1)[0] = row[od];
+                            }
+                        } else {
+                            let m = (idx - n) * e + k;
+                            mnext_w.row(m, od).copy_from_slice(&row[..od]);
+                            mvar_w.row(m, dim).copy_from_slice(&row[dim..]);
+                            if has_reward {
+                                mreward_w.row(m, 1)[0] = row[od];
+                            }
+                        }
+                    }
+                }
+            };
             run_batched(
                 &self.members,
                 packed,
@@ -327,6 +391,7 @@ impl Ensemble {
                                 row[d] += st[d];
                             }
                         }
+                        scatter(k, r0, o);
                         return;
                     }
                     // Noise of the particle rows of a block, generated in one vectorised
@@ -372,30 +437,11 @@ impl Ensemble {
                             }
                         }
                     }
+                    scatter(k, r0, o);
                 },
             );
 
-            // 3. Scatter back to particle order.
-            for k in 0..e {
-                let out = batch.output(&self.members, k);
-                for r in 0..counts[k] {
-                    let idx = rows[k * cap + r] as usize;
-                    let o = &out[r * 2 * dim..(r + 1) * 2 * dim];
-                    if idx < n {
-                        next[idx * od..(idx + 1) * od].copy_from_slice(&o[..od]);
-                        if has_reward {
-                            reward[idx] = o[od];
-                        }
-                    } else {
-                        let m = (idx - n) * e + k;
-                        mean_next[m * od..(m + 1) * od].copy_from_slice(&o[..od]);
-                        mean_var[m * dim..(m + 1) * dim].copy_from_slice(&o[dim..]);
-                        if has_reward {
-                            mean_reward[m] = o[od];
-                        }
-                    }
-                }
-            }
+            // 3. Particles following a mean path (expectation) copy it.
             if expectation {
                 for s in 0..ns {
                     for j in 0..p {
