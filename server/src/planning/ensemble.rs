@@ -36,8 +36,11 @@ impl std::fmt::Debug for EnsembleModel {
 
 impl EnsembleModel {
     /// Wraps an ensemble snapshot with the particle count and propagation of `spec`; the
-    /// mean path (uncertainties) is on.
+    /// mean path (uncertainties) is on. Packs the snapshot's weights for the inference
+    /// kernel now (where a model is published), so that the first planning step on it
+    /// does not pay for that.
     pub fn new(ensemble: Arc<Ensemble>, spec: &EnsembleSpec) -> Self {
+        ensemble.packed();
         Self {
             ensemble,
             particles: spec.particles.max(1) as usize,
