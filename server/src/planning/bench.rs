@@ -10,6 +10,14 @@
 //! penalty), so no simulator is needed. The PETSUS mean path is on (as for RAZER): each
 //! candidate costs `P + E` network rows per step. FLOPs count the network matrix products
 //! only (2 × multiply–adds per row).
+//!
+//! On the 2-core development VM (quiet), with the packed feature-major kernel: 57 / 143 /
+//! 434–462 ms per step at budgets 100 / 300 / 1000 with 5 particles and 122 / 308–334 /
+//! 1019–1071 ms with 20. The ratio depends on the run's peak (the best repetition, 283 to
+//! 360 GFLOP/s over quiet runs as the clock varies): 49 / 59 / 64 and 58 / 68 / 69 % at
+//! 283, 39 / 46 / 50 and 46 / 50 / 52 % at 360; other load on the machine lowers it a lot.
+//! Compare rows of one run, and repeat. The remaining gap is mostly the per-horizon-step
+//! fork/join of the rollout (see ARCHITECTURE.md).
 
 use std::sync::Arc;
 use std::time::Instant;
