@@ -847,23 +847,44 @@ impl AdamW {
     }
 }
 
-/// Column panel width of [`PackedNets`].
-const PANEL: usize = 16;
+/// Output columns of one weight block of [`PackedNets`] (one broadcast each per `k` step
+/// of the micro-kernel).
+const NB: usize = 12;
+/// Rows of one block of [`PackedNets::forward`]: two vectors of 16 rows.
+const RB: usize = 32;
+/// Widest layer (input or output) the packed kernel takes; its two per-block activation
+/// buffers (`RB × MAX_WIDTH` each, 64 KiB) live on the stack. Wider networks use sgemm.
+const MAX_WIDTH: usize = 512;
 
-/// The members' weights repacked for [`gemm_packed`]: per layer, column panels of
-/// [`PANEL`] columns, each `in × PANEL` contiguous (zero-padded), and the bias padded to
-/// whole panels. Packing once per rollout (instead of sgemm repacking the weights on every
-/// call) is what makes small row batches cheap. Empty unless the CPU has AVX-512F and FMA.
+/// The members' weights repacked for the inference kernel: per layer, blocks of 12
+/// output columns, each `in × NB` contiguous (`w[kk·NB + c]`, zero-padded), and the bias
+/// padded to whole blocks. Built once per model snapshot ([`Members::packed`]) instead of
+/// sgemm repacking the weights on every call, which is what makes small row batches cheap.
+/// Empty (not [`PackedNets::is_ready`]) unless the CPU has AVX-512F and FMA and no layer
+/// is wider than 512.
 #[derive(Debug, Clone, Default)]
 pub struct PackedNets {
     data: Vec<f32>,
-    /// Per member and layer: offset of the panels, offset of the padded bias.
+    /// Per member and layer: offset of the blocks, offset of the padded bias.
     offsets: Vec<(usize, usize)>,
     layers: usize,
     ready: bool,
 }
 
 impl PackedNets {
+    /// `members` packed (see [`PackedNets::pack`]).
+    pub fn new(members: &[Mlp]) -> Self {
+        let mut p = Self::default();
+        p.pack(members);
+        p
+    }
+
+    /// Whether the packing is usable: the CPU has AVX-512F and FMA, the members have
+    /// equally many layers and none is wider than 512.
+    pub fn is_ready(&self) -> bool {
+        self.ready
+    }
+
     /// Repacks `members` (allocates only when growing). Leaves the packing unused on CPUs
     /// without AVX-512F and FMA.
     pub fn pack(&mut self, members: &[Mlp]) {
@@ -874,7 +895,12 @@ impl PackedNets {
                 return;
             }
             let layers = members[0].layers.len();
-            if members.iter().any(|m| m.layers.len() != layers) {
+            if members.iter().any(|m| {
+                m.layers.len() != layers
+                    || m.layers
+                        .iter()
+                        .any(|l| l.in_dim > MAX_WIDTH || l.out_dim > MAX_WIDTH || l.in_dim == 0)
+            }) {
                 return;
             }
             self.layers = layers;
@@ -882,9 +908,9 @@ impl PackedNets {
             let mut len = 0;
             for m in members {
                 for l in &m.layers {
-                    let np = l.out_dim.div_ceil(PANEL);
-                    self.offsets.push((len, len + np * PANEL * l.in_dim));
-                    len += np * PANEL * (l.in_dim + 1);
+                    let nb = l.out_dim.div_ceil(NB);
+                    self.offsets.push((len, len + nb * NB * l.in_dim));
+                    len += nb * NB * (l.in_dim + 1);
                 }
             }
             if self.data.len() < len {
@@ -896,17 +922,17 @@ impl PackedNets {
                     let (w0, b0) = self.offsets[i];
                     i += 1;
                     let (k, n) = (l.in_dim, l.out_dim);
-                    for p in 0..n.div_ceil(PANEL) {
+                    let nb = n.div_ceil(NB);
+                    for p in 0..nb {
                         for kk in 0..k {
-                            let dst = &mut self.data[w0 + (p * k + kk) * PANEL..][..PANEL];
+                            let dst = &mut self.data[w0 + (p * k + kk) * NB..][..NB];
                             for (c, d) in dst.iter_mut().enumerate() {
-                                let col = p * PANEL + c;
+                                let col = p * NB + c;
                                 *d = if col < n { l.weight[kk * n + col] } else { 0.0 };
                             }
                         }
                     }
-                    let np = n.div_ceil(PANEL);
-                    for (c, d) in self.data[b0..b0 + np * PANEL].iter_mut().enumerate() {
+                    for (c, d) in self.data[b0..b0 + nb * NB].iter_mut().enumerate() {
                         *d = if c < n { l.bias[c] } else { 0.0 };
                     }
                 }
@@ -915,190 +941,290 @@ impl PackedNets {
         }
     }
 
-    /// Forward pass of member `k` like [`Mlp::forward`], through [`gemm_packed`] with the
-    /// bias folded into the accumulators. Results depend only on each row's input (not on
-    /// `rows`).
-    #[allow(clippy::too_many_arguments)]
-    fn forward(
-        &self,
-        net: &Mlp,
-        k: usize,
-        rows: usize,
-        x: &[f32],
-        buf_a: &mut [f32],
-        buf_b: &mut [f32],
-        out: &mut [f32],
-    ) {
-        let n = net.layers.len();
-        for (i, l) in net.layers.iter().enumerate() {
-            let (w0, b0) = self.offsets[k * self.layers + i];
-            let np = l.out_dim.div_ceil(PANEL);
-            let w = &self.data[w0..w0 + np * PANEL * l.in_dim];
-            let b = &self.data[b0..b0 + np * PANEL];
-            let len = rows * l.out_dim;
-            let (src, dst): (&[f32], &mut [f32]) = if i == 0 {
-                (x, if n == 1 { &mut *out } else { &mut *buf_a })
-            } else {
-                let from_a = i % 2 == 1;
-                let last = i + 1 == n;
-                match (from_a, last) {
-                    (true, true) => (&*buf_a, &mut *out),
-                    (true, false) => (&*buf_a, &mut *buf_b),
-                    (false, true) => (&*buf_b, &mut *out),
-                    (false, false) => (&*buf_b, &mut *buf_a),
-                }
-            };
-            gemm_packed(rows, l.in_dim, l.out_dim, src, w, b, &mut dst[..len]);
-            if i + 1 < n {
-                activate(&mut dst[..len], l.activation);
-            }
+    /// Forward pass of member `k` like [`Mlp::forward`]: `rows` row-major rows of `x` into
+    /// row-major `out`. Rows go through all layers in blocks of [`RB`], held feature-major
+    /// (`h[f·RB + r]`) in two stack buffers, so that one layer's output is the next one's
+    /// input without any transposition; only the block's input and output are transposed.
+    /// Results depend only on each row's input (not on `rows` or the block).
+    fn forward(&self, net: &Mlp, k: usize, rows: usize, x: &[f32], out: &mut [f32]) {
+        let (din, dout) = (net.in_dim(), net.out_dim());
+        assert!(x.len() >= rows * din && out.len() >= rows * dout);
+        #[cfg(target_arch = "x86_64")]
+        {
+            assert!(self.ready && has_avx512_fma());
+            // SAFETY: the CPU supports the features; `pack` checked every width against
+            // the buffers and the asserts above bound the row-major accesses.
+            unsafe { self.forward_avx512(net, k, rows, x, out) }
         }
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!("PackedNets is only used on x86_64")
     }
-}
 
-/// `y (m×n) = x (m×k) · W + bias` with `W` packed by [`PackedNets::pack`], row-major `x`
-/// and `y`. AVX-512F + FMA only (the caller checks [`PackedNets`] is ready).
-fn gemm_packed(m: usize, k: usize, n: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
-    let np = n.div_ceil(PANEL);
-    assert!(x.len() >= m * k && y.len() >= m * n);
-    assert!(w.len() >= np * PANEL * k && bias.len() >= np * PANEL);
     #[cfg(target_arch = "x86_64")]
-    {
-        assert!(has_avx512_fma());
-        // SAFETY: the CPU supports the features; the asserts above bound every access.
-        unsafe {
-            gemm_packed_avx512(
-                m,
-                k,
-                n,
-                x.as_ptr(),
-                w.as_ptr(),
-                bias.as_ptr(),
-                y.as_mut_ptr(),
-            )
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn forward_avx512(&self, net: &Mlp, k: usize, rows: usize, x: &[f32], out: &mut [f32]) {
+        let (din, dout) = (net.in_dim(), net.out_dim());
+        let n = net.layers.len();
+        let mut bufs = std::mem::MaybeUninit::<[[f32; RB * MAX_WIDTH]; 2]>::uninit();
+        let base = bufs.as_mut_ptr() as *mut f32;
+        let buf = |i: usize| base.add(i * RB * MAX_WIDTH);
+        let mut r0 = 0;
+        while r0 < rows {
+            let nr = (rows - r0).min(RB);
+            // Input block, feature-major; the lanes past `nr` are zero (computed, never
+            // stored).
+            let xt = buf(0);
+            for f in 0..din {
+                for r in 0..RB {
+                    *xt.add(f * RB + r) = if r < nr {
+                        *x.get_unchecked((r0 + r) * din + f)
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            let mut src = 0;
+            for (i, l) in net.layers.iter().enumerate() {
+                let (w0, b0) = self.offsets[k * self.layers + i];
+                let act = if i + 1 < n {
+                    l.activation
+                } else {
+                    Activation::Identity
+                };
+                layer_avx512(
+                    nr,
+                    l.in_dim,
+                    l.out_dim,
+                    buf(src),
+                    self.data.as_ptr().add(w0),
+                    self.data.as_ptr().add(b0),
+                    act,
+                    buf(1 - src),
+                );
+                src = 1 - src;
+            }
+            let yt = buf(src);
+            for r in 0..nr {
+                let row = out.get_unchecked_mut((r0 + r) * dout..(r0 + r + 1) * dout);
+                for (c, v) in row.iter_mut().enumerate() {
+                    *v = *yt.add(c * RB + r);
+                }
+            }
+            r0 += nr;
         }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("PackedNets is only used on x86_64")
 }
 
-/// Rows of one micro-kernel block of [`gemm_packed`].
-const MR_MAX: usize = 12;
-/// Largest `k` whose row block [`gemm_packed`] copies into a contiguous stack panel.
-const K_PANEL_MAX: usize = 512;
+/// An ensemble's member networks with their [`PackedNets`], packed lazily on first use
+/// and dropped by every mutable access ([`DerefMut`](std::ops::DerefMut)), so that the
+/// packed copy can never be stale: it always belongs to the weights it is read with.
+/// A clone starts without a packed copy (clones are made to be trained).
+#[derive(Default)]
+pub struct Members {
+    nets: Vec<Mlp>,
+    packed: std::sync::OnceLock<PackedNets>,
+}
 
+impl Members {
+    /// Wraps `nets` (packed on first [`Members::packed`]).
+    pub fn new(nets: Vec<Mlp>) -> Self {
+        Self {
+            nets,
+            packed: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// The packed weights for the inference kernel, built on the first call after the
+    /// last change of the weights; `None` on CPUs without AVX-512F + FMA (use sgemm).
+    pub fn packed(&self) -> Option<&PackedNets> {
+        let p = self.packed.get_or_init(|| PackedNets::new(&self.nets));
+        p.is_ready().then_some(p)
+    }
+}
+
+impl std::ops::Deref for Members {
+    type Target = Vec<Mlp>;
+    fn deref(&self) -> &Vec<Mlp> {
+        &self.nets
+    }
+}
+
+impl std::ops::DerefMut for Members {
+    /// Drops the packed copy: the caller may change the weights.
+    fn deref_mut(&mut self) -> &mut Vec<Mlp> {
+        self.packed = std::sync::OnceLock::new();
+        &mut self.nets
+    }
+}
+
+impl Clone for Members {
+    fn clone(&self) -> Self {
+        Self::new(self.nets.clone())
+    }
+}
+
+impl PartialEq for Members {
+    fn eq(&self, other: &Self) -> bool {
+        self.nets == other.nets
+    }
+}
+
+impl std::fmt::Debug for Members {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Members")
+            .field("nets", &self.nets)
+            .field("packed", &self.packed.get().is_some())
+            .finish()
+    }
+}
+
+/// One layer on one feature-major block: `y[c·RB + r] = act(Σ_kk x[kk·RB + r]·w[c, kk] +
+/// b[c])` for the `nr ≤ RB` rows of the block (one or two row vectors; all 16 lanes of a
+/// vector are computed), in blocks of [`NB`] columns.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn gemm_packed_avx512(
-    m: usize,
+#[allow(clippy::too_many_arguments)]
+unsafe fn layer_avx512(
+    nr: usize,
     k: usize,
     n: usize,
     x: *const f32,
     w: *const f32,
     bias: *const f32,
+    act: Activation,
     y: *mut f32,
 ) {
-    let np = n.div_ceil(PANEL);
-    let pack = k <= K_PANEL_MAX;
-    // The row block, `kk`-major (`a[kk·MR_MAX + i]`), so that the broadcasts read one
-    // contiguous L1-resident panel while the weight panels stream.
-    let mut panel = [0.0f32; MR_MAX * K_PANEL_MAX];
-    let mut r = 0;
-    while r < m {
-        let mr = (m - r).min(MR_MAX);
-        let xr = x.add(r * k);
-        let yr = y.add(r * n);
-        if pack {
-            for i in 0..mr {
-                let src = std::slice::from_raw_parts(xr.add(i * k), k);
-                for (kk, &v) in src.iter().enumerate() {
-                    *panel.get_unchecked_mut(kk * MR_MAX + i) = v;
+    let two = nr > 16;
+    let mut c0 = 0;
+    while c0 < n {
+        let nc = (n - c0).min(NB);
+        let (wb, bb, yb) = (w.add(c0 * k), bias.add(c0), y.add(c0 * RB));
+        macro_rules! go {
+            ($($nc:literal)*) => {
+                match (nc, two) {
+                    $(($nc, true) => micro_avx512::<2, $nc>(k, x, wb, bb, act, yb),
+                      ($nc, false) => micro_avx512::<1, $nc>(k, x, wb, bb, act, yb),)*
+                    _ => unreachable!(),
                 }
-            }
+            };
         }
-        let a = if pack { panel.as_ptr() } else { xr };
-        let mut p = 0;
-        while p < np {
-            let two = p + 1 < np;
-            macro_rules! go {
-                ($($mr:literal)*) => {
-                    match (mr, two, pack) {
-                        $(($mr, true, true) => micro_avx512::<$mr, 2, true>(k, n, p, a, w, bias, yr),
-                          ($mr, false, true) => micro_avx512::<$mr, 1, true>(k, n, p, a, w, bias, yr),
-                          ($mr, true, false) => micro_avx512::<$mr, 2, false>(k, n, p, a, w, bias, yr),
-                          ($mr, false, false) => micro_avx512::<$mr, 1, false>(k, n, p, a, w, bias, yr),)*
-                        _ => unreachable!(),
-                    }
-                };
-            }
-            go!(1 2 3 4 5 6 7 8 9 10 11 12);
-            p += if two { 2 } else { 1 };
-        }
-        r += mr;
+        go!(1 2 3 4 5 6 7 8 9 10 11 12);
+        c0 += nc;
     }
 }
 
-/// `MR` rows × `NP` panels of [`gemm_packed`], starting at panel `p`: `MR·NP` zmm
-/// accumulators initialised with the bias, one broadcast of `a` per row and one panel load
-/// per panel at each `kk` (FMA-bound for `MR = 12, NP = 2`), masked stores on the last,
-/// partial panel. `a` is the `kk`-major row panel if `PACKED`, else the row-major rows.
+/// `RV` row vectors (16 rows each) × `NC ≤ NB` columns: `RV·NC` zmm accumulators
+/// initialised with the bias; per `kk`, `RV` contiguous loads of the block's inputs and
+/// `NC` broadcasts of the weights at constant offsets (no address arithmetic), `RV·NC`
+/// FMAs (FMA-bound for `RV = 2, NC = 12`: 24 accumulators, 14 loads per 24 FMAs). Then
+/// the activation in registers ([`silu_avx512`]) and contiguous stores, feature-major.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn micro_avx512<const MR: usize, const NP: usize, const PACKED: bool>(
+unsafe fn micro_avx512<const RV: usize, const NC: usize>(
     k: usize,
-    n: usize,
-    p: usize,
-    a: *const f32,
+    x: *const f32,
     w: *const f32,
     bias: *const f32,
+    act: Activation,
     y: *mut f32,
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); NP]; MR];
-    let mut wp = [w; NP];
-    for j in 0..NP {
-        let bj = _mm512_loadu_ps(bias.add((p + j) * PANEL));
-        for row in acc.iter_mut() {
-            row[j] = bj;
+    let mut acc = [[_mm512_setzero_ps(); RV]; NC];
+    for (c, a) in acc.iter_mut().enumerate() {
+        let b = _mm512_set1_ps(*bias.add(c));
+        for v in a.iter_mut() {
+            *v = b;
         }
-        wp[j] = w.add((p + j) * PANEL * k);
     }
-    for kk in 0..k {
-        let mut b = [_mm512_setzero_ps(); NP];
-        for j in 0..NP {
-            b[j] = _mm512_loadu_ps(wp[j].add(kk * PANEL));
+    let (mut xp, mut wp) = (x, w);
+    for _ in 0..k {
+        let mut xv = [_mm512_setzero_ps(); RV];
+        for (v, xr) in xv.iter_mut().enumerate() {
+            *xr = _mm512_loadu_ps(xp.add(16 * v));
         }
-        for (i, row) in acc.iter_mut().enumerate() {
-            let v = if PACKED {
-                *a.add(kk * MR_MAX + i)
-            } else {
-                *a.add(i * k + kk)
-            };
-            let av = _mm512_set1_ps(v);
-            for j in 0..NP {
-                row[j] = _mm512_fmadd_ps(av, b[j], row[j]);
+        for (c, a) in acc.iter_mut().enumerate() {
+            let wv = _mm512_set1_ps(*wp.add(c));
+            for v in 0..RV {
+                a[v] = _mm512_fmadd_ps(xv[v], wv, a[v]);
             }
         }
+        xp = xp.add(RB);
+        wp = wp.add(NB);
     }
-    for j in 0..NP {
-        let col = (p + j) * PANEL;
-        let width = (n - col).min(PANEL);
-        let mask: __mmask16 = if width == PANEL {
-            0xffff
-        } else {
-            (1u16 << width) - 1
-        };
-        for (i, row) in acc.iter().enumerate() {
-            _mm512_mask_storeu_ps(y.add(i * n + col), mask, row[j]);
+    match act {
+        Activation::Identity => {}
+        Activation::Silu => acc.iter_mut().flatten().for_each(|v| *v = silu_avx512(*v)),
+        Activation::Relu => acc
+            .iter_mut()
+            .flatten()
+            .for_each(|v| *v = _mm512_max_ps(*v, _mm512_setzero_ps())),
+        Activation::Tanh => acc.iter_mut().flatten().for_each(|v| *v = tanh_avx512(*v)),
+    }
+    for (c, a) in acc.iter().enumerate() {
+        for (v, &val) in a.iter().enumerate() {
+            _mm512_storeu_ps(y.add(c * RB + 16 * v), val);
         }
     }
 }
 
+/// `eˣ` of 16 lanes for the fused activations: `x` clamped to `[-87, 88]` like
+/// [`exp_approx`], `x = n·ln 2 + r` with `n` rounded to nearest by the 1.5·2²³ trick and
+/// `r` by two-constant Cody–Waite, `eʳ = 1 + r·q(r)` with a degree-4 near-minimax `q`
+/// (relative error ≈ 2e-7 in single precision, a few ulp), and `vscalefps` for `2ⁿ`.
+/// Twelve vector operations, against sixteen for the Cephes form of [`exp_approx`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+pub(crate) unsafe fn exp_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let c = _mm512_set1_ps;
+    let x = _mm512_min_ps(_mm512_max_ps(x, c(-87.0)), c(88.0));
+    let t = _mm512_fmadd_ps(x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
+    let n = _mm512_sub_ps(t, c(12_582_912.0));
+    let r = _mm512_fnmadd_ps(n, c(0.693_359_4), x);
+    let r = _mm512_fnmadd_ps(n, c(-2.121_944_4e-4), r);
+    let mut q = _mm512_fmadd_ps(c(8.363_346e-3), r, c(4.187_685_6e-2));
+    q = _mm512_fmadd_ps(q, r, c(0.166_665_76));
+    q = _mm512_fmadd_ps(q, r, c(0.499_993_65));
+    q = _mm512_fmadd_ps(q, r, c(1.0));
+    _mm512_scalef_ps(_mm512_fmadd_ps(q, r, c(1.0)), n)
+}
+
+/// `1 / d` of 16 lanes: `vrcp14ps` and one Newton step (relative error ≈ 2⁻²⁷).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn recip_avx512(d: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let y = _mm512_rcp14_ps(d);
+    _mm512_mul_ps(y, _mm512_fnmadd_ps(d, y, _mm512_set1_ps(2.0)))
+}
+
+/// `x·σ(x) = x / (1 + e⁻ˣ)` of 16 lanes ([`exp_avx512`], [`recip_avx512`]); agrees with
+/// the scalar SiLU of [`activate`] to a few ulp.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+pub(crate) unsafe fn silu_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let e = exp_avx512(_mm512_sub_ps(_mm512_setzero_ps(), x));
+    _mm512_mul_ps(x, recip_avx512(_mm512_add_ps(e, _mm512_set1_ps(1.0))))
+}
+
+/// `tanh x = 2 / (1 + e⁻²ˣ) − 1` of 16 lanes, as [`activate`] computes it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn tanh_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let e = exp_avx512(_mm512_mul_ps(x, _mm512_set1_ps(-2.0)));
+    let s = recip_avx512(_mm512_add_ps(e, _mm512_set1_ps(1.0)));
+    _mm512_fmsub_ps(s, _mm512_set1_ps(2.0), _mm512_set1_ps(1.0))
+}
+
 /// Reusable buffers of [`run_batched`]: per member `cap` rows of input, two hidden
-/// scratch buffers and the output, and optionally the members' packed weights. Grows on
-/// demand, never shrinks.
+/// scratch buffers and the output. Grows on demand, never shrinks.
 #[derive(Debug, Clone, Default)]
 pub struct BatchWorkspace {
     cap: usize,
@@ -1106,8 +1232,6 @@ pub struct BatchWorkspace {
     buf_a: Vec<f32>,
     buf_b: Vec<f32>,
     out: Vec<f32>,
-    packed: PackedNets,
-    use_packed: bool,
 }
 
 impl BatchWorkspace {
@@ -1138,19 +1262,6 @@ impl BatchWorkspace {
                 v.resize(e * cap * width, 0.0);
             }
         }
-    }
-
-    /// Packs `members`' weights so that the following [`run_batched`] calls use the packed
-    /// AVX-512 kernel (where the CPU has it) instead of sgemm. Call again whenever the
-    /// weights may have changed; [`BatchWorkspace::unpack`] goes back to sgemm.
-    pub fn pack(&mut self, members: &[Mlp]) {
-        self.packed.pack(members);
-        self.use_packed = self.packed.ready;
-    }
-
-    /// Stops using the packed weights (e.g. before running other members).
-    pub fn unpack(&mut self) {
-        self.use_packed = false;
     }
 
     /// Output of member `k` after [`run_batched`]: `cap × out` rows (only the first
@@ -1188,6 +1299,10 @@ impl SharedBuf {
     }
 }
 
+/// Alignment of the task boundaries inside a member's rows in [`run_batched`]: one row
+/// vector of the packed kernel.
+const SPLIT_ALIGN: usize = 16;
+
 /// Smallest number of rows of one parallel task (below it, fork/join costs more than
 /// balancing gains).
 const MIN_TASK_ROWS: usize = 48;
@@ -1212,15 +1327,19 @@ pub fn task_count(total: usize, threads: usize) -> usize {
 ///
 /// The rows of all members, concatenated, are cut into [`task_count`] equal contiguous
 /// ranges, one rayon task each (a multiple of the thread count, so every thread gets the
-/// same number of rows, whatever the member count); inside a task every member's segment goes through the network in calls
-/// of at most [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
+/// same number of rows, whatever the member count), each boundary moved to a multiple of
+/// 16 rows of the member it falls in (full row vectors for the packed kernel); inside a
+/// task every member's segment goes through the network in calls of at most
+/// [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
 /// input rows (`input.len() / in_dim` rows starting at member row `row0`), the rows are
-/// pushed through member `k`, and `post(k, row0, out)` may transform the output rows in
-/// place. Afterwards [`BatchWorkspace::output`] holds the outputs. The result of a row
-/// depends only on its inputs (not on the thread count or the split). Call
-/// [`BatchWorkspace::reserve`] first; does not allocate.
+/// pushed through member `k` (the packed kernel with `packed`, which must be
+/// `members` packed, e.g. [`Members::packed`]; sgemm without), and `post(k, row0, out)`
+/// may transform the output rows in place. Afterwards [`BatchWorkspace::output`] holds the
+/// outputs. The result of a row depends only on its inputs (not on the thread count or the
+/// split). Call [`BatchWorkspace::reserve`] first; does not allocate.
 pub fn run_batched<G, P>(
     members: &[Mlp],
+    packed: Option<&PackedNets>,
     counts: &[usize],
     ws: &mut BatchWorkspace,
     gather: G,
@@ -1252,28 +1371,32 @@ pub fn run_batched<G, P>(
         assert!(v.len() >= e * cap * width, "BatchWorkspace::reserve first");
     }
     let tasks = task_count(total, rayon::current_num_threads());
-    let packed = ws.use_packed.then_some(&ws.packed);
+    let packed = packed.filter(|p| p.is_ready());
     let (input, buf_a, buf_b, out) = (
         SharedBuf(ws.input.as_mut_ptr()),
         SharedBuf(ws.buf_a.as_mut_ptr()),
         SharedBuf(ws.buf_b.as_mut_ptr()),
         SharedBuf(ws.out.as_mut_ptr()),
     );
+    // A task's share of member `k` starts and ends at a multiple of [`SPLIT_ALIGN`] rows
+    // of the member (or at its end), so that the packed kernel's row vectors are full
+    // except at the end of each member.
+    let cut = |t: usize, start: usize, count: usize| -> usize {
+        let x = (total * t / tasks).saturating_sub(start);
+        if x >= count {
+            count
+        } else {
+            (x.div_ceil(SPLIT_ALIGN) * SPLIT_ALIGN).min(count)
+        }
+    };
     let run = |t: usize| {
-        let (lo, hi) = (total * t / tasks, total * (t + 1) / tasks);
-        let mut base = 0;
+        let mut start = 0;
         for (k, &count) in counts.iter().enumerate() {
-            let (start, end) = (base, base + count);
-            base = end;
-            let (a0, a1) = (lo.max(start), hi.min(end));
-            if a0 >= a1 {
-                continue;
-            }
-            let (seg0, seg) = (a0 - start, a1 - a0);
-            let calls = seg.div_ceil(ROW_CHUNK);
-            for c in 0..calls {
-                let r0 = seg0 + seg * c / calls;
-                let rows = seg0 + seg * (c + 1) / calls - r0;
+            let (seg0, seg1) = (cut(t, start, count), cut(t + 1, start, count));
+            start += count;
+            let mut r0 = seg0;
+            while r0 < seg1 {
+                let rows = (seg1 - r0).min(ROW_CHUNK);
                 // SAFETY: tasks cover disjoint global row ranges, hence disjoint member row
                 // ranges `r0..r0 + rows` (< counts[k] ≤ cap) of every buffer, whose sizes
                 // were checked above.
@@ -1287,10 +1410,11 @@ pub fn run_batched<G, P>(
                 };
                 gather(k, r0, inp);
                 match packed {
-                    Some(pk) => pk.forward(&members[k], k, rows, inp, a, b, o),
+                    Some(pk) => pk.forward(&members[k], k, rows, inp, o),
                     None => members[k].forward(rows, inp, a, b, o),
                 }
                 post(k, r0, o);
+                r0 += rows;
             }
         }
     };
@@ -1415,21 +1539,82 @@ mod tests {
         );
     }
 
+    /// The vector `exp`, SiLU and tanh of the packed kernel's store stage against f64
+    /// references, on CPUs with AVX-512F + FMA.
+    #[test]
+    fn fused_activations_are_accurate() {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512_fma() {
+            use std::arch::x86_64::*;
+            #[target_feature(enable = "avx512f,fma")]
+            unsafe fn eval(xs: &[f32], f: unsafe fn(__m512) -> __m512) -> Vec<f32> {
+                xs.chunks(16)
+                    .flat_map(|c| {
+                        let mut v = [0.0f32; 16];
+                        v[..c.len()].copy_from_slice(c);
+                        let mut out = [0.0f32; 16];
+                        _mm512_storeu_ps(out.as_mut_ptr(), f(_mm512_loadu_ps(v.as_ptr())));
+                        out[..c.len()].to_vec()
+                    })
+                    .collect()
+            }
+            let xs: Vec<f32> = (0..200_000).map(|i| -100.0 + i as f32 * 0.001).collect();
+            // SAFETY: the CPU has the features.
+            let (e, s, t) = unsafe {
+                (
+                    eval(&xs, exp_avx512),
+                    eval(&xs, silu_avx512),
+                    eval(&xs, tanh_avx512),
+                )
+            };
+            for (i, &x) in xs.iter().enumerate() {
+                let xd = x as f64;
+                let want = xd.clamp(-87.0, 88.0).exp();
+                assert!(
+                    ((e[i] as f64 - want) / want).abs() < 4e-7,
+                    "exp({x}) = {}, want {want}",
+                    e[i]
+                );
+                let want = xd / (1.0 + (-xd).exp());
+                assert!(
+                    (s[i] as f64 - want).abs() < 5e-7 * (1.0 + want.abs()),
+                    "silu({x}) = {}, want {want}",
+                    s[i]
+                );
+                assert!(
+                    (t[i] as f64 - xd.tanh()).abs() < 5e-7,
+                    "tanh({x}) = {}",
+                    t[i]
+                );
+            }
+            let big = [f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30];
+            // SAFETY: as above.
+            let s = unsafe { eval(&big, silu_avx512) };
+            assert_eq!(s[0], f32::INFINITY);
+            assert_eq!(s[2], 1e30);
+            assert!(s[1] <= 0.0 && s[3] <= 0.0 && s[3] > -1e-6, "{s:?}");
+        }
+    }
+
     /// The packed kernel agrees with sgemm + bias + activation for every shape class
-    /// (row blocks of 1–12 rows, partial panels, `k` above the stack-panel limit), and its
+    /// (one or two row vectors, partial row blocks and column blocks, several blocks per
+    /// call, inputs wider than the packed kernel takes, which fall back to sgemm), and its
     /// rows do not depend on how many rows a call has.
     #[test]
     fn packed_forward_matches_sgemm_forward() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        for sizes in [
-            vec![24usize, 200, 200, 36],
-            vec![3, 5, 17],
-            vec![600, 33, 16, 1],
-            vec![7, 64],
+        for (sizes, act) in [
+            (vec![24usize, 200, 200, 36], Activation::Silu),
+            (vec![3, 5, 17], Activation::Silu),
+            (vec![300, 33, 16, 1], Activation::Silu),
+            (vec![600, 8, 3], Activation::Silu),
+            (vec![7, 64], Activation::Silu),
+            (vec![24, 40, 40, 36], Activation::Tanh),
+            (vec![24, 40, 40, 36], Activation::Relu),
         ] {
             let members: Vec<Mlp> = (0..3)
                 .map(|_| {
-                    let mut m = Mlp::new(&sizes, Activation::Silu, &mut rng);
+                    let mut m = Mlp::new(&sizes, act, &mut rng);
                     for l in &mut m.layers {
                         l.bias
                             .iter_mut()
@@ -1439,7 +1624,7 @@ mod tests {
                 })
                 .collect();
             let (din, dout) = (sizes[0], *sizes.last().unwrap());
-            for rows in [1usize, 5, 12, 13, 40] {
+            for rows in [1usize, 5, 12, 13, 16, 17, 40, 70] {
                 let x: Vec<f32> = (0..rows * din)
                     .map(|_| rng.random_range(-1.0..1.0))
                     .collect();
@@ -1447,11 +1632,10 @@ mod tests {
                 let run = |packed: bool| {
                     let mut ws = BatchWorkspace::default();
                     ws.reserve(&members, rows);
-                    if packed {
-                        ws.pack(&members);
-                    }
+                    let pk = PackedNets::new(&members);
                     run_batched(
                         &members,
+                        packed.then_some(&pk),
                         &counts,
                         &mut ws,
                         |_, r0, inp| inp.copy_from_slice(&x[r0 * din..r0 * din + inp.len()]),
@@ -1472,9 +1656,10 @@ mod tests {
                 if rows > 1 {
                     let mut ws = BatchWorkspace::default();
                     ws.reserve(&members, 1);
-                    ws.pack(&members);
+                    let pk = PackedNets::new(&members);
                     run_batched(
                         &members,
+                        Some(&pk),
                         &[1, 1, 1],
                         &mut ws,
                         |_, _, inp| inp.copy_from_slice(&x[..din]),
