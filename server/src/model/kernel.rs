@@ -1425,6 +1425,61 @@ pub fn run_batched<G, P>(
     }
 }
 
+/// [`run_batched`] on the calling thread, for callers that parallelise at a coarser
+/// grain (e.g. a rollout task that owns a set of sequences for the whole horizon):
+/// member `k`'s `counts[k]` rows go through the network in calls of at most
+/// [`ROW_CHUNK`] rows, each call's input filled by `gather(k, row0, input)` and its
+/// output handed to `post(k, row0, out)`. Same per-row results as [`run_batched`]. Call
+/// [`BatchWorkspace::reserve`] first; does not allocate.
+pub fn run_members<G, P>(
+    members: &[Mlp],
+    packed: Option<&PackedNets>,
+    counts: &[usize],
+    ws: &mut BatchWorkspace,
+    mut gather: G,
+    mut post: P,
+) where
+    G: FnMut(usize, usize, &mut [f32]),
+    P: FnMut(usize, usize, &mut [f32]),
+{
+    let e = members.len();
+    assert_eq!(counts.len(), e);
+    let cap = ws.cap;
+    assert!(
+        counts.iter().all(|&c| c <= cap),
+        "BatchWorkspace::reserve first"
+    );
+    let din = members[0].in_dim();
+    let dout = members[0].out_dim();
+    let dh = members[0].max_hidden().max(1);
+    let packed = packed.filter(|p| p.is_ready());
+    let BatchWorkspace {
+        input,
+        buf_a,
+        buf_b,
+        out,
+        ..
+    } = ws;
+    for (k, &count) in counts.iter().enumerate() {
+        let mut r0 = 0;
+        while r0 < count {
+            let rows = (count - r0).min(ROW_CHUNK);
+            let base = k * cap + r0;
+            let inp = &mut input[base * din..(base + rows) * din];
+            let a = &mut buf_a[base * dh..(base + rows) * dh];
+            let b = &mut buf_b[base * dh..(base + rows) * dh];
+            let o = &mut out[base * dout..(base + rows) * dout];
+            gather(k, r0, inp);
+            match packed {
+                Some(pk) => pk.forward(&members[k], k, rows, inp, o),
+                None => members[k].forward(rows, inp, a, b, o),
+            }
+            post(k, r0, o);
+            r0 += rows;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -120,6 +120,7 @@ pub use ensemble::{
     Ensemble, MemberPredictions, Normalizer, TrainConfig, TrainReport, Transitions,
 };
 pub use kernel::BatchWorkspace;
+pub(crate) use rollout::SharedOut;
 pub use rollout::{RolloutRequest, RolloutStep, RolloutWorkspace, StepUncertainty, Trajectories};
 
 /// Errors of the model layer.

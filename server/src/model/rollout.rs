@@ -2,13 +2,13 @@
 //! path with the aleatoric / epistemic uncertainties of thesis eq. 5.13–5.16.
 
 use std::ops::ControlFlow;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use foresight_proto::Propagation;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 
 use super::ensemble::Ensemble;
-use super::kernel::{counter_normal, fill_normals, ln_in_place, run_batched, BatchWorkspace};
+use super::kernel::{counter_normal, fill_normals, ln_in_place, run_members, BatchWorkspace};
 use super::ModelError;
 
 /// `0.5·ln(2πe)`: entropy of a unit Gaussian, per dimension.
@@ -62,13 +62,18 @@ pub struct StepUncertainty<'a> {
     pub mean_path_var: &'a [f32],
 }
 
-/// What the rollout hands to the callback after each step `h`. Particle `j` of sequence
-/// `s` is row `s·P + j` of `states` / `next_states`.
+/// What the rollout hands to the callback after each step `h`, for the `n_seq`
+/// consecutive sequences `seq0..seq0 + n_seq` (one rollout task's share in
+/// [`Ensemble::rollout_until`], all sequences in [`Ensemble::rollout`]). Particle `j` of
+/// sequence `seq0 + s` is row `s·P + j` of `states` / `next_states`; per-sequence values
+/// are indexed by `s`.
 #[derive(Debug, Clone, Copy)]
 pub struct RolloutStep<'a> {
     /// Step index, `0..horizon`.
     pub h: usize,
-    /// Sequences.
+    /// First sequence reported.
+    pub seq0: usize,
+    /// Sequences reported.
     pub n_seq: usize,
     /// Particles per sequence.
     pub particles: usize,
@@ -86,10 +91,18 @@ pub struct RolloutStep<'a> {
     pub uncertainty: Option<StepUncertainty<'a>>,
 }
 
-/// Reusable rollout buffers: create one per planning thread and pass it to every
-/// [`Ensemble::rollout`]. Grows to the largest request seen, then never allocates again.
+/// Reusable rollout buffers: create one per planning thread (or pool them) and pass it to
+/// every [`Ensemble::rollout`] / [`Ensemble::rollout_until`]. Holds one set of buffers per
+/// rollout task; grows to the largest request seen, then never allocates again.
 #[derive(Debug, Clone, Default)]
 pub struct RolloutWorkspace {
+    tasks: Vec<TaskWorkspace>,
+    replay: Replay,
+}
+
+/// The buffers of one rollout task (its sequences, for the whole horizon).
+#[derive(Debug, Clone, Default)]
+struct TaskWorkspace {
     batch: BatchWorkspace,
     cur: Vec<f32>,
     next: Vec<f32>,
@@ -104,7 +117,16 @@ pub struct RolloutWorkspace {
     unc: Vec<f32>,
     ln_var: Vec<f32>,
     ent: Vec<f32>,
-    cap: usize,
+}
+
+/// Whole-horizon buffers of [`Ensemble::rollout`], which reports all sequences per step.
+#[derive(Debug, Clone, Default)]
+struct Replay {
+    states: Vec<f32>,
+    reward: Vec<f32>,
+    unc: Vec<f32>,
+    mean: Vec<f32>,
+    mean_var: Vec<f32>,
 }
 
 fn grow(v: &mut Vec<f32>, n: usize) {
@@ -113,35 +135,36 @@ fn grow(v: &mut Vec<f32>, n: usize) {
     }
 }
 
-/// A rollout buffer that the parallel tasks of one step write row by row: each particle
-/// and each mean-path (sequence, member) row is evaluated exactly once per step, so the
-/// rows written are pairwise disjoint.
+/// A buffer that concurrent tasks write in pairwise disjoint ranges (each task owns a
+/// set of sequences, and every range written belongs to one sequence set).
 #[derive(Clone, Copy)]
-struct RowsOut {
+pub(crate) struct SharedOut {
     ptr: *mut f32,
     len: usize,
 }
-// SAFETY: only used inside one step's `run_batched`, whose tasks write disjoint rows.
-unsafe impl Send for RowsOut {}
+// SAFETY: only handed to tasks that write pairwise disjoint ranges (see `range`).
+unsafe impl Send for SharedOut {}
 // SAFETY: as above.
-unsafe impl Sync for RowsOut {}
+unsafe impl Sync for SharedOut {}
 
-impl RowsOut {
-    fn new(v: &mut [f32]) -> Self {
+impl SharedOut {
+    /// Wraps `v`, which must outlive every use.
+    pub(crate) fn new(v: &mut [f32]) -> Self {
         Self {
             ptr: v.as_mut_ptr(),
             len: v.len(),
         }
     }
 
-    /// Row `i` of width `w`.
+    /// Values `start..start + n`.
     ///
     /// # Safety
-    /// No other live slice may overlap the row (bounds are checked).
+    /// The wrapped slice must still be alive and no other live slice may overlap the
+    /// range (bounds are checked).
     #[allow(clippy::mut_from_ref)]
-    unsafe fn row(&self, i: usize, w: usize) -> &mut [f32] {
-        assert!((i + 1) * w <= self.len);
-        std::slice::from_raw_parts_mut(self.ptr.add(i * w), w)
+    pub(crate) unsafe fn range(&self, start: usize, n: usize) -> &mut [f32] {
+        assert!(start + n <= self.len);
+        std::slice::from_raw_parts_mut(self.ptr.add(start), n)
     }
 }
 
@@ -154,62 +177,43 @@ fn mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-impl Ensemble {
-    /// Rolls out `n_seq` action sequences with `P` particles each and calls `on_step` once
-    /// per step with the particle states before and after it (and, if requested, the
-    /// mean-path uncertainties), so that a planner can accumulate costs without storing
-    /// the whole trajectory tensor.
-    ///
-    /// Propagation (thesis 5.2.3):
-    /// - [`Propagation::Ts1`]: at every step each sequence's particles are randomly
-    ///   permuted and dealt to the members (particle `j` goes to member `π(j) mod E`), then
-    ///   each particle samples `s' = s + μᵏ + √Σᵏ·ε`.
-    /// - [`Propagation::TsInf`]: particle `j` stays with member `j mod E`; sampled likewise.
-    /// - [`Propagation::Expectation`]: particle `j` follows the mean path of member
-    ///   `j mod E` (no sampling).
-    ///
-    /// All per-step work is batched into one parallel ensemble evaluation (particles and
-    /// mean-path rows together): input normalisation, the network, decoding, sampling and
-    /// the residual add run inside the parallel tasks, one pass over each row. Sampling
-    /// noise is counter-based ([`counter_normal`] keyed by seed, step and particle), so it
-    /// does not depend on how rows are split into tasks. Does not allocate once `ws` has
-    /// grown to the request.
-    pub fn rollout<F>(
-        &self,
-        req: &RolloutRequest<'_>,
-        ws: &mut RolloutWorkspace,
-        mut on_step: F,
-    ) -> Result<(), ModelError>
-    where
-        F: FnMut(&RolloutStep<'_>),
-    {
-        self.rollout_until(req, ws, |st| {
-            on_step(st);
-            ControlFlow::Continue(())
-        })
-        .map(|_| ())
-    }
+/// Domain tag of the TS1 shuffle keys.
+const PERM_TAG: u64 = 0x7065_726d_0000_0000;
+/// Domain tag of the sampling noise keys.
+const NOISE_TAG: u64 = 0x6e6f_6973_6500_0000;
 
-    /// [`Ensemble::rollout`] with an early stop: when `on_step` returns
-    /// [`ControlFlow::Break`] after step `h`, the remaining steps are skipped (e.g. because a
-    /// deadline passed). Returns `Ok(true)` if all `horizon` steps ran, `Ok(false)` if the
-    /// callback stopped it.
-    pub fn rollout_until<F>(
-        &self,
-        req: &RolloutRequest<'_>,
-        ws: &mut RolloutWorkspace,
-        mut on_step: F,
-    ) -> Result<bool, ModelError>
-    where
-        F: FnMut(&RolloutStep<'_>) -> ControlFlow<()>,
-    {
-        let (od, ad, dim, e) = (
-            self.obs_dim,
-            self.act_dim,
-            self.target_dim(),
-            self.members(),
-        );
-        let (ns, hz, p) = (req.n_seq, req.horizon, req.particles);
+/// Fewest sequences per rollout task (below it a task is not worth a rayon job).
+const MIN_SEQ_PER_TASK: usize = 4;
+/// Rollout tasks per thread: more than one lets idle threads steal when one is preempted.
+const ROLLOUT_TASKS_PER_THREAD: usize = 2;
+
+/// Number of rollout tasks for `n_seq` sequences on `threads` threads: up to
+/// [`ROLLOUT_TASKS_PER_THREAD`] per thread, a multiple of the thread count when there is
+/// more than one per thread, each with at least [`MIN_SEQ_PER_TASK`] sequences when
+/// possible. The split changes no result.
+fn rollout_task_count(n_seq: usize, threads: usize) -> usize {
+    let threads = threads.max(1);
+    let tasks = (threads * ROLLOUT_TASKS_PER_THREAD)
+        .min(n_seq / MIN_SEQ_PER_TASK)
+        .max(1);
+    if tasks > threads {
+        tasks / threads * threads
+    } else {
+        tasks
+    }
+}
+
+/// What every rollout task shares.
+struct TaskCtx<'a> {
+    req: &'a RolloutRequest<'a>,
+    packed: Option<&'a super::kernel::PackedNets>,
+    stop: &'a AtomicBool,
+}
+
+impl Ensemble {
+    fn check_request(&self, req: &RolloutRequest<'_>) -> Result<(), ModelError> {
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let (ns, hz) = (req.n_seq, req.horizon);
         if req.start_obs.len() != od {
             return Err(ModelError::Shape(format!(
                 "start_obs has {} values, want {od}",
@@ -222,12 +226,206 @@ impl Ensemble {
                 req.actions.len()
             )));
         }
-        if p == 0 {
+        if req.particles == 0 {
             return Err(ModelError::Shape("particles must be at least 1".into()));
         }
+        Ok(())
+    }
+
+    /// Rolls out `n_seq` action sequences with `P` particles each and calls `on_step` once
+    /// per step with the particle states of all sequences before and after it (and, if
+    /// requested, the mean-path uncertainties).
+    ///
+    /// Runs [`Ensemble::rollout_until`], keeping every step of the horizon in `ws`, and
+    /// then reports the steps in order on the calling thread, so that `on_step` may be
+    /// `FnMut` (tests, diagnostics, benchmarks). Same results as `rollout_until`. Does not
+    /// allocate once `ws` has grown to the request.
+    pub fn rollout<F>(
+        &self,
+        req: &RolloutRequest<'_>,
+        ws: &mut RolloutWorkspace,
+        mut on_step: F,
+    ) -> Result<(), ModelError>
+    where
+        F: FnMut(&RolloutStep<'_>),
+    {
+        self.check_request(req)?;
+        let (od, dim, e) = (self.obs_dim, self.target_dim(), self.members());
+        let (ns, hz, p) = (req.n_seq, req.horizon, req.particles);
+        let n = ns * p;
         if ns == 0 || hz == 0 {
+            return Ok(());
+        }
+        let mut rp = std::mem::take(&mut ws.replay);
+        grow(&mut rp.states, (hz + 1) * n * od);
+        grow(&mut rp.reward, hz * n);
+        if req.uncertainty {
+            grow(&mut rp.unc, hz * 4 * ns);
+            grow(&mut rp.mean, hz * ns * e * od);
+            grow(&mut rp.mean_var, hz * ns * e * dim);
+        }
+        for i in 0..n {
+            rp.states[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
+        }
+        let (st_w, rw_w) = (
+            SharedOut::new(&mut rp.states),
+            SharedOut::new(&mut rp.reward),
+        );
+        let (unc_w, mean_w, mvar_w) = (
+            SharedOut::new(&mut rp.unc),
+            SharedOut::new(&mut rp.mean),
+            SharedOut::new(&mut rp.mean_var),
+        );
+        let res = self.rollout_until(req, ws, |st| {
+            let (h, s0, m) = (st.h, st.seq0, st.n_seq);
+            // SAFETY: every (step, sequence) is reported exactly once, by the task that
+            // owns the sequence; the ranges below belong to sequences `s0..s0 + m` of step
+            // `h` only, and the buffers outlive the rollout.
+            unsafe {
+                st_w.range(((h + 1) * n + s0 * p) * od, m * p * od)
+                    .copy_from_slice(st.next_states);
+                if let Some(r) = st.reward {
+                    rw_w.range(h * n + s0 * p, m * p).copy_from_slice(r);
+                }
+                if let Some(u) = st.uncertainty {
+                    let base = h * 4 * ns + s0;
+                    unc_w.range(base, m).copy_from_slice(u.aleatoric_var);
+                    unc_w.range(base + ns, m).copy_from_slice(u.epistemic_var);
+                    unc_w
+                        .range(base + 2 * ns, m)
+                        .copy_from_slice(u.aleatoric_entropy);
+                    unc_w
+                        .range(base + 3 * ns, m)
+                        .copy_from_slice(u.epistemic_entropy);
+                    mean_w
+                        .range((h * ns + s0) * e * od, m * e * od)
+                        .copy_from_slice(u.mean_path);
+                    mvar_w
+                        .range((h * ns + s0) * e * dim, m * e * dim)
+                        .copy_from_slice(u.mean_path_var);
+                }
+            }
+            ControlFlow::Continue(())
+        });
+        if res.is_ok() {
+            let has_reward = self.predicts_reward();
+            for h in 0..hz {
+                let u = rp.unc.get(h * 4 * ns..).unwrap_or(&[]);
+                let step = RolloutStep {
+                    h,
+                    seq0: 0,
+                    n_seq: ns,
+                    particles: p,
+                    obs_dim: od,
+                    states: &rp.states[h * n * od..(h + 1) * n * od],
+                    next_states: &rp.states[(h + 1) * n * od..(h + 2) * n * od],
+                    reward: has_reward.then(|| &rp.reward[h * n..(h + 1) * n]),
+                    uncertainty: req.uncertainty.then(|| StepUncertainty {
+                        aleatoric_var: &u[..ns],
+                        epistemic_var: &u[ns..2 * ns],
+                        aleatoric_entropy: &u[2 * ns..3 * ns],
+                        epistemic_entropy: &u[3 * ns..4 * ns],
+                        mean_path: &rp.mean[h * ns * e * od..(h + 1) * ns * e * od],
+                        mean_path_var: &rp.mean_var[h * ns * e * dim..(h + 1) * ns * e * dim],
+                    }),
+                };
+                on_step(&step);
+            }
+        }
+        ws.replay = rp;
+        res.map(|_| ())
+    }
+
+    /// Rolls out `n_seq` action sequences with `P` particles each, in parallel, and calls
+    /// `on_step` after every step of every rollout task with the particle states of the
+    /// task's sequences before and after it (and, if requested, their mean-path
+    /// uncertainties), so that a planner can accumulate costs without storing the whole
+    /// trajectory tensor. When `on_step` returns [`ControlFlow::Break`] (e.g. because a
+    /// deadline passed) every task stops before its next step. Returns `Ok(true)` if all
+    /// `horizon` steps ran for every sequence, `Ok(false)` if the callback stopped it.
+    ///
+    /// The sequences are cut into contiguous sets, one rayon task each, and each task runs
+    /// the **whole horizon** for its sequences (all their particles and mean-path rows, on
+    /// every member they need), with its own buffers: no synchronisation between steps.
+    /// `on_step` is therefore called concurrently from several threads (for disjoint
+    /// sequence sets, in step order within a set) and must be `Fn + Sync`.
+    ///
+    /// Propagation (thesis 5.2.3):
+    /// - [`Propagation::Ts1`]: at every step each sequence's particles are randomly
+    ///   permuted and dealt to the members (particle `j` goes to member `π(j) mod E`), then
+    ///   each particle samples `s' = s + μᵏ + √Σᵏ·ε`. The permutation is counter-based
+    ///   too, keyed by (seed, step, sequence).
+    /// - [`Propagation::TsInf`]: particle `j` stays with member `j mod E`; sampled likewise.
+    /// - [`Propagation::Expectation`]: particle `j` follows the mean path of member
+    ///   `j mod E` (no sampling).
+    ///
+    /// Input normalisation, the network, decoding, sampling and the residual add run in
+    /// one pass over each row. Sampling noise is counter-based ([`counter_normal`] keyed
+    /// by seed, step and particle), so no result depends on the thread count or the split.
+    /// Does not allocate once `ws` has grown to the request (and the thread count).
+    pub fn rollout_until<F>(
+        &self,
+        req: &RolloutRequest<'_>,
+        ws: &mut RolloutWorkspace,
+        on_step: F,
+    ) -> Result<bool, ModelError>
+    where
+        F: Fn(&RolloutStep<'_>) -> ControlFlow<()> + Sync,
+    {
+        self.check_request(req)?;
+        let ns = req.n_seq;
+        if ns == 0 || req.horizon == 0 {
             return Ok(true);
         }
+        let tasks = rollout_task_count(ns, rayon::current_num_threads());
+        if ws.tasks.len() < tasks {
+            ws.tasks.resize_with(tasks, TaskWorkspace::default);
+        }
+        let stop = AtomicBool::new(false);
+        let ctx = TaskCtx {
+            req,
+            // The weights packed for the inference kernel, once per model snapshot.
+            packed: self.packed(),
+            stop: &stop,
+        };
+        let run = |t: usize, tw: &mut TaskWorkspace| {
+            let (s0, s1) = (ns * t / tasks, ns * (t + 1) / tasks);
+            self.rollout_task(&ctx, tw, s0, s1, &on_step)
+        };
+        let done = if tasks == 1 {
+            run(0, &mut ws.tasks[0])
+        } else {
+            ws.tasks[..tasks]
+                .par_iter_mut()
+                .with_max_len(1)
+                .enumerate()
+                .map(|(t, tw)| run(t, tw))
+                .reduce(|| true, |a, b| a && b)
+        };
+        Ok(done)
+    }
+
+    /// One rollout task: sequences `s0..s1` for the whole horizon. Returns whether every
+    /// step ran.
+    fn rollout_task<F>(
+        &self,
+        ctx: &TaskCtx<'_>,
+        ws: &mut TaskWorkspace,
+        s0: usize,
+        s1: usize,
+        on_step: &F,
+    ) -> bool
+    where
+        F: Fn(&RolloutStep<'_>) -> ControlFlow<()> + Sync,
+    {
+        let req = ctx.req;
+        let (od, ad, dim, e) = (
+            self.obs_dim,
+            self.act_dim,
+            self.target_dim(),
+            self.members(),
+        );
+        let (ns, hz, p) = (s1 - s0, req.horizon, req.particles);
         let expectation = req.propagation == Propagation::Expectation;
         let sample = !expectation;
         let mean_path = req.uncertainty || expectation;
@@ -237,13 +435,10 @@ impl Ensemble {
         let per_seq = if sample { p.div_ceil(e) } else { 0 };
         let cap = ns * per_seq + if mean_path { ns } else { 0 };
         ws.batch.reserve(&self.members, cap);
-        // The weights packed for the inference kernel, once per model snapshot.
-        let packed = self.packed();
         let cap = ws.batch.capacity();
         if ws.rows.len() < e * cap {
             ws.rows.resize(e * cap, 0);
         }
-        ws.cap = cap;
         ws.counts.clear();
         ws.counts.resize(e, 0);
         if ws.perm.len() < p {
@@ -271,9 +466,15 @@ impl Ensemble {
         let dec = self.decoder();
         let ind = od + ad;
         let has_reward = self.predicts_reward();
+        // Global index of the task's first particle: noise keys use global indices.
+        let p0 = s0 * p;
         for h in 0..hz {
-            // 1. Deal particles (and mean-path rows) to members.
-            let RolloutWorkspace {
+            if h > 0 && ctx.stop.load(Ordering::Relaxed) {
+                return false;
+            }
+            // 1. Deal particles (and mean-path rows) to members. Rows are task-local:
+            // particle `s·P + j` of local sequence `s`, mean-path row `n + s`.
+            let TaskWorkspace {
                 batch,
                 cur,
                 next,
@@ -288,25 +489,27 @@ impl Ensemble {
                 unc,
                 ln_var,
                 ent,
-                ..
             } = &mut *ws;
             counts.iter_mut().for_each(|c| *c = 0);
             if sample {
-                let mut rng = ChaCha8Rng::seed_from_u64(mix(req.seed ^ mix(h as u64)));
                 let perm = &mut perm[..p];
+                let perm_key = mix(req.seed ^ mix(PERM_TAG ^ h as u64));
                 for s in 0..ns {
                     if req.propagation == Propagation::Ts1 {
+                        // Fisher–Yates with counter-based draws keyed by (seed, h, sequence).
+                        let key = mix(perm_key ^ (s0 + s) as u64);
                         for (j, v) in perm.iter_mut().enumerate() {
                             *v = j as u32;
                         }
                         for j in (1..p).rev() {
-                            let i = rng.random_range(0..=j);
+                            let r = mix(key ^ j as u64);
+                            let i = ((r as u128 * (j as u128 + 1)) >> 64) as usize;
                             perm.swap(i, j);
                         }
                     }
-                    for (j, &pj) in perm.iter().enumerate() {
+                    for j in 0..p {
                         let slot = if req.propagation == Propagation::Ts1 {
-                            pj as usize
+                            perm[j] as usize
                         } else {
                             j
                         };
@@ -325,8 +528,8 @@ impl Ensemble {
                 }
             }
 
-            // 2. One parallel ensemble evaluation; sampling inside the tasks.
-            let step_key = mix(req.seed ^ mix(0x6e6f_6973_6500_0000 ^ h as u64));
+            // 2. The task's rows through the members; sampling in the same pass.
+            let step_key = mix(req.seed ^ mix(NOISE_TAG ^ h as u64));
             let (rows_r, cur_r, mean_cur_r) = (&*rows, &*cur, &*mean_cur);
             let state_of = |k: usize, idx: usize| -> (&[f32], usize) {
                 if idx < n {
@@ -336,47 +539,22 @@ impl Ensemble {
                     (&mean_cur_r[(s * e + k) * od..(s * e + k + 1) * od], s)
                 }
             };
-            // Every task writes its rows straight into particle order (no serial scatter).
-            let (next_w, reward_w) = (
-                RowsOut::new(&mut next[..n * od]),
-                RowsOut::new(&mut reward[..n]),
-            );
+            let (next_w, reward_w) = (&mut next[..n * od], &mut reward[..n]);
             let (mnext_w, mvar_w, mreward_w) = (
-                RowsOut::new(&mut mean_next[..ns * e * od]),
-                RowsOut::new(&mut mean_var[..ns * e * dim]),
-                RowsOut::new(&mut mean_reward[..ns * e]),
+                &mut mean_next[..ns * e * od],
+                &mut mean_var[..ns * e * dim],
+                &mut mean_reward[..ns * e],
             );
-            let scatter = |k: usize, r0: usize, o: &[f32]| {
-                for (j, row) in o.chunks_exact(2 * dim).enumerate() {
-                    let idx = rows_r[k * cap + r0 + j] as usize;
-                    // SAFETY: `idx` (a particle) or `m` (a mean-path row) is evaluated by
-                    // exactly one task at this step; `RowsOut` checks the bounds.
-                    unsafe {
-                        if idx < n {
-                            next_w.row(idx, od).copy_from_slice(&row[..od]);
-                            if has_reward {
-                                reward_w.row(idx, 1)[0] = row[od];
-                            }
-                        } else {
-                            let m = (idx - n) * e + k;
-                            mnext_w.row(m, od).copy_from_slice(&row[..od]);
-                            mvar_w.row(m, dim).copy_from_slice(&row[dim..]);
-                            if has_reward {
-                                mreward_w.row(m, 1)[0] = row[od];
-                            }
-                        }
-                    }
-                }
-            };
-            run_batched(
+            run_members(
                 &self.members,
-                packed,
+                ctx.packed,
                 &counts[..],
                 batch,
                 |k, r0, inp| {
                     for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
                         let idx = rows_r[k * cap + r0 + j] as usize;
                         let (st, s) = state_of(k, idx);
+                        let s = s0 + s;
                         let a = &req.actions[(s * hz + h) * ad..(s * hz + h + 1) * ad];
                         self.normalize_input(st, a, row);
                     }
@@ -384,60 +562,75 @@ impl Ensemble {
                 |k, r0, o| {
                     dec.decode_rows(o);
                     let rows_of = |j: usize| rows_r[k * cap + r0 + j] as usize;
-                    if !sample {
+                    if sample {
+                        // Noise of the particle rows of a block, generated in one
+                        // vectorised pass, then `s' = s + μ + √Σ·ε` row by row.
+                        const NB: usize = 1024;
+                        let per = (NB / dim.max(1)).max(1);
+                        let mut keys = [0u64; NB];
+                        let mut z = [0.0f32; NB];
+                        for (b, block) in o.chunks_mut(per * 2 * dim).enumerate() {
+                            let j0 = b * per;
+                            let nrows = block.len() / (2 * dim);
+                            let mut np = 0;
+                            for j in 0..nrows {
+                                let idx = rows_of(j0 + j);
+                                if idx < n {
+                                    keys[np] = mix(step_key ^ (p0 + idx) as u64);
+                                    np += 1;
+                                }
+                            }
+                            let vectorised = np * dim <= NB;
+                            if vectorised {
+                                fill_normals(&keys[..np], dim, &mut z[..np * dim]);
+                            }
+                            let mut q = 0;
+                            for (j, row) in block.chunks_exact_mut(2 * dim).enumerate() {
+                                let idx = rows_of(j0 + j);
+                                let (st, _) = state_of(k, idx);
+                                if idx < n {
+                                    for d in 0..dim {
+                                        let eps = if vectorised {
+                                            z[q * dim + d]
+                                        } else {
+                                            counter_normal(keys[q], d as u32)
+                                        };
+                                        let base = if d < od { st[d] } else { 0.0 };
+                                        row[d] = base + row[d] + row[dim + d].sqrt() * eps;
+                                    }
+                                    q += 1;
+                                } else {
+                                    for d in 0..od {
+                                        row[d] += st[d];
+                                    }
+                                }
+                            }
+                        }
+                    } else {
                         for (j, row) in o.chunks_exact_mut(2 * dim).enumerate() {
                             let (st, _) = state_of(k, rows_of(j));
                             for d in 0..od {
                                 row[d] += st[d];
                             }
                         }
-                        scatter(k, r0, o);
-                        return;
                     }
-                    // Noise of the particle rows of a block, generated in one vectorised
-                    // pass, then `s' = s + μ + √Σ·ε` row by row.
-                    const NB: usize = 1024;
-                    let per = (NB / dim.max(1)).max(1);
-                    let mut keys = [0u64; NB];
-                    let mut z = [0.0f32; NB];
-                    for (b, block) in o.chunks_mut(per * 2 * dim).enumerate() {
-                        let j0 = b * per;
-                        let nrows = block.len() / (2 * dim);
-                        let mut np = 0;
-                        for j in 0..nrows {
-                            let idx = rows_of(j0 + j);
-                            if idx < n {
-                                keys[np] = mix(step_key ^ idx as u64);
-                                np += 1;
+                    // Rows straight into particle / mean-path order.
+                    for (j, row) in o.chunks_exact(2 * dim).enumerate() {
+                        let idx = rows_of(j);
+                        if idx < n {
+                            next_w[idx * od..(idx + 1) * od].copy_from_slice(&row[..od]);
+                            if has_reward {
+                                reward_w[idx] = row[od];
                             }
-                        }
-                        let vectorised = np * dim <= NB;
-                        if vectorised {
-                            fill_normals(&keys[..np], dim, &mut z[..np * dim]);
-                        }
-                        let mut q = 0;
-                        for (j, row) in block.chunks_exact_mut(2 * dim).enumerate() {
-                            let idx = rows_of(j0 + j);
-                            let (st, _) = state_of(k, idx);
-                            if idx < n {
-                                for d in 0..dim {
-                                    let eps = if vectorised {
-                                        z[q * dim + d]
-                                    } else {
-                                        counter_normal(keys[q], d as u32)
-                                    };
-                                    let base = if d < od { st[d] } else { 0.0 };
-                                    row[d] = base + row[d] + row[dim + d].sqrt() * eps;
-                                }
-                                q += 1;
-                            } else {
-                                for d in 0..od {
-                                    row[d] += st[d];
-                                }
+                        } else {
+                            let m = (idx - n) * e + k;
+                            mnext_w[m * od..(m + 1) * od].copy_from_slice(&row[..od]);
+                            mvar_w[m * dim..(m + 1) * dim].copy_from_slice(&row[dim..]);
+                            if has_reward {
+                                mreward_w[m] = row[od];
                             }
                         }
                     }
-                    scatter(k, r0, o);
                 },
             );
 
@@ -515,6 +708,7 @@ impl Ensemble {
             });
             let step = RolloutStep {
                 h,
+                seq0: s0,
                 n_seq: ns,
                 particles: p,
                 obs_dim: od,
@@ -527,10 +721,13 @@ impl Ensemble {
             std::mem::swap(cur, next);
             std::mem::swap(mean_cur, mean_next);
             if flow.is_break() {
-                return Ok(h + 1 == hz);
+                if h + 1 < hz {
+                    ctx.stop.store(true, Ordering::Relaxed);
+                }
+                return h + 1 == hz;
             }
         }
-        Ok(true)
+        true
     }
 
     /// [`Ensemble::rollout`] that stores everything (for tests and diagnostics):

@@ -759,12 +759,13 @@ fn rollout_until_stops_early() {
     };
     let full = m.rollout_collect(&req).unwrap();
     let mut ws = RolloutWorkspace::default();
-    let mut seen = Vec::new();
-    let mut states = Vec::new();
+    // Reported (step, first sequence, next states) of every task.
+    let seen = std::sync::Mutex::new(Vec::new());
     let done = m
         .rollout_until(&req, &mut ws, |st| {
-            seen.push(st.h);
-            states.extend_from_slice(st.next_states);
+            seen.lock()
+                .unwrap()
+                .push((st.h, st.seq0, st.n_seq, st.next_states.to_vec()));
             if st.h == 2 {
                 std::ops::ControlFlow::Break(())
             } else {
@@ -773,18 +774,84 @@ fn rollout_until_stops_early() {
         })
         .unwrap();
     assert!(!done);
-    assert_eq!(seen, vec![0, 1, 2]);
-    assert_eq!(states[..], full.states[..3 * ns * p * 3]);
-    // Never breaking runs every step.
-    let mut steps = 0;
+    let seen = seen.into_inner().unwrap();
+    assert!(seen.iter().all(|(h, ..)| *h <= 2));
+    assert!(seen.iter().any(|(h, ..)| *h == 2));
+    for (h, s0, m, states) in &seen {
+        let at = (h * ns + s0) * p * 3;
+        assert_eq!(states[..], full.states[at..at + m * p * 3]);
+    }
+    // Never breaking runs every step of every sequence.
+    let steps = std::sync::atomic::AtomicUsize::new(0);
     let done = m
-        .rollout_until(&req, &mut ws, |_| {
-            steps += 1;
+        .rollout_until(&req, &mut ws, |st| {
+            steps.fetch_add(st.n_seq, std::sync::atomic::Ordering::Relaxed);
             std::ops::ControlFlow::Continue(())
         })
         .unwrap();
     assert!(done);
-    assert_eq!(steps, hz);
+    assert_eq!(steps.into_inner(), hz * ns);
+}
+
+/// The whole-horizon rollout tasks give the same results with 1 and 2 rayon threads (and
+/// more), for every propagation, with an uneven number of sequences, through both
+/// `rollout` and the concurrent `rollout_until` callback; a break on the last step still
+/// counts as complete.
+#[test]
+fn rollout_tasks_do_not_depend_on_thread_count() {
+    let m = rollout_model();
+    let (ns, hz, p) = (37usize, 4usize, 7usize);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.61).sin()).collect();
+    for prop in [
+        Propagation::Ts1,
+        Propagation::TsInf,
+        Propagation::Expectation,
+    ] {
+        for uncertainty in [true, false] {
+            let req = RolloutRequest {
+                start_obs: &start,
+                actions: &actions,
+                n_seq: ns,
+                horizon: hz,
+                particles: p,
+                propagation: prop,
+                uncertainty,
+                seed: 21,
+            };
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| {
+                    let t = m.rollout_collect(&req).unwrap();
+                    let mut ws = RolloutWorkspace::default();
+                    let out = std::sync::Mutex::new(vec![0.0f32; hz * ns * p * 3]);
+                    let done = m
+                        .rollout_until(&req, &mut ws, |st| {
+                            let at = (st.h * ns + st.seq0) * p * 3;
+                            out.lock().unwrap()[at..at + st.next_states.len()]
+                                .copy_from_slice(st.next_states);
+                            if st.h + 1 == hz {
+                                std::ops::ControlFlow::Break(())
+                            } else {
+                                std::ops::ControlFlow::Continue(())
+                            }
+                        })
+                        .unwrap();
+                    assert!(done);
+                    let out = out.into_inner().unwrap();
+                    assert_eq!(out, t.states);
+                    t
+                })
+            };
+            let t1 = run(1);
+            assert_eq!(t1.states.len(), hz * ns * p * 3);
+            assert_eq!(t1, run(2), "{prop:?} uncertainty {uncertainty}");
+            assert_eq!(t1, run(3), "{prop:?} uncertainty {uncertainty}");
+        }
+    }
 }
 
 /// The packed weights belong to a model snapshot and can never be stale: after the

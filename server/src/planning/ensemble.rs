@@ -10,7 +10,7 @@ use std::time::Instant;
 use foresight_proto::{EnsembleSpec, Propagation};
 
 use super::{PlanError, RolloutModel, RolloutOutput, RolloutRequest};
-use crate::model::{self, Ensemble, RolloutWorkspace};
+use crate::model::{self, Ensemble, RolloutWorkspace, SharedOut};
 
 /// A shared ensemble snapshot with the propagation settings of an agent's spec. Rollout
 /// workspaces are pooled, so concurrent plans on the same snapshot do not allocate after
@@ -125,33 +125,41 @@ impl RolloutModel for EnsembleModel {
             epistemic,
         } = out;
         let abort_at = req.abort_at;
+        let (states_w, aleatoric_w, epistemic_w) = (
+            SharedOut::new(states),
+            SharedOut::new(aleatoric),
+            SharedOut::new(epistemic),
+        );
+        let rewards_w = rewards.as_deref_mut().map(SharedOut::new);
+        // Called concurrently by the rollout tasks, each for its own candidates.
         let res = self.ensemble.rollout_until(&mreq, &mut ws, |step| {
-            let t = step.h;
-            for r in 0..n * p {
-                let dst = r * traj + (t + 1) * d;
-                states[dst..dst + d].copy_from_slice(&step.next_states[r * d..(r + 1) * d]);
-            }
-            if let (Some(out_r), Some(r_in)) = (rewards.as_deref_mut(), step.reward) {
-                for r in 0..n * p {
-                    out_r[r * h + t] = r_in[r];
+            let (t, s0, m) = (step.h, step.seq0, step.n_seq);
+            // SAFETY: every (step, candidate) is reported once, by the task that owns the
+            // candidate; the ranges written below belong to candidates `s0..s0 + m` (their
+            // particles' rows) only, and the outputs outlive the rollout.
+            unsafe {
+                for r in 0..m * p {
+                    let dst = (s0 * p + r) * traj + (t + 1) * d;
+                    states_w
+                        .range(dst, d)
+                        .copy_from_slice(&step.next_states[r * d..(r + 1) * d]);
                 }
-            }
-            match step.uncertainty {
-                Some(u) => {
-                    for s in 0..n {
-                        aleatoric[s * h + t] = u.aleatoric_var[s];
-                        epistemic[s * h + t] = u.epistemic_var[s];
+                if let (Some(out_r), Some(r_in)) = (rewards_w, step.reward) {
+                    for r in 0..m * p {
+                        out_r.range((s0 * p + r) * h + t, 1)[0] = r_in[r];
                     }
                 }
-                None => {
-                    for s in 0..n {
-                        aleatoric[s * h + t] = 0.0;
-                        epistemic[s * h + t] = 0.0;
-                    }
+                for s in 0..m {
+                    let (a, e) = match step.uncertainty {
+                        Some(u) => (u.aleatoric_var[s], u.epistemic_var[s]),
+                        None => (0.0, 0.0),
+                    };
+                    aleatoric_w.range((s0 + s) * h + t, 1)[0] = a;
+                    epistemic_w.range((s0 + s) * h + t, 1)[0] = e;
                 }
             }
-            // A deadline cuts the rollout between steps; the caller drops the partial
-            // iteration.
+            // A deadline cuts the rollout between steps (every task checks it); the caller
+            // drops the partial iteration.
             match abort_at {
                 Some(at) if t + 1 < h && Instant::now() >= at => ControlFlow::Break(()),
                 _ => ControlFlow::Continue(()),
