@@ -507,9 +507,9 @@ impl Ensemble {
                             perm.swap(i, j);
                         }
                     }
-                    for j in 0..p {
+                    for (j, &pj) in perm.iter().enumerate() {
                         let slot = if req.propagation == Propagation::Ts1 {
-                            perm[j] as usize
+                            pj as usize
                         } else {
                             j
                         };

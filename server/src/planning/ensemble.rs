@@ -145,8 +145,8 @@ impl RolloutModel for EnsembleModel {
                         .copy_from_slice(&step.next_states[r * d..(r + 1) * d]);
                 }
                 if let (Some(out_r), Some(r_in)) = (rewards_w, step.reward) {
-                    for r in 0..m * p {
-                        out_r.range((s0 * p + r) * h + t, 1)[0] = r_in[r];
+                    for (r, &v) in r_in.iter().enumerate() {
+                        out_r.range((s0 * p + r) * h + t, 1)[0] = v;
                     }
                 }
                 for s in 0..m {
