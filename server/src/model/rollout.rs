@@ -184,13 +184,16 @@ const NOISE_TAG: u64 = 0x6e6f_6973_6500_0000;
 
 /// Fewest sequences per rollout task (below it a task is not worth a rayon job).
 const MIN_SEQ_PER_TASK: usize = 4;
-/// Rollout tasks per thread: more than one lets idle threads steal when one is preempted.
-const ROLLOUT_TASKS_PER_THREAD: usize = 2;
+/// Rollout tasks per thread. One: the largest row segments per member and kernel call
+/// (full row vectors) and no scheduling overhead; measured faster on the 2-core VM than
+/// two per thread (which would let an idle thread steal when the other is preempted).
+const ROLLOUT_TASKS_PER_THREAD: usize = 1;
 
 /// Number of rollout tasks for `n_seq` sequences on `threads` threads: up to
 /// [`ROLLOUT_TASKS_PER_THREAD`] per thread, a multiple of the thread count when there is
 /// more than one per thread, each with at least [`MIN_SEQ_PER_TASK`] sequences when
-/// possible. The split changes no result.
+/// possible. The split changes no result (sequences are independent, and every random
+/// draw is keyed by global sequence / particle indices).
 fn rollout_task_count(n_seq: usize, threads: usize) -> usize {
     let threads = threads.max(1);
     let tasks = (threads * ROLLOUT_TASKS_PER_THREAD)
