@@ -37,9 +37,12 @@
 //! })?;
 //! ```
 //!
-//! [`Ensemble::rollout`] evaluates each planning step as one batched, parallel pass over
-//! all particles of all sequences plus the mean path (`n_seq × E` extra rows), and does
-//! not allocate once the workspace has grown. It is `&self`: share the model as
+//! [`Ensemble::rollout_until`] (the planner's entry point) cuts the sequences into one
+//! parallel task per thread, each running the whole horizon for its sequences (their
+//! particles plus the mean path, `E` extra rows per sequence), and calls a `Fn + Sync`
+//! callback per task and step with the task's sequence range; [`Ensemble::rollout`]
+//! replays the stored horizon to an `FnMut` callback with all sequences per step. Neither
+//! allocates once the workspace has grown. It is `&self`: share the model as
 //! `Arc<Ensemble>` between query threads, each with its own [`RolloutWorkspace`].
 //! Rollouts are deterministic for a given `seed` (independent of the thread count).
 //!
@@ -99,9 +102,11 @@
 //! a given machine and may differ in the last bits between CPU generations). sgemm is
 //! single-threaded — the workspace depends on `matrixmultiply` **without** its
 //! `threading` feature, which is the `MATMUL_NUM_THREADS=1` behaviour; do not enable it —
-//! and rayon parallelises: [`kernel::run_batched`] cuts the rows of all members into equal
-//! contiguous ranges, a few tasks per thread (so that the others can steal from a
-//! preempted thread). Results never depend on the split or the thread count; rollout noise is counter-based for that
+//! and rayon parallelises: predictions and training batches go through
+//! [`kernel::run_batched`], which cuts the rows of all members into equal contiguous
+//! ranges, a few tasks per thread (so that the others can steal from a preempted thread);
+//! rollouts run one whole-horizon task per set of sequences ([`kernel::run_members`]
+//! inside each). Results never depend on the split or the thread count; rollout noise is counter-based for that
 //! reason ([`kernel::counter_normal`]). The hot path does not allocate except
 //! matrixmultiply's own packing buffer inside each sgemm call (training, non-AVX-512).
 

@@ -11,13 +11,15 @@
 //! candidate costs `P + E` network rows per step. FLOPs count the network matrix products
 //! only (2 × multiply–adds per row).
 //!
-//! On the 2-core development VM (quiet), with the packed feature-major kernel: 57 / 143 /
-//! 434–462 ms per step at budgets 100 / 300 / 1000 with 5 particles and 122 / 308–334 /
-//! 1019–1071 ms with 20. The ratio depends on the run's peak (the best repetition, 283 to
-//! 360 GFLOP/s over quiet runs as the clock varies): 49 / 59 / 64 and 58 / 68 / 69 % at
-//! 283, 39 / 46 / 50 and 46 / 50 / 52 % at 360; other load on the machine lowers it a lot.
-//! Compare rows of one run, and repeat. The remaining gap is mostly the per-horizon-step
-//! fork/join of the rollout (see ARCHITECTURE.md).
+//! On the 2-core development VM (quiet, sgemm peak 281–285 GFLOP/s), with the packed
+//! feature-major kernel and whole-horizon rollout tasks (3 interleaved runs): 42–45 /
+//! 110–118 / 343–410 ms per step at budgets 100 / 300 / 1000 with 5 particles (63–67 /
+//! 71–76 / 69–81 % of peak) and 100–114 / 272–292 / 846–886 ms with 20 (62–71 / 72–77 /
+//! 78–82 %); the per-step fork/join version measured 44–60 / 122–141 / 406–427 and
+//! 106–119 / 281–311 / 905–969 ms in the same runs. The ratio depends on the run's peak
+//! (the best repetition, 283 to 360 GFLOP/s over quiet runs as the clock varies); other
+//! load on the machine lowers it a lot. Compare rows of one run, and repeat (see
+//! ARCHITECTURE.md).
 
 use std::sync::Arc;
 use std::time::Instant;
