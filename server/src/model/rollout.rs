@@ -136,31 +136,33 @@ fn grow(v: &mut Vec<f32>, n: usize) {
 }
 
 /// A buffer that concurrent tasks write in pairwise disjoint ranges (each task owns a
-/// set of sequences, and every range written belongs to one sequence set).
+/// set of sequences, and every range written belongs to one sequence set). It holds the
+/// buffer's mutable borrow for `'a`, so the buffer outlives every use.
 #[derive(Clone, Copy)]
-pub(crate) struct SharedOut {
+pub(crate) struct SharedOut<'a> {
     ptr: *mut f32,
     len: usize,
+    _borrow: std::marker::PhantomData<&'a mut [f32]>,
 }
 // SAFETY: only handed to tasks that write pairwise disjoint ranges (see `range`).
-unsafe impl Send for SharedOut {}
+unsafe impl Send for SharedOut<'_> {}
 // SAFETY: as above.
-unsafe impl Sync for SharedOut {}
+unsafe impl Sync for SharedOut<'_> {}
 
-impl SharedOut {
-    /// Wraps `v`, which must outlive every use.
-    pub(crate) fn new(v: &mut [f32]) -> Self {
+impl<'a> SharedOut<'a> {
+    /// Wraps `v` for the duration of its borrow.
+    pub(crate) fn new(v: &'a mut [f32]) -> Self {
         Self {
             ptr: v.as_mut_ptr(),
             len: v.len(),
+            _borrow: std::marker::PhantomData,
         }
     }
 
     /// Values `start..start + n`.
     ///
     /// # Safety
-    /// The wrapped slice must still be alive and no other live slice may overlap the
-    /// range (bounds are checked).
+    /// No other live slice from this buffer may overlap the range (bounds are checked).
     #[allow(clippy::mut_from_ref)]
     pub(crate) unsafe fn range(&self, start: usize, n: usize) -> &mut [f32] {
         assert!(start + n <= self.len);
