@@ -1323,6 +1323,24 @@ pub fn task_count(total: usize, threads: usize) -> usize {
     (threads * per_thread).min(total.max(1))
 }
 
+/// Checks a batched call's row counts against the workspace and returns
+/// `(members, row capacity, input width, output width, widest hidden layer)`.
+fn batch_shape(
+    members: &[Mlp],
+    counts: &[usize],
+    ws: &BatchWorkspace,
+) -> (usize, usize, usize, usize, usize) {
+    let e = members.len();
+    assert_eq!(counts.len(), e);
+    let cap = ws.cap;
+    assert!(
+        counts.iter().all(|&c| c <= cap),
+        "BatchWorkspace::reserve first"
+    );
+    let m = &members[0];
+    (e, cap, m.in_dim(), m.out_dim(), m.max_hidden().max(1))
+}
+
 /// Evaluates `counts[k]` rows on member `k`, for all members at once, in parallel.
 ///
 /// The rows of all members, concatenated, are cut into [`task_count`] equal contiguous
@@ -1348,16 +1366,7 @@ pub fn run_batched<G, P>(
     G: Fn(usize, usize, &mut [f32]) + Sync,
     P: Fn(usize, usize, &mut [f32]) + Sync,
 {
-    let e = members.len();
-    assert_eq!(counts.len(), e);
-    let cap = ws.cap;
-    assert!(
-        counts.iter().all(|&c| c <= cap),
-        "BatchWorkspace::reserve first"
-    );
-    let din = members[0].in_dim();
-    let dout = members[0].out_dim();
-    let dh = members[0].max_hidden().max(1);
+    let (e, cap, din, dout, dh) = batch_shape(members, counts, ws);
     let total: usize = counts.iter().sum();
     if total == 0 {
         return;
@@ -1442,16 +1451,7 @@ pub fn run_members<G, P>(
     G: FnMut(usize, usize, &mut [f32]),
     P: FnMut(usize, usize, &mut [f32]),
 {
-    let e = members.len();
-    assert_eq!(counts.len(), e);
-    let cap = ws.cap;
-    assert!(
-        counts.iter().all(|&c| c <= cap),
-        "BatchWorkspace::reserve first"
-    );
-    let din = members[0].in_dim();
-    let dout = members[0].out_dim();
-    let dh = members[0].max_hidden().max(1);
+    let (_, cap, din, dout, dh) = batch_shape(members, counts, ws);
     let packed = packed.filter(|p| p.is_ready());
     let BatchWorkspace {
         input,
