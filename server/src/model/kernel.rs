@@ -278,8 +278,8 @@ fn fmix32(mut h: u32) -> u32 {
 }
 
 /// Standard normal number `d` of the stream `key`: a counter-based generator (no state,
-/// random access), `u = (⌊h/2⁹⌋ + ½)·2⁻²³` from two rounds of [`fmix32`] over the key and
-/// the counter, then [`normal_quantile`]. Tails are cut at ±5.3σ (mass ≈ 1e-7).
+/// random access), `u = (⌊h/2⁹⌋ + ½)·2⁻²³` from two rounds of `fmix32` (the MurmurHash3
+/// finaliser) over the key and the counter, then [`normal_quantile`]. Tails are cut at ±5.3σ (mass ≈ 1e-7).
 #[inline(always)]
 pub fn counter_normal(key: u64, d: u32) -> f32 {
     counter_normal_parts(
