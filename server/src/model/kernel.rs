@@ -1323,6 +1323,26 @@ pub fn task_count(total: usize, threads: usize) -> usize {
     (threads * per_thread).min(total.max(1))
 }
 
+/// Member `k`'s forward pass over `rows` rows: the packed kernel when the weights are
+/// packed, else sgemm through the scratch buffers `a`, `b`.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn forward_rows(
+    members: &[Mlp],
+    packed: Option<&PackedNets>,
+    k: usize,
+    rows: usize,
+    inp: &[f32],
+    a: &mut [f32],
+    b: &mut [f32],
+    o: &mut [f32],
+) {
+    match packed {
+        Some(pk) => pk.forward(&members[k], k, rows, inp, o),
+        None => members[k].forward(rows, inp, a, b, o),
+    }
+}
+
 /// Checks a batched call's row counts against the workspace and returns
 /// `(members, row capacity, input width, output width, widest hidden layer)`.
 fn batch_shape(
@@ -1418,10 +1438,7 @@ pub fn run_batched<G, P>(
                     )
                 };
                 gather(k, r0, inp);
-                match packed {
-                    Some(pk) => pk.forward(&members[k], k, rows, inp, o),
-                    None => members[k].forward(rows, inp, a, b, o),
-                }
+                forward_rows(members, packed, k, rows, inp, a, b, o);
                 post(k, r0, o);
                 r0 += rows;
             }
@@ -1470,10 +1487,7 @@ pub fn run_members<G, P>(
             let b = &mut buf_b[base * dh..(base + rows) * dh];
             let o = &mut out[base * dout..(base + rows) * dout];
             gather(k, r0, inp);
-            match packed {
-                Some(pk) => pk.forward(&members[k], k, rows, inp, o),
-                None => members[k].forward(rows, inp, a, b, o),
-            }
+            forward_rows(members, packed, k, rows, inp, a, b, o);
             post(k, r0, o);
             r0 += rows;
         }
