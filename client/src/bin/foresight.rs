@@ -150,6 +150,12 @@ enum BenchCommand {
         /// Minimum measuring time per row, seconds.
         #[arg(long, default_value_t = 1.0)]
         min_seconds: f64,
+        /// iCEM budgets to measure (thesis Table 4.1), comma-separated.
+        #[arg(long, value_delimiter = ',', default_values_t = [100u32, 300, 1000])]
+        budgets: Vec<u32>,
+        /// Particles per candidate to measure, comma-separated.
+        #[arg(long, value_delimiter = ',', default_values_t = [5u32, 20])]
+        particles: Vec<u32>,
     },
 }
 
@@ -491,10 +497,16 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 );
             }
         }
-        BenchCommand::Plan { min_seconds } => {
+        BenchCommand::Plan {
+            min_seconds,
+            budgets,
+            particles,
+        } => {
             use foresight_server::planning::bench::{run, Options};
             let report = run(&Options {
                 min_seconds: *min_seconds,
+                budgets: budgets.clone(),
+                particles: particles.clone(),
                 ..Options::default()
             })?;
             if json_out {
