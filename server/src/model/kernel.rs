@@ -1693,7 +1693,7 @@ mod tests {
                 })
                 .collect();
             let (din, dout) = (sizes[0], *sizes.last().unwrap());
-            for rows in [1usize, 5, 12, 13, 16, 17, 40, 70] {
+            for rows in [1usize, 5, 8, 9, 12, 13, 16, 17, 24, 25, 40, 56, 70] {
                 let x: Vec<f32> = (0..rows * din)
                     .map(|_| rng.random_range(-1.0..1.0))
                     .collect();
