@@ -43,6 +43,14 @@
 //! This is continuous position noise, the kind whose spread the probabilistic safety
 //! constraint (thesis eq. 5.18) moment-matches; the grip noise alone is a rare discrete drop.
 //!
+//! ## Loose grasp (option `wobble`, default 0)
+//!
+//! With `wobble = σ_w > 0` (metres) a held cube is not pinned exactly: after each step its
+//! centre is set to `ee' + σ_w·ε_xyz`, three more standard normals drawn per step (drawn
+//! only when enabled, after the motion noise's). The offset is fresh every step and does
+//! not accumulate (a compliant grasp that wobbles around the fingers), so the held cube's
+//! spread is the same at every step of a plan, unlike the motion noise's random walk.
+//!
 //! ## Spaces
 //!
 //! - **Observation / state** (21): `[ee_x, ee_y, ee_z, w, attached, cube_x, cube_y,
@@ -143,6 +151,9 @@ pub struct Config {
     /// Standard deviation of the end-effector's motion noise, relative to a full step
     /// (0 disables; see the module docs).
     pub motion_noise: f32,
+    /// Standard deviation (metres) of a held cube's per-step offset from the end-effector
+    /// (0 disables; see the module docs).
+    pub wobble: f32,
 }
 
 impl Default for Config {
@@ -155,6 +166,7 @@ impl Default for Config {
             box_center: [0.0, 0.0, 0.06],
             box_half: [0.1, 0.03, 0.06],
             motion_noise: 0.0,
+            wobble: 0.0,
         }
     }
 }
@@ -223,7 +235,7 @@ impl NoisyPickPlace {
 
     /// Registry constructor; options `max_steps=50`, `noise=1.0`, `noise_line=0.2`,
     /// `jitter=0`, `box_x=0`, `box_y=0`, `box_z=0.06`, `box_hx=0.1`, `box_hy=0.03`,
-    /// `box_hz=0.06`, `motion_noise=0`.
+    /// `box_hz=0.06`, `motion_noise=0`, `wobble=0`.
     pub fn from_options(mut o: Options) -> Result<Box<dyn Env>, EnvError> {
         let d = Config::default();
         let max_steps = o.take("max_steps", d.max_steps as f64);
@@ -243,6 +255,7 @@ impl NoisyPickPlace {
                 o.take("box_hz", d.box_half[2] as f64) as f32,
             ],
             motion_noise: o.take("motion_noise", d.motion_noise as f64) as f32,
+            wobble: o.take("wobble", d.wobble as f64) as f32,
         };
         o.finish("noisy_pick_place")?;
         if !(1.0..=1e9).contains(&max_steps) {
@@ -255,6 +268,9 @@ impl NoisyPickPlace {
         }
         if !(0.0..=10.0).contains(&cfg.motion_noise) {
             return Err(EnvError::Option("motion_noise must be in [0, 10]".into()));
+        }
+        if !(0.0..=0.1).contains(&cfg.wobble) {
+            return Err(EnvError::Option("wobble must be in [0, 0.1] m".into()));
         }
         if !(0.0..=0.2).contains(&cfg.jitter) {
             return Err(EnvError::Option("jitter must be in [0, 0.2]".into()));
@@ -343,6 +359,13 @@ impl Env for NoisyPickPlace {
                 *mk = self.cfg.motion_noise * e;
             }
         }
+        let mut wob = [0.0f32; 3];
+        if self.cfg.wobble > 0.0 {
+            for wk in &mut wob {
+                let e: f32 = StandardNormal.sample(&mut self.rng);
+                *wk = self.cfg.wobble * e;
+            }
+        }
         let old_ee = self.ee;
         for k in 0..3 {
             self.ee[k] = (self.ee[k] + STEP * (a[k] + m[k])).clamp(EE_LOW[k], EE_HIGH[k]);
@@ -373,9 +396,14 @@ impl Env for NoisyPickPlace {
             self.physics.step();
         }
         if self.attached {
-            // Pin the held cube exactly to the end-effector (no float drift).
-            let ee = v3(self.ee);
-            self.physics.body_mut(self.cube).set_translation(ee, true);
+            // Pin the held cube to the end-effector (no float drift), plus the loose
+            // grasp's fresh offset.
+            let c = Vector::new(
+                self.ee[0] + wob[0],
+                self.ee[1] + wob[1],
+                self.ee[2] + wob[2],
+            );
+            self.physics.body_mut(self.cube).set_translation(c, true);
         }
         self.steps += 1;
         self.observe(obs);
@@ -683,6 +711,55 @@ mod tests {
         assert_eq!(r[0].low[0], 0.05);
         assert!((r[0].high[0] - 0.15).abs() < 1e-6);
         assert_eq!(r[1].dims, vec![5, 6, 7]);
+    }
+
+    #[test]
+    fn wobble_jitters_a_held_cube_without_accumulating() {
+        // A cube held at the end-effector (set from an observation), held still and closed:
+        // its offset from the end-effector has standard deviation σ_w on each axis, fresh
+        // every step (no lag-1 correlation, unlike a random walk), and the end-effector
+        // itself does not move.
+        let sigma = 0.02f64;
+        let mut env = crate::make("noisy_pick_place:noise=0,wobble=0.02").unwrap();
+        let mut o = env.reset(1);
+        o[3] = 0.0;
+        o[4] = 1.0;
+        let ee = [o[0], o[1], o[2]];
+        o[5..8].copy_from_slice(&ee);
+        env.set_state_from_observation(&o).unwrap();
+        let ee0 = [o[0], o[1], o[2]];
+        let mut off = Vec::new();
+        for _ in 0..600 {
+            env.step_into(&[0.0, 0.0, 0.0, 1.0], &mut o);
+            assert_eq!(o[4], 1.0, "the cube stays held");
+            assert_eq!([o[0], o[1], o[2]], ee0);
+            off.push([0, 1, 2].map(|k| (o[5 + k] - o[k]) as f64));
+        }
+        for k in 0..3 {
+            let x: Vec<f64> = off.iter().map(|v| v[k]).collect();
+            let n = x.len() as f64;
+            let mean = x.iter().sum::<f64>() / n;
+            let var = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+            let lag1 = x
+                .windows(2)
+                .map(|w| (w[0] - mean) * (w[1] - mean))
+                .sum::<f64>()
+                / (n - 1.0)
+                / var;
+            assert!(mean.abs() < 0.004, "axis {k}: mean {mean}");
+            assert!(
+                (var.sqrt() - sigma).abs() < 0.003,
+                "axis {k}: sd {}",
+                var.sqrt()
+            );
+            assert!(lag1.abs() < 0.15, "axis {k}: lag-1 correlation {lag1}");
+        }
+        // Without the option the held cube sits exactly at the end-effector.
+        let mut exact = crate::make("noisy_pick_place:noise=0").unwrap();
+        exact.set_state_from_observation(&o).unwrap();
+        exact.step_into(&[0.0, 0.0, 0.0, 1.0], &mut o);
+        assert_eq!([o[5], o[6], o[7]], [o[0], o[1], o[2]]);
+        assert!(crate::make("noisy_pick_place:wobble=0.5").is_err());
     }
 
     #[test]
