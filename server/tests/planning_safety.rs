@@ -64,9 +64,37 @@
 //! Any penalty already removes almost all entries: the end-effector and a held cube move
 //! deterministically, so both costs see a planned entry in every particle and penalise it
 //! alike; the two only differ when particles spread (a cube dropped by the grip noise), and
-//! that is too rare at these settings to separate them. `explore` (ignored) reruns the table:
+//! that is too rare at these settings to separate them.
+//!
+//! A loose grasp instead (option `wobble`, σ_w = 3 cm: the held cube's centre jitters around
+//! the end-effector afresh every step, so the spread is the same at every step of a plan
+//! instead of growing with √h), grip and motion noise off, the box right under the target
+//! as above, and independent noise per candidate (`INDEP=1`:
+//! `GroundTruthModel::with_independent_noise`, as a learned ensemble's particles, so that a
+//! candidate whose four particles happened to miss the box looks safe to the penalty),
+//! P = 4, δ = 0.05, 60 episodes (`ENV=noisy_pick_place:noise=0,wobble=0.03,box_y=0.25,
+//! box_z=0.07,box_hy=0.1,box_hz=0.07`; entries / steps inside / return):
+//!
+//! | w_C | penalty | probabilistic |
+//! | --- | --- | --- |
+//! | 0.1 | 41 / 45 / −18.71 | 15 / 18 / −18.82 |
+//! | 0.2 | 25 / 28 / −18.68 | 8 / 9 / −19.02 |
+//! | 0.3 | | 3 / 3 / −19.01 |
+//! | 0.5 | 7 / 8 / −18.84 | |
+//! | 1 | 4 / 4 / −19.15 | |
+//!
+//! At equal w_C the probabilistic cost enters 2.7–3× less, but the penalty with a larger
+//! weight gets there too: at −18.84 the penalty (w_C = 0.5) enters 7 times against the
+//! probabilistic cost's 15 at −18.82, and at ≈ −19.0 the two are at 3 and ≈ 5. The two
+//! lie on one return-vs-entries curve within the noise of these counts (σ_w = 2 cm and
+//! common noise gave the same picture). With exact samples, the penalty is an unbiased
+//! estimate of the expected entries, and a cost that trades return for distance to the box
+//! reaches a given entry rate at a given distance, whichever estimate drives it.
+//!
+//! `explore` (ignored) reruns the tables:
 //! `N=20 W=0.1,0.3 ENV=noisy_pick_place:noise=1.5 cargo test --release -p foresight-server
-//! --no-default-features --test planning_safety -- --ignored --nocapture`.
+//! --no-default-features --test planning_safety -- --ignored --nocapture` (also `P`, `D`
+//! for δ, `H`, `MODES=penalty,prob`, `INDEP=1`, `V=1` for per-episode lines).
 
 #[path = "planning_util.rs"]
 mod util;
@@ -90,24 +118,29 @@ struct Outcome {
 }
 
 fn run(mode: SafetyMode, weight: f32, delta: f32, particles: usize, seeds: u64) -> Outcome {
-    let mut s = spec(&env_name(), PlannerKind::Icem, 100, 1.0);
+    let name = env_name();
+    let env = name.as_str();
+    let mut s = spec(env, PlannerKind::Icem, 100, 1.0);
     s.planner.horizon = env_or("H", 15);
     s.cost.env_safety_regions = true;
     s.cost.safety_weight = weight;
     s.cost.safety_delta = delta;
     let mut planner = Planner::new(&s).unwrap();
     planner.set_safety_mode(mode);
-    let model = GroundTruthModel::new(foresight_envs::make(&env_name()).unwrap())
+    let mut model = GroundTruthModel::new(foresight_envs::make(env).unwrap())
         .unwrap()
         .with_particles(particles);
+    if std::env::var("INDEP").is_ok() {
+        model = model.with_independent_noise();
+    }
     let eps: Vec<Episode> = (0..seeds)
         .into_par_iter()
         .map(|seed| {
-            let mut real = foresight_envs::make(&env_name()).unwrap();
+            let mut real = foresight_envs::make(env).unwrap();
             run_episode(&planner, &model, real.as_mut(), 500 + seed, 50)
         })
         .collect();
-    let regions = foresight_envs::make(&env_name()).unwrap().safety_regions();
+    let regions = foresight_envs::make(env).unwrap().safety_regions();
     let inside = |o: &Vec<f32>| regions.iter().any(|r| r.contains(o));
     let mut entries = 0;
     for e in &eps {

@@ -7,7 +7,14 @@
 //! and `p` only. All candidates of a planning step therefore see the same `P` noise
 //! realisations (common random numbers): their costs are compared on equal terms, a kept
 //! elite's cost stays valid across iterations, and the result does not depend on which
-//! worker thread ran which candidate.
+//! worker thread ran which candidate. [`GroundTruthModel::with_independent_noise`] keys the
+//! seed by the candidate's actions as well (a hash of their bits), so that every candidate
+//! gets its own realisations, as the particles of a learned ensemble do (TS1 draws its
+//! noise per particle): a sample-based cost then meets the same "lucky candidate"
+//! selection effect as with a learned model (a candidate whose few particles happened to
+//! miss a risk is preferred). A candidate's result still depends only on its actions and
+//! the seed (not on its batch position or the worker threads), as [`RolloutRequest`]
+//! requires.
 //!
 //! **Uncertainty.** The simulator has no epistemic uncertainty (`epistemic = 0`). Its
 //! aleatoric measure 𝔄_h is the spread of the particles: the sum over observation coordinates
@@ -33,6 +40,7 @@ pub struct GroundTruthModel {
     /// that nothing (step counter, noise RNG) leaks from one rollout batch to the next.
     canonical: Snapshot,
     particles: usize,
+    independent_noise: bool,
     pool: Mutex<Vec<Box<dyn Env>>>,
 }
 
@@ -59,6 +67,7 @@ impl GroundTruthModel {
             prototype,
             canonical,
             particles: 1,
+            independent_noise: false,
             pool: Mutex::new(Vec::new()),
         })
     }
@@ -66,6 +75,13 @@ impl GroundTruthModel {
     /// Uses `particles ≥ 1` independent noisy copies per candidate (see the module docs).
     pub fn with_particles(mut self, particles: usize) -> Self {
         self.particles = particles.max(1);
+        self
+    }
+
+    /// Gives every candidate its own noise realisations instead of common random numbers
+    /// (see the module docs).
+    pub fn with_independent_noise(mut self) -> Self {
+        self.independent_noise = true;
         self
     }
 
@@ -96,6 +112,15 @@ pub(crate) fn particle_seed(seed: u64, p: usize) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
+}
+
+/// A 64-bit key of an action sequence ([`particle_seed`] chained over the bits of its
+/// values), for noise that is independent per candidate yet a function of the candidate
+/// only.
+fn actions_key(actions: &[f32]) -> u64 {
+    actions.iter().fold(0x6163_7469_6f6e_7300, |h, &x| {
+        particle_seed(h, x.to_bits() as usize)
+    })
 }
 
 impl RolloutModel for GroundTruthModel {
@@ -142,7 +167,12 @@ impl RolloutModel for GroundTruthModel {
                         for k in 0..p {
                             env.restore(&start)
                                 .map_err(|e| PlanError::Model(e.to_string()))?;
-                            env.reseed_noise(particle_seed(req.seed, k));
+                            let seed = if self.independent_noise {
+                                particle_seed(req.seed ^ actions_key(u_seq), k)
+                            } else {
+                                particle_seed(req.seed, k)
+                            };
+                            env.reseed_noise(seed);
                             let tr = &mut states[(c * p + k) * traj..(c * p + k + 1) * traj];
                             tr[..d].copy_from_slice(req.obs);
                             for (step, u) in u_seq.chunks(a).enumerate() {
@@ -175,5 +205,86 @@ impl RolloutModel for GroundTruthModel {
                 res
             })?;
         Ok(!aborted.load(std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Particle trajectories of `actions` (candidates back to back, horizon `h`).
+    fn states(model: &GroundTruthModel, obs: &[f32], actions: &[f32], h: usize) -> Vec<f32> {
+        let (d, a, p) = (model.obs_dim(), model.act_dim(), model.particles());
+        let n = actions.len() / (h * a);
+        let mut st = vec![0.0; n * p * (h + 1) * d];
+        let (mut alea, mut epi) = (vec![0.0; n * h], vec![0.0; n * h]);
+        let req = RolloutRequest {
+            obs,
+            actions,
+            candidates: n,
+            horizon: h,
+            seed: 77,
+            abort_at: None,
+        };
+        let mut out = RolloutOutput {
+            states: &mut st,
+            rewards: None,
+            aleatoric: &mut alea,
+            epistemic: &mut epi,
+        };
+        assert!(model.rollout(&req, &mut out).unwrap());
+        st
+    }
+
+    /// Common random numbers: a candidate whose actions differ by 1e-4 sees the same noise
+    /// (its trajectories move by ~1e-5). Independent noise: it sees other realisations
+    /// (trajectories move by the noise scale), while equal actions still give equal bits,
+    /// wherever the candidate sits in the batch.
+    #[test]
+    fn independent_noise_is_per_candidate_and_a_function_of_the_actions() {
+        let name = "noisy_pick_place:noise=0,motion_noise=0.5";
+        let obs = foresight_envs::make(name).unwrap().reset(0);
+        let (h, a, p) = (5, 4, 3);
+        let base = vec![0.0f32; h * a];
+        let mut nudged = base.clone();
+        nudged[0] = 1e-4;
+        let batch: Vec<f32> = [base.clone(), base.clone(), nudged.clone()].concat();
+        let traj = p * (h + 1) * obs.len();
+        let max_diff = |x: &[f32], y: &[f32]| {
+            x.iter()
+                .zip(y)
+                .map(|(u, v)| (u - v).abs())
+                .fold(0.0f32, f32::max)
+        };
+        for independent in [false, true] {
+            let mut model = GroundTruthModel::new(foresight_envs::make(name).unwrap())
+                .unwrap()
+                .with_particles(p);
+            if independent {
+                model = model.with_independent_noise();
+            }
+            let s = states(&model, &obs, &batch, h);
+            let (c0, c1, c2) = (&s[..traj], &s[traj..2 * traj], &s[2 * traj..]);
+            assert_eq!(c0, c1, "equal actions, equal trajectories");
+            let spread = max_diff(&c0[..traj / p], &c0[traj / p..2 * traj / p]);
+            assert!(
+                spread > 5e-3,
+                "particles of one candidate differ ({spread})"
+            );
+            let d = max_diff(c0, c2);
+            if independent {
+                assert!(
+                    d > 5e-3,
+                    "independent noise: nudged candidate moved only {d}"
+                );
+            } else {
+                assert!(d < 1e-4, "common noise: nudged candidate moved {d}");
+            }
+            // Batch position does not matter.
+            let swapped: Vec<f32> = [nudged.clone(), base.clone()].concat();
+            let s2 = states(&model, &obs, &swapped, h);
+            assert_eq!(&s2[traj..], c0);
+            assert_eq!(&s2[..traj], c2);
+        }
     }
 }

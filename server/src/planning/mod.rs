@@ -21,7 +21,8 @@
 //! **Ground-truth particles.** [`GroundTruthModel`] uses one particle per candidate unless
 //! [`GroundTruthModel::with_particles`] asks for more; for noisy environments each particle
 //! is an independent noisy copy (noise RNG reseeded from the step's rollout seed and the
-//! particle index, the same for every candidate: common random numbers), and the aleatoric
+//! particle index, the same for every candidate: common random numbers; or also from the
+//! candidate's actions with [`GroundTruthModel::with_independent_noise`]), and the aleatoric
 //! measure 𝔄_h is the particle spread (sum over coordinates of the particle variance), the
 //! epistemic one 0. See [`ground_truth`].
 //!
