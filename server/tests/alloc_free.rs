@@ -1,0 +1,189 @@
+//! The planner's inner loop does not allocate: once a rollout workspace has grown to a
+//! request, an ensemble rollout (TS1 and TS∞ with the PETSUS mean path, on two rayon
+//! threads) on the packed AVX-512 kernel makes no heap allocation at all, and a whole iCEM
+//! planning step on the learned ensemble, in a running episode, allocates at most 4 times
+//! (measured: 2), at budget 100 as at 1000.
+//!
+//! The sgemm fallback (CPUs without AVX-512, layers wider than 512) is the exception this
+//! test pins down: `matrixmultiply` allocates its packing buffer once per product (one
+//! per layer, member, task and step), and nothing else in the rollout does.
+//!
+//! A counting global allocator sees every thread's allocations, so this binary holds a
+//! single test (no other test may run concurrently in the process).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::ops::ControlFlow;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use foresight_proto::{
+    AgentSpec, CostSpec, CostTerm, DeclarativeCost, EnsembleSpec, PlannerKind, Propagation,
+    TaskCost,
+};
+use foresight_server::model::{Ensemble, RolloutRequest, RolloutWorkspace};
+use foresight_server::planning::{EnsembleModel, EpisodeMemory, PlanInput, Planner};
+
+struct Counting;
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations_in(f: impl FnOnce()) -> usize {
+    let before = ALLOCS.load(Ordering::SeqCst);
+    f();
+    ALLOCS.load(Ordering::SeqCst) - before
+}
+
+#[test]
+fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let (od, ad, h) = (18usize, 6usize, 30usize);
+        let avx512 = {
+            #[cfg(target_arch = "x86_64")]
+            {
+                is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                false
+            }
+        };
+        // 200 wide: the packed AVX-512 kernel where the CPU has it; 520 wide: sgemm.
+        for width in [200u32, 520] {
+            let packed = avx512 && width <= 512;
+            let spec = EnsembleSpec {
+                members: 5,
+                hidden_layers: 2,
+                hidden_width: width,
+                particles: 5,
+                ..Default::default()
+            };
+            let ens = Ensemble::new(&spec, od, ad, 3).unwrap();
+            let mut ws = RolloutWorkspace::default();
+            let obs = vec![0.1f32; od];
+            for (prop, n_seq) in [(Propagation::Ts1, 43), (Propagation::TsInf, 37)] {
+                let actions: Vec<f32> = (0..n_seq * h * ad)
+                    .map(|i| ((i % 13) as f32 / 6.5 - 1.0) * 0.7)
+                    .collect();
+                let req = |seed: u64| RolloutRequest {
+                    start_obs: &obs,
+                    actions: &actions,
+                    n_seq,
+                    horizon: h,
+                    particles: 5,
+                    propagation: prop,
+                    uncertainty: true,
+                    seed,
+                };
+                let visited = AtomicUsize::new(0);
+                let on_step = |_: &foresight_server::model::RolloutStep<'_>| {
+                    visited.fetch_add(1, Ordering::Relaxed);
+                    ControlFlow::Continue(())
+                };
+                // Warm-up: the workspace grows to the request.
+                assert!(ens.rollout_until(&req(1), &mut ws, on_step).unwrap());
+                let n = allocations_in(|| {
+                    for seed in 2..5 {
+                        assert!(ens.rollout_until(&req(seed), &mut ws, on_step).unwrap());
+                    }
+                });
+                assert!(visited.load(Ordering::Relaxed) >= 4 * h);
+                // sgemm: at most one packing buffer per product (3 rollouts × h steps × 5
+                // members × ≤ 2 tasks × 3 layers).
+                let bound = if packed { 0 } else { 3 * h * 5 * 2 * 3 };
+                assert!(
+                    n <= bound,
+                    "width {width}, {prop:?}: {n} allocations in 3 rollouts (bound {bound})"
+                );
+            }
+        }
+
+        // A whole planning step (iCEM, learned ensemble, RAZER uncertainty on), steps 3..
+        // of an episode, at budgets 100 and 1000 (40 vs 270 samples per iteration).
+        let espec = EnsembleSpec {
+            members: 5,
+            hidden_layers: 2,
+            hidden_width: 64,
+            particles: 5,
+            ..Default::default()
+        };
+        let ens = Arc::new(Ensemble::new(&espec, 18, 6, 5).unwrap());
+        let model = EnsembleModel::new(ens, &espec);
+        let mut per_step = Vec::new();
+        for budget in [100u32, 1000] {
+            let mut spec = AgentSpec::for_env("alloc", "none");
+            spec.env = None;
+            spec.obs_dim = 18;
+            spec.act_dim = 6;
+            spec.action_low = vec![-1.0; 6];
+            spec.action_high = vec![1.0; 6];
+            spec.planner.kind = PlannerKind::Icem;
+            spec.planner.budget = budget;
+            spec.planner.horizon = 20;
+            spec.cost = CostSpec {
+                task: TaskCost::Declarative(DeclarativeCost {
+                    terms: vec![
+                        CostTerm::Linear {
+                            dim: 0,
+                            weight: -1.0,
+                        },
+                        CostTerm::Action { weight: 0.1 },
+                    ],
+                    terminal_weight: 1.0,
+                }),
+                aleatoric_weight: 0.1,
+                ..Default::default()
+            };
+            let planner = Planner::new(&spec).unwrap();
+            let mut mem = EpisodeMemory::default();
+            let obs = vec![0.1f32; 18];
+            let step = |seed: u64, mem: &mut EpisodeMemory| {
+                let input = PlanInput {
+                    observation: &obs,
+                    goal: None,
+                    deadline: None,
+                    seed,
+                };
+                planner.plan(&model, &input, mem).unwrap();
+            };
+            for seed in 0..3 {
+                step(seed, &mut mem);
+            }
+            let n = allocations_in(|| {
+                for seed in 3..8 {
+                    step(seed, &mut mem);
+                }
+            });
+            per_step.push(n / 5);
+        }
+        println!("allocations per planning step at budgets 100, 1000: {per_step:?}");
+        if avx512 {
+            // Measured: 2 per step at either budget.
+            assert!(
+                per_step.iter().all(|&n| n <= 4),
+                "a planning step allocates {per_step:?} times"
+            );
+        }
+    });
+}
