@@ -91,6 +91,18 @@
 //! estimate of the expected entries, and a cost that trades return for distance to the box
 //! reaches a given entry rate at a given distance, whichever estimate drives it.
 //!
+//! The tall wall with the loose grasp (`noise=0,wobble=0.03,box_z=0.15,box_hz=0.15`, the
+//! risk concentrated at the crossing, `INDEP=1`, 30 episodes): penalty 43 / −17.53 (w_C =
+//! 0), 13 / −14.58 (0.3), 5 / −15.38 (1), 2 / −16.13 (3); probabilistic 7 / −14.78 (0.3),
+//! 5 / −16.35 (1) — again one curve (≈ 11 penalty entries expected at −14.78).
+//!
+//! This matches what the two costs are: a fixed weight on the expected entries is the
+//! Lagrangian of "fewest entries for a given return", so with a good estimate of the
+//! expected entries (exact simulator samples) the penalty traces the best return-vs-entries
+//! curve, while a per-step chance constraint spends return where the noise is large.
+//! Eq. 5.22 can only win where the particle estimate is poor (the thesis' learned models
+//! with erroneous, heavy-tailed predictions).
+//!
 //! `explore` (ignored) reruns the tables:
 //! `N=20 W=0.1,0.3 ENV=noisy_pick_place:noise=1.5 cargo test --release -p foresight-server
 //! --no-default-features --test planning_safety -- --ignored --nocapture` (also `P`, `D`
