@@ -188,6 +188,19 @@ impl Clone for NoisyPickPlace {
     }
 }
 
+/// Three independent `N(0, σ²)` draws; zeros without drawing when `σ = 0`, so that a
+/// disabled noise leaves the random stream unchanged.
+fn normals3(rng: &mut ChaCha8Rng, sigma: f32) -> [f32; 3] {
+    if sigma > 0.0 {
+        std::array::from_fn(|_| {
+            let e: f32 = StandardNormal.sample(rng);
+            sigma * e
+        })
+    } else {
+        [0.0; 3]
+    }
+}
+
 fn v3(a: [f32; 3]) -> Vector {
     Vector::new(a[0], a[1], a[2])
 }
@@ -351,21 +364,8 @@ impl Env for NoisyPickPlace {
         if self.cfg.noise > 0.0 && self.ee[1] < self.cfg.noise_line {
             g += self.cfg.noise * eps;
         }
-        let mut m = [0.0f32; 3];
-        if self.cfg.motion_noise > 0.0 {
-            // Drawn only when enabled, so the default random stream is unchanged.
-            for mk in &mut m {
-                let e: f32 = StandardNormal.sample(&mut self.rng);
-                *mk = self.cfg.motion_noise * e;
-            }
-        }
-        let mut wob = [0.0f32; 3];
-        if self.cfg.wobble > 0.0 {
-            for wk in &mut wob {
-                let e: f32 = StandardNormal.sample(&mut self.rng);
-                *wk = self.cfg.wobble * e;
-            }
-        }
+        let m = normals3(&mut self.rng, self.cfg.motion_noise);
+        let wob = normals3(&mut self.rng, self.cfg.wobble);
         let old_ee = self.ee;
         for k in 0..3 {
             self.ee[k] = (self.ee[k] + STEP * (a[k] + m[k])).clamp(EE_LOW[k], EE_HIGH[k]);
@@ -724,10 +724,9 @@ mod tests {
         let mut o = env.reset(1);
         o[3] = 0.0;
         o[4] = 1.0;
-        let ee = [o[0], o[1], o[2]];
-        o[5..8].copy_from_slice(&ee);
-        env.set_state_from_observation(&o).unwrap();
         let ee0 = [o[0], o[1], o[2]];
+        o[5..8].copy_from_slice(&ee0);
+        env.set_state_from_observation(&o).unwrap();
         let mut off = Vec::new();
         for _ in 0..600 {
             env.step_into(&[0.0, 0.0, 0.0, 1.0], &mut o);
