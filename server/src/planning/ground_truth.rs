@@ -164,15 +164,15 @@ impl RolloutModel for GroundTruthModel {
                                 return Ok(());
                             }
                         }
+                        let key = if self.independent_noise {
+                            req.seed ^ actions_key(u_seq)
+                        } else {
+                            req.seed
+                        };
                         for k in 0..p {
                             env.restore(&start)
                                 .map_err(|e| PlanError::Model(e.to_string()))?;
-                            let seed = if self.independent_noise {
-                                particle_seed(req.seed ^ actions_key(u_seq), k)
-                            } else {
-                                particle_seed(req.seed, k)
-                            };
-                            env.reseed_noise(seed);
+                            env.reseed_noise(particle_seed(key, k));
                             let tr = &mut states[(c * p + k) * traj..(c * p + k + 1) * traj];
                             tr[..d].copy_from_slice(req.obs);
                             for (step, u) in u_seq.chunks(a).enumerate() {
