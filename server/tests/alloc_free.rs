@@ -16,11 +16,9 @@ use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use foresight_proto::{
-    AgentSpec, CostSpec, CostTerm, DeclarativeCost, EnsembleSpec, PlannerKind, Propagation,
-    TaskCost,
-};
+use foresight_proto::{EnsembleSpec, Propagation};
 use foresight_server::model::{Ensemble, RolloutRequest, RolloutWorkspace};
+use foresight_server::planning::bench::agent_spec;
 use foresight_server::planning::{EnsembleModel, EpisodeMemory, PlanInput, Planner};
 
 struct Counting;
@@ -132,29 +130,10 @@ fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
         let model = EnsembleModel::new(ens, &espec);
         let mut per_step = Vec::new();
         for budget in [100u32, 1000] {
-            let mut spec = AgentSpec::for_env("alloc", "none");
-            spec.env = None;
-            spec.obs_dim = 18;
-            spec.act_dim = 6;
-            spec.action_low = vec![-1.0; 6];
-            spec.action_high = vec![1.0; 6];
-            spec.planner.kind = PlannerKind::Icem;
-            spec.planner.budget = budget;
-            spec.planner.horizon = 20;
-            spec.cost = CostSpec {
-                task: TaskCost::Declarative(DeclarativeCost {
-                    terms: vec![
-                        CostTerm::Linear {
-                            dim: 0,
-                            weight: -1.0,
-                        },
-                        CostTerm::Action { weight: 0.1 },
-                    ],
-                    terminal_weight: 1.0,
-                }),
-                aleatoric_weight: 0.1,
-                ..Default::default()
-            };
+            // The bench's agent (HalfCheetah-like declarative cost), with RAZER's
+            // aleatoric term so the mean path runs.
+            let mut spec = agent_spec(18, 6, budget, 20);
+            spec.cost.aleatoric_weight = 0.1;
             let planner = Planner::new(&spec).unwrap();
             let mut mem = EpisodeMemory::default();
             let obs = vec![0.1f32; 18];

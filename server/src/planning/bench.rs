@@ -198,6 +198,36 @@ pub fn sgemm_peak(min_seconds: f64) -> f64 {
     peak.gflops()
 }
 
+/// The agent [`run`] plans with: iCEM at `budget` and `horizon` on a model without an
+/// environment (`obs_dim`, `act_dim`, actions in [−1, 1]), β = 0.25, and a declarative
+/// HalfCheetah-like cost (reward coordinate 0, action penalty 0.1).
+pub fn agent_spec(obs_dim: usize, act_dim: usize, budget: u32, horizon: u32) -> AgentSpec {
+    let mut spec = AgentSpec::for_env("bench", "none");
+    spec.env = None;
+    spec.obs_dim = obs_dim as u32;
+    spec.act_dim = act_dim as u32;
+    spec.action_low = vec![-1.0; act_dim];
+    spec.action_high = vec![1.0; act_dim];
+    spec.planner.kind = PlannerKind::Icem;
+    spec.planner.budget = budget;
+    spec.planner.horizon = horizon;
+    spec.planner.beta = 0.25;
+    spec.cost = CostSpec {
+        task: TaskCost::Declarative(DeclarativeCost {
+            terms: vec![
+                CostTerm::Linear {
+                    dim: 0,
+                    weight: -1.0,
+                },
+                CostTerm::Action { weight: 0.1 },
+            ],
+            terminal_weight: 1.0,
+        }),
+        ..Default::default()
+    };
+    spec
+}
+
 /// Runs the benchmark on a pool of as many threads as the global rayon pool has. Planning
 /// steps are started on a pool worker, as the daemon starts them on its compute pool, so
 /// that the planner's parallel loops fork and join inside the pool.
@@ -234,29 +264,7 @@ fn run_in_pool(opts: &Options) -> Result<Report, PlanError> {
         let macs = ens.macs_per_row() as f64;
         let model = EnsembleModel::new(Arc::new(ens), &espec);
         for &budget in &opts.budgets {
-            let mut spec = AgentSpec::for_env("bench", "none");
-            spec.env = None;
-            spec.obs_dim = opts.obs_dim as u32;
-            spec.act_dim = opts.act_dim as u32;
-            spec.action_low = vec![-1.0; opts.act_dim];
-            spec.action_high = vec![1.0; opts.act_dim];
-            spec.planner.kind = PlannerKind::Icem;
-            spec.planner.budget = budget;
-            spec.planner.horizon = opts.horizon;
-            spec.planner.beta = 0.25;
-            spec.cost = CostSpec {
-                task: TaskCost::Declarative(DeclarativeCost {
-                    terms: vec![
-                        CostTerm::Linear {
-                            dim: 0,
-                            weight: -1.0,
-                        },
-                        CostTerm::Action { weight: 0.1 },
-                    ],
-                    terminal_weight: 1.0,
-                }),
-                ..Default::default()
-            };
+            let spec = agent_spec(opts.obs_dim, opts.act_dim, budget, opts.horizon);
             let planner = Planner::new(&spec)?;
             let obs = vec![0.1f32; opts.obs_dim];
             let mut mem = EpisodeMemory::default();
