@@ -201,6 +201,7 @@ pub fn run(opts: &BenchOptions) -> Report {
             packed,
             &counts,
             &mut ws,
+            None,
             |_, r0, inp| inp.copy_from_slice(&x[r0 * ind..r0 * ind + inp.len()]),
             |_, _, _| {},
         )

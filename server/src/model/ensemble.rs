@@ -245,13 +245,20 @@ pub struct Ensemble {
     pub(crate) version: u64,
 }
 
-/// Per-output decoding constants shared by prediction, rollout and training.
+/// Per-output decoding constants shared by prediction, rollout and training: a network's
+/// raw output row `[μ_n (dim), raw log-variance (dim)]` becomes `[mean delta, variance]`
+/// in data units (obtained from [`Ensemble`]; passed to [`crate::model::kernel::run_batched`]).
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct Decode<'a> {
+pub struct Decode<'a> {
+    /// Target dimension (observation delta, plus the reward when predicted).
     pub dim: usize,
+    /// Soft lower bound of the log-variance.
     pub lo: f32,
+    /// Soft upper bound of the log-variance.
     pub hi: f32,
+    /// Target normaliser mean, `dim` values.
     pub target_mean: &'a [f32],
+    /// Target normaliser standard deviation, `dim` values.
     pub target_std: &'a [f32],
 }
 
@@ -261,6 +268,22 @@ impl Decode<'_> {
     pub fn clamp_logvar(&self, raw: f32) -> f32 {
         let a = self.hi - softplus(self.hi - raw);
         self.lo + softplus(a - self.lo)
+    }
+
+    /// `(e^lo, e^hi)`, the constants of [`Decode::variance_n`].
+    #[inline(always)]
+    pub fn variance_bounds(&self) -> (f32, f32) {
+        (exp_approx(self.lo), exp_approx(self.hi))
+    }
+
+    /// `exp(clamp_logvar(raw))` in closed form, with `(elo, ehi)` from
+    /// [`Decode::variance_bounds`]: since `exp(softplus(z)) = 1 + eᶻ`,
+    /// `exp(lo + softplus(hi − softplus(hi − raw) − lo)) = e^lo + e^hi / (1 + e^(hi − raw))`:
+    /// one exponential and one division instead of three exponentials and two logarithms.
+    /// Equal to the soft-clamped variance up to rounding (relative error ≈ 1e-6).
+    #[inline(always)]
+    pub fn variance_n(&self, raw: f32, elo: f32, ehi: f32) -> f32 {
+        elo + ehi / (1.0 + exp_approx(self.hi - raw))
     }
 
     /// Replaces a raw output row `[μ_n (dim), raw lv (dim)]` by `[delta mean, variance]`
@@ -274,6 +297,7 @@ impl Decode<'_> {
         // Fixed-width blocks (padded at the end) so the transcendental part always runs in
         // vector registers, also for the last `dim mod 16` values.
         const W: usize = 16;
+        let (elo, ehi) = self.variance_bounds();
         for (l, s) in lv.chunks_mut(W).zip(self.target_std.chunks(W)) {
             let n = l.len();
             let mut v = [0.0f32; W];
@@ -283,9 +307,35 @@ impl Decode<'_> {
                 *a = b * b;
             }
             for (x, &q) in v.iter_mut().zip(&s2) {
-                *x = exp_approx(self.clamp_logvar(*x)) * q;
+                *x = self.variance_n(*x, elo, ehi) * q;
             }
             l.copy_from_slice(&v[..n]);
+        }
+    }
+
+    /// [`Decode::decode_in_place`] on a feature-major block: `y[f·lanes + r]` is output
+    /// `f` of row `r`, for `2·dim` outputs. Same arithmetic per value (bit-identical), on
+    /// contiguous lanes; `#[inline(always)]` so that it is compiled with the caller's
+    /// target features (the packed kernel's last layer).
+    #[inline(always)]
+    pub fn decode_lanes(&self, y: &mut [f32], lanes: usize) {
+        let dim = self.dim;
+        let (mu, lv) = y[..2 * dim * lanes].split_at_mut(dim * lanes);
+        for ((m, &s), &t) in mu
+            .chunks_exact_mut(lanes)
+            .zip(self.target_std)
+            .zip(self.target_mean)
+        {
+            for v in m {
+                *v = *v * s + t;
+            }
+        }
+        let (elo, ehi) = self.variance_bounds();
+        for (l, &s) in lv.chunks_exact_mut(lanes).zip(self.target_std) {
+            let q = s * s;
+            for v in l {
+                *v = self.variance_n(*v, elo, ehi) * q;
+            }
         }
     }
 
@@ -338,6 +388,7 @@ impl Decode<'_> {
             *q = s * s;
         }
         let mut buf = [0.0f32; B];
+        let (elo, ehi) = self.variance_bounds();
         for group in rows.chunks_mut(per * 2 * dim) {
             for (r, row) in group.chunks_exact_mut(2 * dim).enumerate() {
                 let (mu, lv) = row.split_at_mut(dim);
@@ -347,7 +398,7 @@ impl Decode<'_> {
                 buf[r * dim..(r + 1) * dim].copy_from_slice(lv);
             }
             for (x, &q) in buf.iter_mut().zip(&s2) {
-                *x = exp_approx(self.clamp_logvar(*x)) * q;
+                *x = self.variance_n(*x, elo, ehi) * q;
             }
             for (r, row) in group.chunks_exact_mut(2 * dim).enumerate() {
                 row[dim..].copy_from_slice(&buf[r * dim..(r + 1) * dim]);
@@ -537,6 +588,7 @@ impl Ensemble {
             self.packed(),
             &counts[..e],
             ws,
+            Some(&dec),
             |_, r0, inp| {
                 for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
                     let r = r0 + j;
@@ -547,7 +599,7 @@ impl Ensemble {
                     );
                 }
             },
-            |_, _, o| dec.decode_rows(o),
+            |_, _, _| {},
         );
         out.members = e;
         out.rows = n;
@@ -799,6 +851,7 @@ impl Ensemble {
             None,
             &counts,
             ws,
+            None,
             |_, r0, inp| {
                 for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
                     let r = idx[r0 + j];

@@ -15,6 +15,8 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
+use super::ensemble::Decode;
+
 /// Largest number of rows of one member pushed through the network in one call (one
 /// sgemm per layer): bigger calls amortise the packing of the weights over more rows, but
 /// the two hidden-activation buffers of a call must stay in L2.
@@ -945,16 +947,27 @@ impl PackedNets {
     /// row-major `out`. Rows go through all layers in blocks of [`RB`], held feature-major
     /// (`h[f·RB + r]`) in two stack buffers, so that one layer's output is the next one's
     /// input without any transposition; only the block's input and output are transposed.
-    /// Results depend only on each row's input (not on `rows` or the block).
-    fn forward(&self, net: &Mlp, k: usize, rows: usize, x: &[f32], out: &mut [f32]) {
+    /// Results depend only on each row's input (not on `rows` or the block). With `dec`,
+    /// the block's output is decoded while still feature-major ([`Decode::decode_lanes`],
+    /// the same values as [`Decode::decode_rows`] on the row-major output).
+    fn forward(
+        &self,
+        net: &Mlp,
+        k: usize,
+        rows: usize,
+        x: &[f32],
+        out: &mut [f32],
+        dec: Option<&Decode<'_>>,
+    ) {
         let (din, dout) = (net.in_dim(), net.out_dim());
         assert!(x.len() >= rows * din && out.len() >= rows * dout);
+        assert!(dec.is_none_or(|d| 2 * d.dim == dout && d.target_std.len() >= d.dim));
         #[cfg(target_arch = "x86_64")]
         {
             assert!(self.ready && has_avx512_fma());
             // SAFETY: the CPU supports the features; `pack` checked every width against
             // the buffers and the asserts above bound the row-major accesses.
-            unsafe { self.forward_avx512(net, k, rows, x, out) }
+            unsafe { self.forward_avx512(net, k, rows, x, out, dec) }
         }
         #[cfg(not(target_arch = "x86_64"))]
         unreachable!("PackedNets is only used on x86_64")
@@ -962,7 +975,15 @@ impl PackedNets {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,fma")]
-    unsafe fn forward_avx512(&self, net: &Mlp, k: usize, rows: usize, x: &[f32], out: &mut [f32]) {
+    unsafe fn forward_avx512(
+        &self,
+        net: &Mlp,
+        k: usize,
+        rows: usize,
+        x: &[f32],
+        out: &mut [f32],
+        dec: Option<&Decode<'_>>,
+    ) {
         let (din, dout) = (net.in_dim(), net.out_dim());
         let n = net.layers.len();
         let mut bufs = std::mem::MaybeUninit::<[[f32; RB * MAX_WIDTH]; 2]>::uninit();
@@ -1004,6 +1025,10 @@ impl PackedNets {
                 src = 1 - src;
             }
             let yt = buf(src);
+            if let Some(d) = dec {
+                // Inlined here, so the lane loops are compiled for AVX-512 too.
+                d.decode_lanes(std::slice::from_raw_parts_mut(yt, dout * RB), RB);
+            }
             for r in 0..nr {
                 let row = out.get_unchecked_mut((r0 + r) * dout..(r0 + r + 1) * dout);
                 for (c, v) in row.iter_mut().enumerate() {
@@ -1327,6 +1352,7 @@ pub fn task_count(total: usize, threads: usize) -> usize {
 /// packed, else sgemm through the scratch buffers `a`, `b`.
 #[allow(clippy::too_many_arguments)]
 #[inline]
+#[allow(clippy::too_many_arguments)]
 fn forward_rows(
     members: &[Mlp],
     packed: Option<&PackedNets>,
@@ -1336,10 +1362,16 @@ fn forward_rows(
     a: &mut [f32],
     b: &mut [f32],
     o: &mut [f32],
+    dec: Option<&Decode<'_>>,
 ) {
     match packed {
-        Some(pk) => pk.forward(&members[k], k, rows, inp, o),
-        None => members[k].forward(rows, inp, a, b, o),
+        Some(pk) => pk.forward(&members[k], k, rows, inp, o, dec),
+        None => {
+            members[k].forward(rows, inp, a, b, o);
+            if let Some(d) = dec {
+                d.decode_rows(&mut o[..rows * members[k].out_dim()]);
+            }
+        }
     }
 }
 
@@ -1373,13 +1405,16 @@ fn batch_shape(
 /// pushed through member `k` (the packed kernel with `packed`, which must be
 /// `members` packed, e.g. [`Members::packed`]; sgemm without), and `post(k, row0, out)`
 /// may transform the output rows in place. Afterwards [`BatchWorkspace::output`] holds the
-/// outputs. The result of a row depends only on its inputs (not on the thread count or the
-/// split). Call [`BatchWorkspace::reserve`] first; does not allocate.
+/// outputs. With `dec`, every output row is decoded ([`Decode::decode_rows`]: data-unit
+/// mean delta and variance) before `post` sees it; on the packed kernel this is fused into
+/// the last layer. The result of a row depends only on its inputs (not on the thread count
+/// or the split). Call [`BatchWorkspace::reserve`] first; does not allocate.
 pub fn run_batched<G, P>(
     members: &[Mlp],
     packed: Option<&PackedNets>,
     counts: &[usize],
     ws: &mut BatchWorkspace,
+    dec: Option<&Decode<'_>>,
     gather: G,
     post: P,
 ) where
@@ -1438,7 +1473,7 @@ pub fn run_batched<G, P>(
                     )
                 };
                 gather(k, r0, inp);
-                forward_rows(members, packed, k, rows, inp, a, b, o);
+                forward_rows(members, packed, k, rows, inp, a, b, o, dec);
                 post(k, r0, o);
                 r0 += rows;
             }
@@ -1455,13 +1490,14 @@ pub fn run_batched<G, P>(
 /// grain (e.g. a rollout task that owns a set of sequences for the whole horizon):
 /// member `k`'s `counts[k]` rows go through the network in calls of at most
 /// [`ROW_CHUNK`] rows, each call's input filled by `gather(k, row0, input)` and its
-/// output handed to `post(k, row0, out)`. Same per-row results as [`run_batched`]. Call
-/// [`BatchWorkspace::reserve`] first; does not allocate.
+/// output (decoded first with `dec`) handed to `post(k, row0, out)`. Same per-row results
+/// as [`run_batched`]. Call [`BatchWorkspace::reserve`] first; does not allocate.
 pub fn run_members<G, P>(
     members: &[Mlp],
     packed: Option<&PackedNets>,
     counts: &[usize],
     ws: &mut BatchWorkspace,
+    dec: Option<&Decode<'_>>,
     mut gather: G,
     mut post: P,
 ) where
@@ -1487,7 +1523,7 @@ pub fn run_members<G, P>(
             let b = &mut buf_b[base * dh..(base + rows) * dh];
             let o = &mut out[base * dout..(base + rows) * dout];
             gather(k, r0, inp);
-            forward_rows(members, packed, k, rows, inp, a, b, o);
+            forward_rows(members, packed, k, rows, inp, a, b, o, dec);
             post(k, r0, o);
             r0 += rows;
         }
@@ -1707,6 +1743,7 @@ mod tests {
                         packed.then_some(&pk),
                         &counts,
                         &mut ws,
+                        None,
                         |_, r0, inp| inp.copy_from_slice(&x[r0 * din..r0 * din + inp.len()]),
                         |_, _, _| {},
                     );
@@ -1731,6 +1768,7 @@ mod tests {
                         Some(&pk),
                         &[1, 1, 1],
                         &mut ws,
+                        None,
                         |_, _, inp| inp.copy_from_slice(&x[..din]),
                         |_, _, _| {},
                     );

@@ -555,6 +555,7 @@ impl Ensemble {
                 ctx.packed,
                 &counts[..],
                 batch,
+                Some(&dec),
                 |k, r0, inp| {
                     for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
                         let idx = rows_r[k * cap + r0 + j] as usize;
@@ -565,7 +566,6 @@ impl Ensemble {
                     }
                 },
                 |k, r0, o| {
-                    dec.decode_rows(o);
                     let rows_of = |j: usize| rows_r[k * cap + r0 + j] as usize;
                     if sample {
                         // Noise of the particle rows of a block, generated in one

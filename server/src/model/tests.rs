@@ -542,6 +542,51 @@ fn blocked_decode_matches_row_decode() {
             b.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
             "dim {dim}"
         );
+        // The feature-major form the packed kernel fuses into its last layer: same bits.
+        let lanes = 40;
+        let mut fm = vec![0.0f32; 2 * dim * lanes];
+        for r in 0..rows.min(lanes) {
+            for f in 0..2 * dim {
+                fm[f * lanes + r] = raw[r * 2 * dim + f];
+            }
+        }
+        dec.decode_lanes(&mut fm, lanes);
+        for r in 0..rows.min(lanes) {
+            for f in 0..2 * dim {
+                assert_eq!(
+                    fm[f * lanes + r].to_bits(),
+                    b[r * 2 * dim + f].to_bits(),
+                    "dim {dim} row {r} output {f}"
+                );
+            }
+        }
+    }
+}
+
+/// The closed-form variance `e^lo + e^hi / (1 + e^(hi − raw))` equals the exponential of
+/// the soft-clamped log-variance (what training's likelihood uses) over the whole range,
+/// including raw values far outside the bounds.
+#[test]
+fn closed_form_variance_matches_soft_clamp() {
+    for (lo, hi) in [(-10.0f32, 0.5f32), (-30.0, -29.0), (-5.0, 2.0)] {
+        let dec = ensemble::Decode {
+            dim: 1,
+            lo,
+            hi,
+            target_mean: &[0.0],
+            target_std: &[1.0],
+        };
+        let (elo, ehi) = dec.variance_bounds();
+        let mut raw = -200.0f32;
+        while raw < 200.0 {
+            let want = (dec.clamp_logvar(raw) as f64).exp();
+            let got = dec.variance_n(raw, elo, ehi) as f64;
+            assert!(
+                ((got - want) / want).abs() < 2e-6,
+                "lo {lo} hi {hi} raw {raw}: {got} vs {want}"
+            );
+            raw += 0.173;
+        }
     }
 }
 
