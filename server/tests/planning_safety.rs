@@ -3,9 +3,10 @@
 //! the grip noise (4 noisy particles), iCEM budget 100, H = 15, β = 1, the env's
 //! fragile-object regions (end-effector and cube).
 //!
-//! **Not yet an acceptance test** (the issue asks that the probabilistic cost halve the
-//! entries at a similar return). Measured so far, 20 episodes of 50 steps each
-//! (entries = outside → inside transitions, summed):
+//! The acceptance test is `probabilistic_constraint_halves_entries_against_the_fixed_penalty`
+//! (the loose grasp below, at equal w_C). How the two costs compare across settings,
+//! measured on the way, 20 episodes of 50 steps each unless noted (entries = outside →
+//! inside transitions, summed):
 //!
 //! | noise | w_C | penalty: entries / return | probabilistic (δ = 0.05): entries / return |
 //! | --- | --- | --- | --- |
@@ -129,9 +130,18 @@ struct Outcome {
     ret: f64,
 }
 
-fn run(mode: SafetyMode, weight: f32, delta: f32, particles: usize, seeds: u64) -> Outcome {
-    let name = env_name();
-    let env = name.as_str();
+/// `seeds` episodes of 50 steps on `env` with the safety cost in `mode` at weight `weight`
+/// and threshold `delta`, `particles` ground-truth particles per candidate, each candidate
+/// with its own noise when `independent`.
+fn run(
+    env: &str,
+    independent: bool,
+    mode: SafetyMode,
+    weight: f32,
+    delta: f32,
+    particles: usize,
+    seeds: u64,
+) -> Outcome {
     let mut s = spec(env, PlannerKind::Icem, 100, 1.0);
     s.planner.horizon = env_or("H", 15);
     s.cost.env_safety_regions = true;
@@ -142,7 +152,7 @@ fn run(mode: SafetyMode, weight: f32, delta: f32, particles: usize, seeds: u64) 
     let mut model = GroundTruthModel::new(foresight_envs::make(env).unwrap())
         .unwrap()
         .with_particles(particles);
-    if std::env::var("INDEP").is_ok() {
+    if independent {
         model = model.with_independent_noise();
     }
     let eps: Vec<Episode> = (0..seeds)
@@ -206,7 +216,8 @@ fn explore() {
                 continue;
             }
             let t = std::time::Instant::now();
-            let o = run(mode, w, delta, p, n);
+            let indep = std::env::var("INDEP").is_ok();
+            let o = run(&env_name(), indep, mode, w, delta, p, n);
             println!(
                 "{mode:?} w={w} δ={delta}: entries {} inside {} return {:.2} ({:.1}s)",
                 o.entries,
@@ -215,5 +226,60 @@ fn explore() {
                 t.elapsed().as_secs_f64()
             );
         }
+    }
+}
+
+/// The loose-grasp setting of the table above: σ_w = 3 cm, the box right under the target,
+/// no grip or motion noise.
+const LOOSE_GRASP: &str =
+    "noisy_pick_place:noise=0,wobble=0.03,box_y=0.25,box_z=0.07,box_hy=0.1,box_hz=0.07";
+
+/// Acceptance (#5): the probabilistic box constraint (eq. 5.18, 5.22, δ = 0.05) enters the
+/// forbidden box at most half as often as the PETS-style fixed per-particle penalty at the
+/// same weight w_C, at a task return within 2.5 %. This is the thesis' comparison (5.5.3:
+/// PETS with a fixed penalty on the particles that violate, RAZER with eq. 5.22), on the
+/// loose grasp with independent particle noise per candidate, 60 episodes of 50 steps,
+/// P = 4, iCEM budget 100, at w_C = 0.1 and 0.2 (measured 41 → 15 entries at −18.71 /
+/// −18.82, and 25 → 8 at −18.68 / −19.02).
+///
+/// What it does not claim: a larger penalty weight also cuts the entries, and the table
+/// above shows the penalty at w_C = 0.5 entering 7 times at −18.84. With exact simulator
+/// samples both costs lie on one return-vs-entries curve; the probabilistic cost gets
+/// further along it at a given weight.
+#[test]
+fn probabilistic_constraint_halves_entries_against_the_fixed_penalty() {
+    for w in [0.1f32, 0.2] {
+        let pen = run(
+            LOOSE_GRASP,
+            true,
+            SafetyMode::ParticlePenalty,
+            w,
+            0.05,
+            4,
+            60,
+        );
+        let prob = run(LOOSE_GRASP, true, SafetyMode::Probabilistic, w, 0.05, 4, 60);
+        println!(
+            "w_C = {w}: penalty {} entries, return {:.2}; probabilistic {} entries, return {:.2}",
+            pen.entries, pen.ret, prob.entries, prob.ret
+        );
+        assert!(
+            pen.entries >= 10,
+            "w_C = {w}: the penalty baseline must enter the box often enough to compare \
+             ({} entries)",
+            pen.entries
+        );
+        assert!(
+            2 * prob.entries <= pen.entries,
+            "w_C = {w}: probabilistic {} entries vs penalty {}",
+            prob.entries,
+            pen.entries
+        );
+        assert!(
+            (prob.ret - pen.ret).abs() <= 0.025 * pen.ret.abs(),
+            "w_C = {w}: returns {:.3} (probabilistic) vs {:.3} (penalty)",
+            prob.ret,
+            pen.ret
+        );
     }
 }
