@@ -1216,6 +1216,28 @@ pub(crate) unsafe fn exp_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_
     _mm512_scalef_ps(_mm512_fmadd_ps(q, r, c(1.0)), n)
 }
 
+/// `e⁻ˣ` of 16 lanes: [`exp_avx512`] of `−x` with the negation folded into the reduction
+/// and the polynomial (`fnmadd` for `fmadd` on `y = −r`; the clamp bounds mirrored). Each
+/// operation rounds the negated value of the original one, so the result has the same
+/// bits, with one instruction fewer (SiLU's epilogue runs it once per accumulator).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn exp_neg_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let c = _mm512_set1_ps;
+    let x = _mm512_min_ps(_mm512_max_ps(x, c(-88.0)), c(87.0));
+    let t = _mm512_fnmadd_ps(x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
+    let n = _mm512_sub_ps(t, c(12_582_912.0));
+    let y = _mm512_fmadd_ps(n, c(0.693_359_4), x);
+    let y = _mm512_fmadd_ps(n, c(-2.121_944_4e-4), y);
+    let mut q = _mm512_fnmadd_ps(c(8.363_346e-3), y, c(4.187_685_6e-2));
+    q = _mm512_fnmadd_ps(q, y, c(0.166_665_76));
+    q = _mm512_fnmadd_ps(q, y, c(0.499_993_65));
+    q = _mm512_fnmadd_ps(q, y, c(1.0));
+    _mm512_scalef_ps(_mm512_fnmadd_ps(q, y, c(1.0)), n)
+}
+
 /// `1 / d` of 16 lanes: `vrcp14ps` and one Newton step (relative error ≈ 2⁻²⁷).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
@@ -1233,7 +1255,7 @@ unsafe fn recip_avx512(d: std::arch::x86_64::__m512) -> std::arch::x86_64::__m51
 #[inline]
 pub(crate) unsafe fn silu_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
-    let e = exp_avx512(_mm512_sub_ps(_mm512_setzero_ps(), x));
+    let e = exp_neg_avx512(x);
     _mm512_mul_ps(x, recip_avx512(_mm512_add_ps(e, _mm512_set1_ps(1.0))))
 }
 
@@ -1664,6 +1686,18 @@ mod tests {
                     .collect()
             }
             let xs: Vec<f32> = (0..200_000).map(|i| -100.0 + i as f32 * 0.001).collect();
+            // The folded e⁻ˣ gives the bits of eˣ at −x (also ±0, the clamps, ±∞).
+            #[target_feature(enable = "avx512f,fma")]
+            unsafe fn exp_of_neg(x: __m512) -> __m512 {
+                exp_avx512(_mm512_sub_ps(_mm512_setzero_ps(), x))
+            }
+            let mut edge = xs.clone();
+            edge.extend([0.0, -0.0, 87.5, -88.5, 1e30, -1e30, f32::INFINITY, -f32::INFINITY]);
+            // SAFETY: the CPU has the features.
+            let (a, b) = unsafe { (eval(&edge, exp_neg_avx512), eval(&edge, exp_of_neg)) };
+            for ((x, a), b) in edge.iter().zip(&a).zip(&b) {
+                assert_eq!(a.to_bits(), b.to_bits(), "e^-x at {x}: {a} vs {b}");
+            }
             // SAFETY: the CPU has the features.
             let (e, s, t) = unsafe {
                 (
