@@ -1374,7 +1374,6 @@ pub fn task_count(total: usize, threads: usize) -> usize {
 /// packed, else sgemm through the scratch buffers `a`, `b`.
 #[allow(clippy::too_many_arguments)]
 #[inline]
-#[allow(clippy::too_many_arguments)]
 fn forward_rows(
     members: &[Mlp],
     packed: Option<&PackedNets>,
@@ -1692,7 +1691,16 @@ mod tests {
                 exp_avx512(_mm512_sub_ps(_mm512_setzero_ps(), x))
             }
             let mut edge = xs.clone();
-            edge.extend([0.0, -0.0, 87.5, -88.5, 1e30, -1e30, f32::INFINITY, -f32::INFINITY]);
+            edge.extend([
+                0.0,
+                -0.0,
+                87.5,
+                -88.5,
+                1e30,
+                -1e30,
+                f32::INFINITY,
+                -f32::INFINITY,
+            ]);
             // SAFETY: the CPU has the features.
             let (a, b) = unsafe { (eval(&edge, exp_neg_avx512), eval(&edge, exp_of_neg)) };
             for ((x, a), b) in edge.iter().zip(&a).zip(&b) {
