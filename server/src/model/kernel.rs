@@ -1202,40 +1202,62 @@ unsafe fn micro_avx512<const RV: usize, const NC: usize>(
 #[target_feature(enable = "avx512f,fma")]
 #[inline]
 pub(crate) unsafe fn exp_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
-    use std::arch::x86_64::*;
-    let c = _mm512_set1_ps;
-    let x = _mm512_min_ps(_mm512_max_ps(x, c(-87.0)), c(88.0));
-    let t = _mm512_fmadd_ps(x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
-    let n = _mm512_sub_ps(t, c(12_582_912.0));
-    let r = _mm512_fnmadd_ps(n, c(0.693_359_4), x);
-    let r = _mm512_fnmadd_ps(n, c(-2.121_944_4e-4), r);
-    let mut q = _mm512_fmadd_ps(c(8.363_346e-3), r, c(4.187_685_6e-2));
-    q = _mm512_fmadd_ps(q, r, c(0.166_665_76));
-    q = _mm512_fmadd_ps(q, r, c(0.499_993_65));
-    q = _mm512_fmadd_ps(q, r, c(1.0));
-    _mm512_scalef_ps(_mm512_fmadd_ps(q, r, c(1.0)), n)
+    exp_signed_avx512::<false>(x)
 }
 
-/// `e⁻ˣ` of 16 lanes: [`exp_avx512`] of `−x` with the negation folded into the reduction
-/// and the polynomial (`fnmadd` for `fmadd` on `y = −r`; the clamp bounds mirrored). Each
-/// operation rounds the negated value of the original one, so the result has the same
-/// bits, with one instruction fewer (SiLU's epilogue runs it once per accumulator).
+/// `e⁻ˣ` of 16 lanes: [`exp_avx512`] of `−x` with the negation folded in (see
+/// [`exp_signed_avx512`]): the same bits, one instruction fewer (SiLU's epilogue runs it
+/// once per accumulator).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[inline]
 unsafe fn exp_neg_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    exp_signed_avx512::<true>(x)
+}
+
+/// `eˣ` (`NEG = false`) or `e⁻ˣ` (`NEG = true`), the computation of [`exp_avx512`]. With
+/// `NEG` it works on `y = −r` throughout: the clamp bounds are mirrored and every `fmadd`
+/// on the reduced argument becomes an `fnmadd` (and the reduction's `fnmadd`s `fmadd`s).
+/// Each operation then rounds the negated value of the `eˣ` one at `−x`, so both give the
+/// same bits (tested).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn exp_signed_avx512<const NEG: bool>(
+    x: std::arch::x86_64::__m512,
+) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
     let c = _mm512_set1_ps;
-    let x = _mm512_min_ps(_mm512_max_ps(x, c(-88.0)), c(87.0));
-    let t = _mm512_fnmadd_ps(x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
+    // `p`: the multiply-add of the polynomial in the reduced argument; `m`: its opposite.
+    macro_rules! p {
+        ($a:expr, $b:expr, $c:expr) => {
+            if NEG {
+                _mm512_fnmadd_ps($a, $b, $c)
+            } else {
+                _mm512_fmadd_ps($a, $b, $c)
+            }
+        };
+    }
+    macro_rules! m {
+        ($a:expr, $b:expr, $c:expr) => {
+            if NEG {
+                _mm512_fmadd_ps($a, $b, $c)
+            } else {
+                _mm512_fnmadd_ps($a, $b, $c)
+            }
+        };
+    }
+    let (lo, hi) = if NEG { (-88.0, 87.0) } else { (-87.0, 88.0) };
+    let x = _mm512_min_ps(_mm512_max_ps(x, c(lo)), c(hi));
+    let t = p!(x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
     let n = _mm512_sub_ps(t, c(12_582_912.0));
-    let y = _mm512_fmadd_ps(n, c(0.693_359_4), x);
-    let y = _mm512_fmadd_ps(n, c(-2.121_944_4e-4), y);
-    let mut q = _mm512_fnmadd_ps(c(8.363_346e-3), y, c(4.187_685_6e-2));
-    q = _mm512_fnmadd_ps(q, y, c(0.166_665_76));
-    q = _mm512_fnmadd_ps(q, y, c(0.499_993_65));
-    q = _mm512_fnmadd_ps(q, y, c(1.0));
-    _mm512_scalef_ps(_mm512_fnmadd_ps(q, y, c(1.0)), n)
+    let r = m!(n, c(0.693_359_4), x);
+    let r = m!(n, c(-2.121_944_4e-4), r);
+    let mut q = p!(c(8.363_346e-3), r, c(4.187_685_6e-2));
+    q = p!(q, r, c(0.166_665_76));
+    q = p!(q, r, c(0.499_993_65));
+    q = p!(q, r, c(1.0));
+    _mm512_scalef_ps(p!(q, r, c(1.0)), n)
 }
 
 /// `1 / d` of 16 lanes: `vrcp14ps` and one Newton step (relative error ≈ 2⁻²⁷).
