@@ -1228,36 +1228,28 @@ unsafe fn exp_signed_avx512<const NEG: bool>(
 ) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
     let c = _mm512_set1_ps;
-    // `p`: the multiply-add of the polynomial in the reduced argument; `m`: its opposite.
-    macro_rules! p {
-        ($a:expr, $b:expr, $c:expr) => {
-            if NEG {
+    // `fma!(neg; a, b, c)`: `−(a·b) + c` when `neg`, else `a·b + c`. The polynomial in the
+    // reduced argument uses `neg = NEG`, the Cody–Waite reduction the opposite.
+    macro_rules! fma {
+        ($neg:expr; $a:expr, $b:expr, $c:expr) => {
+            if $neg {
                 _mm512_fnmadd_ps($a, $b, $c)
             } else {
                 _mm512_fmadd_ps($a, $b, $c)
-            }
-        };
-    }
-    macro_rules! m {
-        ($a:expr, $b:expr, $c:expr) => {
-            if NEG {
-                _mm512_fmadd_ps($a, $b, $c)
-            } else {
-                _mm512_fnmadd_ps($a, $b, $c)
             }
         };
     }
     let (lo, hi) = if NEG { (-88.0, 87.0) } else { (-87.0, 88.0) };
     let x = _mm512_min_ps(_mm512_max_ps(x, c(lo)), c(hi));
-    let t = p!(x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
+    let t = fma!(NEG; x, c(std::f32::consts::LOG2_E), c(12_582_912.0));
     let n = _mm512_sub_ps(t, c(12_582_912.0));
-    let r = m!(n, c(0.693_359_4), x);
-    let r = m!(n, c(-2.121_944_4e-4), r);
-    let mut q = p!(c(8.363_346e-3), r, c(4.187_685_6e-2));
-    q = p!(q, r, c(0.166_665_76));
-    q = p!(q, r, c(0.499_993_65));
-    q = p!(q, r, c(1.0));
-    _mm512_scalef_ps(p!(q, r, c(1.0)), n)
+    let r = fma!(!NEG; n, c(0.693_359_4), x);
+    let r = fma!(!NEG; n, c(-2.121_944_4e-4), r);
+    let mut q = fma!(NEG; c(8.363_346e-3), r, c(4.187_685_6e-2));
+    q = fma!(NEG; q, r, c(0.166_665_76));
+    q = fma!(NEG; q, r, c(0.499_993_65));
+    q = fma!(NEG; q, r, c(1.0));
+    _mm512_scalef_ps(fma!(NEG; q, r, c(1.0)), n)
 }
 
 /// `1 / d` of 16 lanes: `vrcp14ps` and one Newton step (relative error ≈ 2⁻²⁷).
