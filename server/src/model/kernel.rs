@@ -961,7 +961,9 @@ impl PackedNets {
     ) {
         let (din, dout) = (net.in_dim(), net.out_dim());
         assert!(x.len() >= rows * din && out.len() >= rows * dout);
-        assert!(dec.is_none_or(|d| 2 * d.dim == dout && d.target_std.len() >= d.dim));
+        assert!(dec.is_none_or(|d| {
+            2 * d.dim == dout && d.target_std.len() >= d.dim && d.target_mean.len() >= d.dim
+        }));
         #[cfg(target_arch = "x86_64")]
         {
             assert!(self.ready && has_avx512_fma());
