@@ -16,6 +16,7 @@
 pub mod agent;
 pub mod model;
 pub mod planning;
+pub mod resources;
 pub mod store;
 pub mod trainer;
 

@@ -1,0 +1,378 @@
+//! What an agent's spec costs the daemon, and the daemon's limits on it.
+//!
+//! [`SpecCost::of`] turns a resolved [`AgentSpec`] into the resources it will take once
+//! served: floating-point work per planning step, the planner's per-episode workspace, the
+//! model's memory (served weights, packed copy, training copy, gradients, optimizer
+//! moments), the replay buffer and its training copy, and threads. The figures are upper
+//! estimates computed with saturating arithmetic from the spec alone (no allocation, no
+//! model built), so a spec with absurd fields is priced, not attempted. [`Limits::check`]
+//! compares them with the daemon's `[limits]`; a refusal names the field that drives the
+//! cost, the computed figure and the limit, and maps to the `over_limit` error code.
+//!
+//! The estimate is checked where a spec enters the daemon: creation, config patch, and
+//! loading a persisted spec at start (an over-limit persisted spec is refused with an event
+//! and the other agents are served).
+
+use foresight_proto::{AgentSpec, ModelSpec, PlannerKind};
+
+use crate::planning::budget;
+
+/// Nominal floating-point operations of one simulator step of a ground-truth model (the
+/// environments are analytic or small rapier scenes; the figure prices a step, it does not
+/// predict its time).
+pub const GROUND_TRUTH_STEP_FLOPS: f64 = 2.0e4;
+
+/// Iterations summed exactly when pricing a step; beyond them iCEM's population is at its
+/// `2K` floor, so the rest is priced at the last iteration's size.
+const EXACT_ITERATIONS: u64 = 4096;
+
+/// Resources a resolved spec takes once served.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpecCost {
+    /// Floating-point operations of one planning step at full iterations.
+    pub step_flops: f64,
+    /// Candidate sequences simulated per planning step (all iterations).
+    pub trajectories_per_step: u64,
+    /// Bytes of one live episode's planner workspace (samples, predicted states, costs,
+    /// elites) and the model's rollout buffers for it.
+    pub episode_bytes: u64,
+    /// Bytes of the model: served weights, packed copy, and while training a second copy
+    /// with gradients and two optimizer moments.
+    pub model_bytes: u64,
+    /// Bytes of the retained replay buffer and the copy a training job makes of it.
+    pub replay_bytes: u64,
+    /// Threads of the agent's own (training) pool.
+    pub threads: u32,
+}
+
+impl SpecCost {
+    /// Prices a resolved spec (dimensions and bounds filled in, see
+    /// [`crate::agent::resolve_spec`]).
+    pub fn of(spec: &AgentSpec) -> Self {
+        let p = &spec.planner;
+        let obs = spec.obs_dim as f64;
+        let act = spec.act_dim as f64;
+        let horizon = p.horizon.max(1) as f64;
+        let (iterations, population) = planner_shape(spec);
+        let elites = p.elites as u64;
+        let keep = if p.kind == PlannerKind::Icem {
+            (p.keep_elites.clamp(0.0, 1.0) as f64 * elites as f64).floor() as u64
+        } else {
+            0
+        };
+        let trajectories = trajectories(spec, iterations, population);
+        // Candidates held at once: the largest iteration plus kept elites and the mean.
+        let capacity = population.saturating_add(keep).saturating_add(1) as f64;
+
+        let (particles, row_flops, rollout_row_bytes, model_bytes, mean_path) = match &spec.model {
+            ModelSpec::GroundTruth => (
+                p.ground_truth_particles.max(1) as f64,
+                GROUND_TRUTH_STEP_FLOPS,
+                0.0,
+                0.0,
+                0.0,
+            ),
+            ModelSpec::Ensemble(e) => {
+                let members = e.members.max(1) as f64;
+                let width = e.hidden_width as f64;
+                let layers = e.hidden_layers as f64;
+                let input = obs + act;
+                let output = 2.0 * (obs + e.predict_reward as u8 as f64);
+                let macs = if layers == 0.0 {
+                    input * output
+                } else {
+                    input * width + (layers - 1.0) * width * width + width * output
+                };
+                let params = macs + layers * width + output;
+                // Served + packed + training copy + gradients + 2 Adam moments + best epoch.
+                let model = members * params * 4.0 * 7.0;
+                let uncertainty =
+                    spec.cost.aleatoric_weight != 0.0 || spec.cost.epistemic_weight != 0.0;
+                (
+                    e.particles.max(1) as f64,
+                    2.0 * macs,
+                    4.0 * (input + 2.0 * width.max(output) + output),
+                    model,
+                    if uncertainty { members } else { 0.0 },
+                )
+            }
+        };
+        let rows_per_step = trajectories as f64 * horizon * (particles + mean_path);
+        let step_flops = rows_per_step * row_flops;
+
+        let seq = horizon * act;
+        let planner_floats = capacity * seq                     // samples
+            + capacity * particles * (horizon + 1.0) * obs      // predicted states
+            + capacity * particles * horizon                    // rewards
+            + 3.0 * capacity * horizon                          // uncertainties, scratch
+            + 6.0 * capacity                                    // costs, order, weights
+            + (elites as f64 + 3.0) * seq; // elites, mean, std, best
+        let rollout_bytes = capacity * (particles + mean_path) * rollout_row_bytes;
+        let episode_bytes = planner_floats * 4.0 + rollout_bytes;
+
+        let max_t = spec.training.max_transitions as f64;
+        // In memory: the record (three vectors plus fixed fields); training copy: floats.
+        let per_transition = (2.0 * obs + act) * 4.0 + 100.0 + (2.0 * obs + act + 1.0) * 4.0;
+        let replay_bytes = match spec.model {
+            ModelSpec::GroundTruth => 0.0,
+            ModelSpec::Ensemble(_) => max_t * per_transition,
+        };
+        Self {
+            step_flops,
+            trajectories_per_step: trajectories,
+            episode_bytes: to_u64(episode_bytes),
+            model_bytes: to_u64(model_bytes),
+            replay_bytes: to_u64(replay_bytes),
+            threads: spec.training.threads,
+        }
+    }
+
+    /// Bytes the agent holds with `live` episodes planning.
+    pub fn agent_bytes(&self, live: u32) -> u64 {
+        self.model_bytes
+            .saturating_add(self.replay_bytes)
+            .saturating_add(self.episode_bytes.saturating_mul(live.max(1) as u64))
+    }
+}
+
+fn to_u64(x: f64) -> u64 {
+    if x.is_finite() && x < u64::MAX as f64 {
+        x.max(0.0).ceil() as u64
+    } else {
+        u64::MAX
+    }
+}
+
+/// (iterations, first-iteration population) as the optimizer will resolve them.
+fn planner_shape(spec: &AgentSpec) -> (u64, u64) {
+    let p = &spec.planner;
+    let decay = if p.kind == PlannerKind::Icem {
+        p.decay.max(1.0)
+    } else {
+        1.0
+    };
+    // `preset` walks populations up to the budget: cap its input so that pricing an absurd
+    // budget stays cheap (the budget field has its own bound in validation).
+    let (it, pop) = budget::preset(p.kind, p.budget.min(1 << 20), decay, p.elites.min(1 << 20));
+    let iterations = if p.kind == PlannerKind::RandomShooting {
+        1
+    } else if p.iterations > 0 {
+        p.iterations as u64
+    } else {
+        it as u64
+    };
+    let population = if p.population > 0 {
+        p.population as u64
+    } else if p.kind == PlannerKind::RandomShooting {
+        p.budget.max(1) as u64
+    } else {
+        pop as u64
+    };
+    (iterations.max(1), population.max(1))
+}
+
+/// Candidate sequences simulated per step over all iterations.
+fn trajectories(spec: &AgentSpec, iterations: u64, population: u64) -> u64 {
+    let p = &spec.planner;
+    if p.kind != PlannerKind::Icem {
+        return iterations.saturating_mul(population);
+    }
+    let decay = p.decay.max(1.0);
+    let elites = p.elites as usize;
+    let exact = iterations.min(EXACT_ITERATIONS);
+    let mut total: u64 = 0;
+    let mut last = 0u64;
+    for i in 0..exact {
+        last = budget::population_at(population as usize, decay, elites, i as usize) as u64;
+        total = total.saturating_add(last);
+    }
+    total.saturating_add((iterations - exact).saturating_mul(last))
+}
+
+/// The daemon's limits on what agents may cost (`[limits]` in the daemon config).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    /// Floating-point operations of one planning step.
+    pub max_step_flops: f64,
+    /// Bytes of one agent: model, replay buffer and `max_live_episodes` workspaces.
+    pub max_agent_bytes: u64,
+    /// Threads of one agent's training pool.
+    pub max_agent_threads: u32,
+    /// Agents hosted at once.
+    pub max_agents: u32,
+    /// Live episodes (with planner memory) per agent; the least recently used beyond it is
+    /// evicted.
+    pub max_live_episodes: u32,
+}
+
+impl Default for Limits {
+    /// Limits that fit a small machine (2 cores, a few GiB for the daemon): a step of about
+    /// a second at that machine's sgemm rate, 2 GiB per agent, 64 agents.
+    fn default() -> Self {
+        Self {
+            max_step_flops: 2.0e11,
+            max_agent_bytes: 2 << 30,
+            max_agent_threads: 64,
+            max_agents: 64,
+            max_live_episodes: 64,
+        }
+    }
+}
+
+/// A spec over one of the daemon's limits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OverLimit {
+    /// The limit exceeded (its `[limits]` key).
+    pub limit: &'static str,
+    /// The spec fields that drive the cost.
+    pub fields: &'static str,
+    /// The computed cost.
+    pub cost: f64,
+    /// The limit's value.
+    pub max: f64,
+}
+
+impl std::fmt::Display for OverLimit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the spec costs {} against limits.{} = {} (driven by {})",
+            human(self.cost),
+            self.limit,
+            human(self.max),
+            self.fields
+        )
+    }
+}
+
+fn human(x: f64) -> String {
+    if x >= 1e4 {
+        format!("{x:.3e}")
+    } else {
+        format!("{x}")
+    }
+}
+
+impl Limits {
+    /// Checks a spec's cost against the limits.
+    pub fn check(&self, cost: &SpecCost) -> Result<(), OverLimit> {
+        let bytes = cost.agent_bytes(self.max_live_episodes);
+        if bytes > self.max_agent_bytes {
+            return Err(OverLimit {
+                limit: "max_agent_bytes",
+                fields: "model size, training.max_transitions, planner population/horizon, particles (× limits.max_live_episodes)",
+                cost: bytes as f64,
+                max: self.max_agent_bytes as f64,
+            });
+        }
+        if cost.threads > self.max_agent_threads {
+            return Err(OverLimit {
+                limit: "max_agent_threads",
+                fields: "training.threads",
+                cost: cost.threads as f64,
+                max: self.max_agent_threads as f64,
+            });
+        }
+        if cost.step_flops > self.max_step_flops {
+            return Err(OverLimit {
+                limit: "max_step_flops",
+                fields: "planner.budget/iterations/population/horizon, particles, model size",
+                cost: cost.step_flops,
+                max: self.max_step_flops,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foresight_proto::EnsembleSpec;
+
+    fn pendulum() -> AgentSpec {
+        crate::agent::resolve_spec(AgentSpec::for_env("p", "pendulum")).expect("resolve")
+    }
+
+    #[test]
+    fn ensemble_flops_count_every_row_of_every_step() {
+        let mut s = pendulum();
+        s.planner.kind = PlannerKind::RandomShooting;
+        s.planner.budget = 100;
+        s.planner.horizon = 10;
+        s.model = ModelSpec::Ensemble(EnsembleSpec {
+            members: 5,
+            hidden_layers: 2,
+            hidden_width: 8,
+            particles: 4,
+            ..EnsembleSpec::default()
+        });
+        let c = SpecCost::of(&s);
+        // Pendulum: obs 3, act 1 → 4·8 + 8·8 + 8·6 MACs per row.
+        let macs = (4 * 8 + 8 * 8 + 8 * 6) as f64;
+        assert_eq!(c.trajectories_per_step, 100);
+        assert_eq!(c.step_flops, 100.0 * 10.0 * 4.0 * 2.0 * macs);
+        // The mean path adds one row per member when an uncertainty cost is on.
+        s.cost.epistemic_weight = 1.0;
+        assert_eq!(
+            SpecCost::of(&s).step_flops,
+            100.0 * 10.0 * (4.0 + 5.0) * 2.0 * macs
+        );
+    }
+
+    #[test]
+    fn icem_trajectories_follow_the_population_decay() {
+        let s = pendulum();
+        let settings = crate::planning::Settings::from_spec(&s).expect("settings");
+        let c = SpecCost::of(&s);
+        assert_eq!(
+            c.trajectories_per_step,
+            settings.trajectories_per_step() as u64
+        );
+    }
+
+    #[test]
+    fn absurd_fields_are_priced_not_attempted() {
+        // Memory is checked first: it is what would abort the daemon.
+        let mut s = pendulum();
+        s.planner.population = u32::MAX;
+        s.planner.iterations = u32::MAX;
+        s.planner.elites = 1 << 31;
+        let c = SpecCost::of(&s);
+        assert!(c.step_flops > 1e20, "{c:?}");
+        let e = Limits::default().check(&c).unwrap_err();
+        assert_eq!(e.limit, "max_agent_bytes");
+        assert!(e.to_string().contains("limits.max_agent_bytes"), "{e}");
+
+        // Endless iterations of a small population: the work per step is over.
+        let mut s = pendulum();
+        s.planner.iterations = u32::MAX;
+        let e = Limits::default().check(&SpecCost::of(&s)).unwrap_err();
+        assert_eq!(e.limit, "max_step_flops");
+        assert!(e.to_string().contains("planner.budget/iterations"), "{e}");
+
+        // Each field within a loose bound, together far over: a large ensemble and replay.
+        let mut s = pendulum();
+        s.model = ModelSpec::Ensemble(EnsembleSpec {
+            members: 64,
+            hidden_layers: 16,
+            hidden_width: 4096,
+            ..EnsembleSpec::default()
+        });
+        s.planner.budget = 1;
+        s.planner.horizon = 1;
+        let c = SpecCost::of(&s);
+        let e = Limits::default().check(&c).unwrap_err();
+        assert_eq!(e.limit, "max_agent_bytes", "{c:?}");
+    }
+
+    #[test]
+    fn the_default_agents_fit_the_default_limits() {
+        let limits = Limits::default();
+        limits.check(&SpecCost::of(&pendulum())).expect("pendulum");
+        let mut s = pendulum();
+        s.model = ModelSpec::Ensemble(EnsembleSpec::default());
+        s.planner.budget = 300;
+        limits.check(&SpecCost::of(&s)).expect("learned pendulum");
+    }
+}
