@@ -28,6 +28,7 @@ message!(
     AgentStatus,
     AgentSpec,
     AgentList,
+    DeleteAgent,
     ConfigPatch,
     Event,
     ErrorReply,

@@ -9,6 +9,11 @@
 //! | `<p>/agents/<agent>/config` | queryable: [`ConfigPatch`](crate::ConfigPatch) or empty → [`AgentSpec`](crate::AgentSpec) |
 //! | `<p>/agents/<agent>/events` | publisher: [`Event`](crate::Event) |
 //! | `<p>/admin/agents` | queryable: [`AgentSpec`](crate::AgentSpec) → created spec; empty → [`AgentList`](crate::AgentList) |
+//! | `<p>/admin/delete` | queryable: [`DeleteAgent`](crate::DeleteAgent) → [`AgentList`](crate::AgentList) of the agents left |
+//!
+//! The daemon answers every query under `<p>/**`: a key that names no agent leaf or admin
+//! queryable gets an error reply (`decode` for an unknown key, `unknown_agent` for an
+//! unknown agent) rather than silence.
 
 use crate::codec::ProtoError;
 use crate::messages::ErrorCode;
@@ -107,6 +112,14 @@ impl Keys {
     pub fn admin_agents(&self) -> String {
         format!("{}/admin/agents", self.prefix)
     }
+    /// `<p>/admin/delete`.
+    pub fn admin_delete(&self) -> String {
+        format!("{}/admin/delete", self.prefix)
+    }
+    /// `<p>/**`: every key under the prefix (the daemon's one queryable).
+    pub fn everything(&self) -> String {
+        format!("{}/**", self.prefix)
+    }
 
     /// Splits a concrete key `<p>/agents/<agent>/<leaf>` into `(agent, leaf)`.
     pub fn parse_agent_key<'a>(&self, key: &'a str) -> Option<(&'a str, &'a str)> {
@@ -127,6 +140,8 @@ mod tests {
         let k = Keys::new("lab/robots").unwrap();
         assert_eq!(k.act("arm-1"), "lab/robots/agents/arm-1/act");
         assert_eq!(k.admin_agents(), "lab/robots/admin/agents");
+        assert_eq!(k.admin_delete(), "lab/robots/admin/delete");
+        assert_eq!(k.everything(), "lab/robots/**");
         assert_eq!(k.any_agent("status"), "lab/robots/agents/*/status");
         assert_eq!(
             k.parse_agent_key("lab/robots/agents/arm-1/act"),

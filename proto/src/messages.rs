@@ -289,7 +289,8 @@ pub struct AgentStatus {
 /// What an [`Event`] reports.
 ///
 /// Wire: `u32` — `0` model updated, `1` checkpoint written, `2` training failed,
-/// `3` store recovered, `4` store quarantined, `5` agent created, `6` config changed.
+/// `3` store recovered, `4` store quarantined, `5` agent created, `6` config changed,
+/// `7` agent refused, `8` agent deleted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EventKind {
@@ -307,6 +308,11 @@ pub enum EventKind {
     AgentCreated,
     /// The agent's configuration changed.
     ConfigChanged,
+    /// A persisted agent was not loaded at start (its spec is over the daemon's limits or
+    /// does not open); the other agents are served.
+    AgentRefused,
+    /// The agent was deleted.
+    AgentDeleted,
 }
 
 /// Published on `<prefix>/agents/<agent>/events`.
@@ -336,6 +342,24 @@ pub struct Event {
     pub model_version: u64,
     /// Human-readable detail.
     pub message: String,
+}
+
+/// Query payload on `<prefix>/admin/delete`: deletes an agent. The reply is the
+/// [`AgentList`] of the agents left.
+///
+/// | field | type | meaning |
+/// | --- | --- | --- |
+/// | `version` | `u16` | |
+/// | `name` | `String` | the agent to delete |
+/// | `remove_data` | `bool` | also remove its data directory (replay log, checkpoints); otherwise it is moved aside to `agents/.deleted/<name>-<unix ms>` |
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DeleteAgent {
+    /// Protocol version.
+    pub version: u16,
+    /// The agent to delete.
+    pub name: String,
+    /// Remove the data directory instead of keeping it aside.
+    pub remove_data: bool,
 }
 
 /// Answer to an empty query on `<prefix>/admin/agents`: the hosted agents' names.
@@ -385,11 +409,14 @@ pub enum ErrorCode {
     Unavailable = 11,
     /// 12 — an unexpected internal failure.
     Internal = 12,
+    /// 13 — the spec or request is over one of the daemon's resource limits (the message
+    /// names the limit, the computed cost and the spec fields that drive it).
+    OverLimit = 13,
 }
 
 impl ErrorCode {
     /// All codes, in numeric order.
-    pub const ALL: [ErrorCode; 12] = [
+    pub const ALL: [ErrorCode; 13] = [
         ErrorCode::Decode,
         ErrorCode::VersionMismatch,
         ErrorCode::WrongLength,
@@ -402,6 +429,7 @@ impl ErrorCode {
         ErrorCode::Storage,
         ErrorCode::Unavailable,
         ErrorCode::Internal,
+        ErrorCode::OverLimit,
     ];
 
     /// The numeric wire value.
@@ -429,6 +457,7 @@ impl ErrorCode {
             ErrorCode::Storage => "storage",
             ErrorCode::Unavailable => "unavailable",
             ErrorCode::Internal => "internal",
+            ErrorCode::OverLimit => "over_limit",
         }
     }
 }

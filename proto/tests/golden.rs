@@ -195,6 +195,14 @@ fn vectors() -> Vec<Vector> {
             },
         ),
         vector(
+            "DeleteAgent",
+            &DeleteAgent {
+                version: PROTOCOL_VERSION,
+                name: "pendulum".into(),
+                remove_data: true,
+            },
+        ),
+        vector(
             "ConfigPatch",
             &ConfigPatch {
                 budget: Some(100),

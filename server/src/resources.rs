@@ -13,7 +13,8 @@
 //! loading a persisted spec at start (an over-limit persisted spec is refused with an event
 //! and the other agents are served).
 
-use foresight_proto::{AgentSpec, ModelSpec, PlannerKind};
+use foresight_proto::{AgentSpec, ErrorCode, ModelSpec, PlannerKind, ProtoError};
+use serde::{Deserialize, Serialize};
 
 use crate::planning::budget;
 
@@ -190,7 +191,17 @@ fn trajectories(spec: &AgentSpec, iterations: u64, population: u64) -> u64 {
 }
 
 /// The daemon's limits on what agents may cost (`[limits]` in the daemon config).
-#[derive(Debug, Clone, Copy, PartialEq)]
+///
+/// ```toml
+/// [limits]
+/// max_step_flops = 2e11        # work of one planning step
+/// max_agent_bytes = 2147483648 # model + replay + max_live_episodes workspaces
+/// max_agent_threads = 64       # training.threads
+/// max_agents = 64
+/// max_live_episodes = 64       # per agent; least recently used evicted beyond
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Limits {
     /// Floating-point operations of one planning step.
     pub max_step_flops: f64,
@@ -232,6 +243,12 @@ pub struct OverLimit {
     pub max: f64,
 }
 
+impl From<OverLimit> for ProtoError {
+    fn from(e: OverLimit) -> Self {
+        ProtoError::new(ErrorCode::OverLimit, e.to_string())
+    }
+}
+
 impl std::fmt::Display for OverLimit {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
@@ -254,6 +271,12 @@ fn human(x: f64) -> String {
 }
 
 impl Limits {
+    /// Prices a resolved spec and checks it (see [`Limits::check`]).
+    pub fn check_spec(&self, spec: &AgentSpec) -> Result<SpecCost, OverLimit> {
+        let cost = SpecCost::of(spec);
+        self.check(&cost).map(|()| cost)
+    }
+
     /// Checks a spec's cost against the limits.
     pub fn check(&self, cost: &SpecCost) -> Result<(), OverLimit> {
         let bytes = cost.agent_bytes(self.max_live_episodes);

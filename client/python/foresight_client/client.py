@@ -32,6 +32,7 @@ from .messages import (
     AgentSpec,
     AgentStatus,
     ConfigPatch,
+    DeleteAgent,
     ErrorCode,
     ErrorReply,
     Goal,
@@ -271,6 +272,26 @@ class Client:
         except DaemonError as e:
             if e.code == ErrorCode.AGENT_EXISTS and attempts[0] > 1:
                 return self.agent(spec.name).spec()
+            raise
+
+    @property
+    def admin_delete_key(self) -> str:
+        """``<prefix>/admin/delete``."""
+        return f"{self.prefix}/admin/delete"
+
+    def delete_agent(self, name: str, remove_data: bool = False) -> list[str]:
+        """Deletes an agent; returns the names of the agents left. Its data directory is
+        kept aside (``agents/.deleted/``) unless ``remove_data``. A retry after a lost
+        reply that finds the agent gone already counts as done."""
+        attempts = [0]
+        msg = DeleteAgent(name=name, remove_data=remove_data)
+        try:
+            return list(
+                self.request(self.admin_delete_key, codec.encode(msg), AgentList, attempts).agents
+            )
+        except DaemonError as e:
+            if e.code == ErrorCode.UNKNOWN_AGENT and attempts[0] > 1:
+                return self.list_agents()
             raise
 
     def agent(self, name: str) -> "Agent":

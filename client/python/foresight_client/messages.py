@@ -53,6 +53,7 @@ class ErrorCode(WireEnum):
     STORAGE = 10
     UNAVAILABLE = 11
     INTERNAL = 12
+    OVER_LIMIT = 13
 
 
 class ActMode(WireEnum):
@@ -80,6 +81,8 @@ class EventKind(WireEnum):
     STORE_QUARANTINED = 4
     AGENT_CREATED = 5
     CONFIG_CHANGED = 6
+    AGENT_REFUSED = 7
+    AGENT_DELETED = 8
 
 
 class Activation(WireEnum):
@@ -309,6 +312,17 @@ class AgentList(Wire):
     agents: list[str]
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (("version", U16), ("agents", Vec(STR)))
+
+
+@dataclass
+class DeleteAgent(Wire):
+    """Payload of an ``admin/delete`` query; the reply is the :class:`AgentList` left.
+    With ``remove_data`` false the agent's data directory is kept aside."""
+
+    name: str
+    remove_data: bool = False
+    version: int = PROTOCOL_VERSION
+    __wire__: ClassVar = (("version", U16), ("name", STR), ("remove_data", BOOL))
 
 
 @dataclass
@@ -639,6 +653,7 @@ MESSAGES: dict[str, type[Wire]] = {
         AgentStatus,
         AgentSpec,
         AgentList,
+        DeleteAgent,
         ConfigPatch,
         Event,
         ErrorReply,

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use foresight_proto::AgentSpec;
 use serde::{Deserialize, Serialize};
 
+pub use crate::resources::Limits;
 pub use crate::store::{FsyncMode, StoreConfig};
 
 /// Zenoh session mode.
@@ -65,6 +66,10 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// fsync = "group"            # "always": one fsync per ingest; "group": group commit
 /// group_commit_window_us = 0 # extra wait for more ingests before a group's fsync
 ///
+/// [limits]                   # what one agent may cost (see `Limits`)
+/// max_step_flops = 2e11
+/// max_agents = 64
+///
 /// [[agents]]
 /// name = "pendulum"
 /// env = "pendulum"
@@ -115,6 +120,9 @@ pub struct DaemonConfig {
     pub log_json: bool,
     /// How the replay logs are `fsync`ed (`[store]`; see [`StoreConfig`]).
     pub store: StoreConfig,
+    /// What agents may cost (`[limits]`; see [`Limits`]): checked at creation, config patch
+    /// and when a persisted spec is loaded.
+    pub limits: Limits,
     /// Agents to host (an agent's persisted spec in the data directory wins over this).
     pub agents: Vec<AgentSpec>,
 }
@@ -137,6 +145,7 @@ impl Default for DaemonConfig {
             log_level: "info".to_string(),
             log_json: false,
             store: StoreConfig::default(),
+            limits: Limits::default(),
             agents: Vec::new(),
         }
     }

@@ -1,15 +1,23 @@
 //! The Zenoh service: queryables, the compute pool, agent lifecycle.
 //!
-//! One queryable per leaf (`act`, `ingest`, `status`, `config`) is declared on
-//! `<prefix>/agents/*/<leaf>` and serves every agent: a query for an agent that does not
-//! exist gets an `unknown_agent` error instead of silence, and an agent created at run time
-//! is served from the moment it exists, with no declaration race. Zenoh's callback threads
-//! only decode the key and hand the query to a pool: `act` to the compute pool (planning),
-//! everything else to the I/O pool (fsync, status). Replies are sent from the pool thread —
-//! except an `ingest`'s, which is sent once the `fsync` covering its batch has returned, by
-//! the thread that ran that `fsync` (group commit: [`crate::store::SharedStore`]).
+//! One queryable on `<prefix>/**` serves every key: each agent's leaves (`act`, `ingest`,
+//! `status`, `config`) and the admin keys. A query for an agent that does not exist gets an
+//! `unknown_agent` error, a key that is no leaf gets `decode`, never silence; an agent
+//! created at run time is served from the moment it exists, with no declaration race.
+//! Zenoh's callback threads only look at the key and hand the query to a pool: `act` to the
+//! compute pool (planning) through a [`fair::FairQueue`] (least recently served agent
+//! first), everything else to the I/O pool (fsync, status, admin). Replies are sent from
+//! the pool thread — except an `ingest`'s, which is sent once the `fsync` covering its batch
+//! has returned, by the thread that ran that `fsync` (group commit:
+//! [`crate::store::SharedStore`]).
+//!
+//! Every spec entering the daemon — created, patched, or loaded from the data directory at
+//! start — is priced ([`crate::resources`]) and checked against `[limits]`; a persisted
+//! spec over them is not loaded (an `agent_refused` event says why) and the other agents
+//! are served.
 
 pub mod config;
+pub mod fair;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,15 +26,17 @@ use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
 use foresight_proto::{
-    decode, encode, keys::check_agent_name, AgentList, AgentSpec, ConfigPatch, ErrorCode, Event,
-    EventKind, Keys, ProtoError, TransitionBatch, PROTOCOL_VERSION,
+    decode, encode, keys::check_agent_name, validate, AgentList, AgentSpec, ConfigPatch,
+    DeleteAgent, ErrorCode, Event, EventKind, Keys, ProtoError, TransitionBatch, PROTOCOL_VERSION,
 };
 use zenoh::Wait;
 
-use crate::agent::{read_spec, Agent, SPEC_FILE};
+use crate::agent::{read_spec, resolve_spec, Agent, SPEC_FILE};
+use crate::resources::Limits;
 use crate::store::StoreConfig;
 use crate::trainer::TrainerOptions;
 pub use config::{DaemonConfig, Mode};
+use fair::FairQueue;
 
 /// How long a problem found at start waits for a subscriber of the agent's events before
 /// it is published anyway.
@@ -36,7 +46,7 @@ pub const STARTUP_EVENT_PATIENCE: Duration = Duration::from_secs(10);
 pub struct Daemon {
     inner: Arc<Inner>,
     session: zenoh::Session,
-    queryables: Vec<zenoh::query::Queryable<()>>,
+    queryable: Option<zenoh::query::Queryable<()>>,
     subscriber: Option<zenoh::pubsub::Subscriber<()>>,
 }
 
@@ -45,6 +55,7 @@ struct Inner {
     agents: RwLock<BTreeMap<String, Arc<Agent>>>,
     data_dir: PathBuf,
     compute: rayon::ThreadPool,
+    fair: FairQueue,
     io: rayon::ThreadPool,
     session: zenoh::Session,
     inflight_acts: AtomicUsize,
@@ -53,7 +64,20 @@ struct Inner {
     closing: AtomicBool,
     trainer: TrainerOptions,
     store: StoreConfig,
+    limits: Limits,
 }
+
+/// Where a spec comes from, for the checks it gets.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Origin {
+    /// Created through `admin/agents`.
+    Admin,
+    /// Loaded at start (persisted, or from the config file).
+    Startup,
+}
+
+/// Directory (under `agents/`) where deleted agents' data is kept.
+const DELETED_DIR: &str = ".deleted";
 
 impl Inner {
     fn agent(&self, name: &str) -> Result<Arc<Agent>, ProtoError> {
@@ -127,15 +151,39 @@ impl Inner {
         })
     }
 
-    /// Opens an agent and registers it. Fails if the name is taken.
-    fn add_agent(self: &Arc<Self>, spec: AgentSpec) -> Result<Arc<Agent>, ProtoError> {
+    /// Opens an agent and registers it. Fails if the name is taken, the daemon hosts
+    /// `max_agents` already, or the spec is over the limits.
+    fn add_agent(
+        self: &Arc<Self>,
+        spec: AgentSpec,
+        origin: Origin,
+    ) -> Result<Arc<Agent>, ProtoError> {
         check_agent_name(&spec.name)?;
         let name = spec.name.clone();
-        if self.agents.read().expect("agents lock").contains_key(&name) {
-            return Err(ProtoError::new(
-                ErrorCode::AgentExists,
-                format!("an agent named {name:?} exists already"),
-            ));
+        {
+            let map = self.agents.read().expect("agents lock");
+            if map.contains_key(&name) {
+                return Err(ProtoError::new(
+                    ErrorCode::AgentExists,
+                    format!("an agent named {name:?} exists already"),
+                ));
+            }
+            if map.len() >= self.limits.max_agents as usize {
+                return Err(ProtoError::new(
+                    ErrorCode::OverLimit,
+                    format!(
+                        "the daemon hosts {} agents, limits.max_agents = {}",
+                        map.len(),
+                        self.limits.max_agents
+                    ),
+                ));
+            }
+        }
+        // Price the spec before anything is allocated or written for it.
+        self.limits.check_spec(&resolve_spec(spec.clone())?)?;
+        if origin == Origin::Admin {
+            // A new agent of a deleted one's name starts afresh.
+            let _ = std::fs::remove_file(self.tombstone(&name));
         }
         let (agent, recovery) = Agent::open(spec, &self.agent_dir(&name), self.store)?;
         let agent = Arc::new(agent);
@@ -186,8 +234,15 @@ impl Inner {
         }
     }
 
-    fn handle_status(&self, agent: &str) -> Result<Vec<u8>, ProtoError> {
-        Ok(encode(&self.agent(agent)?.status()))
+    fn handle_status(&self, agent: &str, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
+        let a = self.agent(agent)?;
+        if !payload.is_empty() {
+            return Err(ProtoError::new(
+                ErrorCode::Decode,
+                format!("status takes an empty payload, got {} bytes", payload.len()),
+            ));
+        }
+        Ok(encode(&a.status()))
     }
 
     fn handle_config(&self, agent: &str, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
@@ -196,6 +251,9 @@ impl Inner {
             return Ok(encode(a.spec().as_ref()));
         }
         let patch: ConfigPatch = decode(payload)?;
+        // Price the patched spec before the agent applies it.
+        self.limits
+            .check_spec(&validate::config_patch(&a.spec(), &patch)?)?;
         let spec = a.reconfigure(&patch)?;
         a.emit(EventKind::ConfigChanged, format!("{patch:?}"));
         Ok(encode(&spec))
@@ -203,23 +261,86 @@ impl Inner {
 
     fn handle_admin(self: &Arc<Self>, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
         if payload.is_empty() {
-            let agents = self
+            return Ok(encode(&self.agent_list()));
+        }
+        let spec: AgentSpec = decode(payload)?;
+        let agent = self.add_agent(spec, Origin::Admin)?;
+        let spec = agent.spec();
+        agent.emit(EventKind::AgentCreated, "created through admin".into());
+        Ok(encode(spec.as_ref()))
+    }
+
+    /// Marks a deleted agent's name so that an agent of the daemon's config file with that
+    /// name is not created again at the next start.
+    fn tombstone(&self, name: &str) -> PathBuf {
+        self.data_dir.join("agents").join(format!("{name}.deleted"))
+    }
+
+    /// Deletes an agent: unregistered first (new queries get `unknown_agent`), its queries
+    /// in flight finish, its trainer stops, its log is flushed; then its data directory is
+    /// removed or moved aside and the deletion is persisted.
+    fn handle_delete(&self, payload: &[u8]) -> Result<Vec<u8>, ProtoError> {
+        let req: DeleteAgent = decode(payload)?;
+        check_agent_name(&req.name)?;
+        let agent = self
+            .agents
+            .write()
+            .expect("agents lock")
+            .remove(&req.name)
+            .ok_or_else(|| {
+                ProtoError::new(
+                    ErrorCode::UnknownAgent,
+                    format!("no agent named {:?} is hosted here", req.name),
+                )
+            })?;
+        agent.emit(
+            EventKind::AgentDeleted,
+            format!(
+                "deleted through admin (data {})",
+                if req.remove_data { "removed" } else { "kept" }
+            ),
+        );
+        for p in agent.shutdown(Duration::from_secs(10)) {
+            tracing::warn!(agent = %req.name, "while deleting: {p}");
+        }
+        let dir = self.agent_dir(&req.name);
+        let storage = |e: std::io::Error| {
+            ProtoError::new(
+                ErrorCode::Storage,
+                format!(
+                    "agent {} is deleted, but its data directory {}: {e}",
+                    req.name,
+                    dir.display()
+                ),
+            )
+        };
+        crate::agent::write_atomic(&self.tombstone(&req.name), b"").map_err(storage)?;
+        if req.remove_data {
+            std::fs::remove_dir_all(&dir).map_err(storage)?;
+        } else {
+            let aside = self.data_dir.join("agents").join(DELETED_DIR);
+            std::fs::create_dir_all(&aside).map_err(storage)?;
+            let ms = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_millis())
+                .unwrap_or(0);
+            std::fs::rename(&dir, aside.join(format!("{}-{ms}", req.name))).map_err(storage)?;
+        }
+        tracing::info!(agent = %req.name, remove_data = req.remove_data, "agent deleted");
+        Ok(encode(&self.agent_list()))
+    }
+
+    fn agent_list(&self) -> AgentList {
+        AgentList {
+            version: PROTOCOL_VERSION,
+            agents: self
                 .agents
                 .read()
                 .expect("agents lock")
                 .keys()
                 .cloned()
-                .collect();
-            return Ok(encode(&AgentList {
-                version: PROTOCOL_VERSION,
-                agents,
-            }));
+                .collect(),
         }
-        let spec: AgentSpec = decode(payload)?;
-        let agent = self.add_agent(spec)?;
-        let spec = agent.spec();
-        agent.emit(EventKind::AgentCreated, "created through admin".into());
-        Ok(encode(spec.as_ref()))
     }
 
     fn dispatch(self: &Arc<Self>, query: zenoh::query::Query, received: Instant) {
@@ -235,6 +356,8 @@ impl Inner {
             ))
         } else if key == self.keys.admin_agents() {
             self.handle_admin(&payload)
+        } else if key == self.keys.admin_delete() {
+            self.handle_delete(&payload)
         } else {
             match self.keys.parse_agent_key(&key) {
                 Some((agent, "act")) => self.handle_act(agent, &payload, received),
@@ -244,11 +367,22 @@ impl Inner {
                     let k = key.clone();
                     return self.handle_ingest(agent, &payload, move |r| send_reply(&query, &k, r));
                 }
-                Some((agent, "status")) => self.handle_status(agent),
+                Some((agent, "status")) => self.handle_status(agent, &payload),
                 Some((agent, "config")) => self.handle_config(agent, &payload),
+                Some((agent, leaf)) if matches!(leaf, "transitions" | "events") => {
+                    Err(ProtoError::new(
+                        ErrorCode::Decode,
+                        format!(
+                            "{key} is not queryable: agent {agent:?}'s {leaf} are published, not queried"
+                        ),
+                    ))
+                }
                 _ => Err(ProtoError::new(
                     ErrorCode::Decode,
-                    format!("no such key {key}"),
+                    format!(
+                        "no such key {key}: the daemon answers <prefix>/agents/<agent>/{{act,ingest,status,config}}, \
+                         <prefix>/admin/agents and <prefix>/admin/delete"
+                    ),
                 )),
             }
         };
@@ -301,6 +435,7 @@ impl Daemon {
             agents: RwLock::new(BTreeMap::new()),
             data_dir: cfg.data_dir.clone(),
             compute,
+            fair: FairQueue::default(),
             io,
             session: session.clone(),
             inflight_acts: AtomicUsize::new(0),
@@ -312,13 +447,29 @@ impl Daemon {
                 sched_idle: cfg.trainer_sched_idle,
             },
             store: cfg.store,
+            limits: cfg.limits,
         });
         let (specs, quarantined) = startup_specs(&cfg)?;
         for spec in specs {
             let name = spec.name.clone();
-            inner
-                .add_agent(spec)
-                .map_err(|e| anyhow::anyhow!("agent {name}: {e}"))?;
+            // One agent that cannot be served (over the limits, a spec that no longer
+            // validates) must not keep the others from being served: refuse it, say why.
+            if let Err(e) = inner.add_agent(spec, Origin::Startup) {
+                let msg = format!("agent {name} was not loaded: {e}");
+                tracing::error!("{msg}");
+                inner.publish_patiently(Event {
+                    version: PROTOCOL_VERSION,
+                    agent: name,
+                    seq: 0,
+                    unix_ms: std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .map(|d| d.as_millis() as u64)
+                        .unwrap_or(0),
+                    kind: EventKind::AgentRefused,
+                    model_version: 0,
+                    message: msg,
+                });
+            }
         }
 
         for (agent, msg) in quarantined {
@@ -337,44 +488,44 @@ impl Daemon {
             });
         }
 
-        let mut queryables = Vec::new();
-        for key in ["act", "ingest", "status", "config"]
-            .into_iter()
-            .map(|leaf| keys.any_agent(leaf))
-            .chain([keys.admin_agents()])
-        {
-            let inner2 = inner.clone();
-            let q = session
-                .declare_queryable(key.clone())
-                .callback(move |query| {
-                    let received = Instant::now();
-                    let inner = inner2.clone();
-                    let is_act = query.key_expr().as_str().ends_with("/act");
-                    if is_act {
-                        let n = inner.inflight_acts.fetch_add(1, Ordering::AcqRel);
-                        if n >= inner.max_inflight_acts {
-                            inner.inflight_acts.fetch_sub(1, Ordering::AcqRel);
-                            let e = ProtoError::new(
-                                ErrorCode::Unavailable,
-                                format!("{n} act queries are in flight; retry later"),
-                            );
-                            let _ = query.reply_err(encode(&e.to_reply())).wait();
-                            return;
-                        }
+        let inner2 = inner.clone();
+        let key = keys.everything();
+        let queryable = session
+            .declare_queryable(key.clone())
+            .callback(move |query| {
+                let received = Instant::now();
+                let inner = inner2.clone();
+                let act_of = inner
+                    .keys
+                    .parse_agent_key(query.key_expr().as_str())
+                    .and_then(|(agent, leaf)| (leaf == "act").then(|| agent.to_string()));
+                if act_of.is_some() {
+                    let n = inner.inflight_acts.fetch_add(1, Ordering::AcqRel);
+                    if n >= inner.max_inflight_acts {
+                        inner.inflight_acts.fetch_sub(1, Ordering::AcqRel);
+                        let e = ProtoError::new(
+                            ErrorCode::Unavailable,
+                            format!("{n} act queries are in flight; retry later"),
+                        );
+                        let _ = query.reply_err(encode(&e.to_reply())).wait();
+                        return;
                     }
-                    inner.inflight.fetch_add(1, Ordering::AcqRel);
-                    let pool = if is_act { &inner.compute } else { &inner.io };
-                    let job_inner = inner.clone();
-                    pool.spawn(move || {
-                        let _all = InflightGuard(&job_inner.inflight);
-                        let _acts = is_act.then(|| InflightGuard(&job_inner.inflight_acts));
-                        job_inner.dispatch(query, received);
-                    });
-                })
-                .await
-                .map_err(|e| anyhow::anyhow!("cannot declare queryable {key}: {e}"))?;
-            queryables.push(q);
-        }
+                }
+                inner.inflight.fetch_add(1, Ordering::AcqRel);
+                let job_inner = inner.clone();
+                let is_act = act_of.is_some();
+                let job = move || {
+                    let _all = InflightGuard(&job_inner.inflight);
+                    let _acts = is_act.then(|| InflightGuard(&job_inner.inflight_acts));
+                    job_inner.dispatch(query, received);
+                };
+                match act_of {
+                    Some(agent) => inner.fair.spawn(&inner.compute, &agent, job),
+                    None => inner.io.spawn(job),
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot declare queryable {key}: {e}"))?;
         let inner2 = inner.clone();
         let subscriber = session
             .declare_subscriber(keys.any_agent("transitions"))
@@ -414,7 +565,7 @@ impl Daemon {
         Ok(Self {
             inner,
             session,
-            queryables,
+            queryable: Some(queryable),
             subscriber: Some(subscriber),
         })
     }
@@ -452,7 +603,7 @@ impl Daemon {
     /// served model that has none yet is written, and the session is closed.
     pub async fn shutdown(mut self, grace: Duration) -> anyhow::Result<()> {
         self.inner.closing.store(true, Ordering::Release);
-        for q in self.queryables.drain(..) {
+        if let Some(q) = self.queryable.take() {
             let _ = q.undeclare().await;
         }
         if let Some(s) = self.subscriber.take() {
@@ -535,6 +686,10 @@ fn startup_specs(cfg: &DaemonConfig) -> anyhow::Result<(Vec<AgentSpec>, Vec<(Str
         }
     }
     for spec in &cfg.agents {
+        if dir.join(format!("{}.deleted", spec.name)).exists() {
+            tracing::info!(agent = %spec.name, "not created from the config: it was deleted");
+            continue;
+        }
         specs
             .entry(spec.name.clone())
             .or_insert_with(|| spec.clone());
