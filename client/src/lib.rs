@@ -58,8 +58,8 @@ use std::time::{Duration, Instant};
 
 use foresight_proto::{
     decode, encode, ActMode, ActReply, ActRequest, AgentList, AgentSpec, AgentStatus, ConfigPatch,
-    ErrorCode, ErrorReply, Goal, IngestAck, Keys, Message, Transition, TransitionBatch,
-    MAX_BATCH_TRANSITIONS, MAX_PAYLOAD_BYTES, PROTOCOL_VERSION,
+    DeleteAgent, ErrorCode, ErrorReply, Goal, IngestAck, Keys, Message, Transition,
+    TransitionBatch, MAX_BATCH_TRANSITIONS, MAX_PAYLOAD_BYTES, PROTOCOL_VERSION,
 };
 
 pub use episode::{Episode, EpisodeOptions, Episodes, IngestStats};
@@ -388,31 +388,40 @@ impl Client {
     /// returned.
     pub async fn create_agent(&self, spec: &AgentSpec) -> Result<AgentSpec, ClientError> {
         let key = self.keys.admin_agents();
-        let patience = self.patience();
-        let started = Instant::now();
-        let mut delay = BACKOFF_START;
-        let mut retried = false;
-        loop {
-            match self.query::<AgentSpec>(&key, encode(spec)).await {
-                Ok(s) => {
-                    self.mark_answered();
-                    return Ok(s);
-                }
-                Err(e) if retried && e.code() == Some(ErrorCode::AgentExists) => {
-                    return self.agent(&spec.name).spec().await;
-                }
-                Err(e) => {
-                    if matches!(e, ClientError::Rejected { .. }) {
-                        self.mark_answered();
-                    }
-                    if !e.is_transient() || started.elapsed() + delay >= patience {
-                        return Err(self.give_up(e, &key, started));
-                    }
-                }
+        match self
+            .call_counted(&key, encode(spec), self.patience(), true)
+            .await
+        {
+            (Err(e), attempts) if attempts > 1 && e.code() == Some(ErrorCode::AgentExists) => {
+                self.agent(&spec.name).spec().await
             }
-            retried = true;
-            tokio::time::sleep(delay).await;
-            delay = (delay * 2).min(BACKOFF_MAX);
+            (r, _) => r,
+        }
+    }
+
+    /// Deletes an agent (`admin/delete`) and returns the names of the agents left. Its data
+    /// directory is kept aside in the daemon's `agents/.deleted/` unless `remove_data`. A
+    /// retry after a lost reply that finds the agent gone counts as done.
+    pub async fn delete_agent(
+        &self,
+        name: &str,
+        remove_data: bool,
+    ) -> Result<Vec<String>, ClientError> {
+        let key = self.keys.admin_delete();
+        let msg = DeleteAgent {
+            version: PROTOCOL_VERSION,
+            name: name.to_string(),
+            remove_data,
+        };
+        match self
+            .call_counted::<AgentList>(&key, encode(&msg), self.patience(), true)
+            .await
+        {
+            (Ok(list), _) => Ok(list.agents),
+            (Err(e), attempts) if attempts > 1 && e.code() == Some(ErrorCode::UnknownAgent) => {
+                self.list_agents().await
+            }
+            (Err(e), _) => Err(e),
         }
     }
 
@@ -495,22 +504,36 @@ impl Client {
         patience: Duration,
         mark: bool,
     ) -> Result<M, ClientError> {
+        self.call_counted(key, payload, patience, mark).await.0
+    }
+
+    /// [`Client::call`], also returning the attempts made (an admin request whose first
+    /// attempt's reply was lost may find its own effect on the retry).
+    async fn call_counted<M: Message>(
+        &self,
+        key: &str,
+        payload: Vec<u8>,
+        patience: Duration,
+        mark: bool,
+    ) -> (Result<M, ClientError>, u32) {
         let started = Instant::now();
         let mut delay = BACKOFF_START;
+        let mut attempts = 0;
         loop {
+            attempts += 1;
             match self.query::<M>(key, payload.clone()).await {
                 Ok(m) => {
                     if mark {
                         self.mark_answered();
                     }
-                    return Ok(m);
+                    return (Ok(m), attempts);
                 }
                 Err(e) => {
                     if mark && matches!(e, ClientError::Rejected { .. }) {
                         self.mark_answered();
                     }
                     if !e.is_transient() || started.elapsed() + delay >= patience {
-                        return Err(self.give_up(e, key, started));
+                        return (Err(self.give_up(e, key, started)), attempts);
                     }
                     tracing::debug!(key, error = %e, "retrying in {delay:?}");
                 }
