@@ -47,7 +47,6 @@
 
 #![warn(missing_docs)]
 
-pub mod bench_serve;
 pub mod episode;
 pub mod runner;
 

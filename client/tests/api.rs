@@ -1,12 +1,11 @@
 //! The client library against the real `foresightd`: act with options, acknowledged and
 //! de-duplicated ingest, status, spec and configuration, agent creation, typed errors.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
 use foresight_client::{ActOptions, Client, ClientConfig, ClientError, EpisodeOptions};
 use foresight_proto::{ActMode, AgentSpec, ConfigPatch, ErrorCode, Goal, PlannerKind, Transition};
+use foresight_testkit::{free_port, Daemon};
 
 const CONFIG: &str = "[[agents]]\nname = \"pend\"\nenv = \"pendulum\"\n\
     planner = { kind = \"random_shooting\", budget = 64, horizon = 10 }\n";
@@ -26,7 +25,7 @@ fn transition(episode: u64, step: u32) -> Transition {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn library_against_the_real_daemon() {
-    let (mut daemon, dir) = common::start_daemon("api", CONFIG);
+    let (mut daemon, dir) = Daemon::start_in_temp_dir("api", CONFIG);
     let client = Client::connect(&ClientConfig {
         connect: vec![daemon.endpoint.clone()],
         timeout: Duration::from_secs(5),
@@ -150,13 +149,13 @@ async fn library_against_the_real_daemon() {
     assert_eq!(e.code(), Some(ErrorCode::UnknownAgent));
 
     client.close().await.unwrap();
-    daemon.terminate();
+    daemon.terminate(Duration::from_secs(10));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn no_daemon_is_reported_with_endpoint_and_timeout() {
-    let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let client = Client::connect(&ClientConfig {
         connect: vec![endpoint.clone()],
         timeout: Duration::from_millis(300),

@@ -6,16 +6,13 @@
 //! It is found through `$FORESIGHTD`, else next to this test's profile directory
 //! (`target/release/foresightd` for `cargo test --release`).
 
-mod common;
-
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use common::{foresightd, free_port, Daemon};
-
 use foresight_client::{Client, ClientConfig, EpisodeOptions};
 use foresight_proto::Transition;
+use foresight_testkit::Daemon;
 
 /// Reads every record of the replay log as written (duplicates included), from the
 /// documented format: `u32` length, `u32` CRC, then a transition in the wire encoding.
@@ -63,29 +60,13 @@ fn read_log(path: &Path) -> Vec<Transition> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn episode_survives_daemon_restart_without_duplicates_or_losses() {
-    let dir = std::env::temp_dir().join(format!(
-        "foresight-restart-{}-{}",
-        std::process::id(),
-        rand::random::<u32>()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    let config = dir.join("foresightd.toml");
-    std::fs::write(
-        &config,
+    let (daemon, dir) = Daemon::start_in_temp_dir(
+        "restart",
         "[[agents]]\nname = \"pend\"\nenv = \"pendulum\"\n\
          planner = { kind = \"random_shooting\", budget = 64, horizon = 10 }\n",
-    )
-    .unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let daemon = Arc::new(Mutex::new(Daemon {
-        bin: foresightd(),
-        config,
-        data: dir.join("data"),
-        endpoint: endpoint.clone(),
-        log: dir.join("foresightd.log"),
-        child: None,
-    }));
-    daemon.lock().unwrap().spawn();
+    );
+    let endpoint = daemon.endpoint.clone();
+    let daemon = Arc::new(Mutex::new(daemon));
 
     let client = Client::connect(&ClientConfig {
         connect: vec![endpoint.clone()],
@@ -163,7 +144,7 @@ async fn episode_survives_daemon_restart_without_duplicates_or_losses() {
     let status = agent.status().await.unwrap();
     assert_eq!((status.transitions, status.episodes), (400, 2));
     client.close().await.unwrap();
-    daemon.lock().unwrap().terminate();
+    daemon.lock().unwrap().terminate(Duration::from_secs(10));
 
     // The log as written: every (episode, step) exactly once, equal to what was recorded.
     let mut log = read_log(&dir.join("data/agents/pend/replay.log"));

@@ -5,17 +5,15 @@
 //! fsync per ingest and one sender, once with group commit and four concurrent senders
 //! (whose acknowledgements then share fsyncs).
 
-mod daemon_util;
-
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use daemon_util::{batch, start_daemon, transition, Peer};
 use foresight_proto::{EventKind, IngestAck, ModelSpec, Transition};
 use foresight_server::store::ReplayStore;
 use foresight_server::trainer;
+use foresight_testkit::{batch, free_port, transition, Daemon, Peer};
 
 const AGENT: &str = r#"
 trainer_nice = 0
@@ -82,7 +80,7 @@ fn crash_run(store: &str, senders: u64) {
     let mut next_episode = 0u64;
     let mut kill_delays = Vec::new();
     for rep in 0..5u32 {
-        let mut daemon = start_daemon(&data, config);
+        let mut daemon = Daemon::start(config, &data, free_port());
         let peer = Peer::connect(&daemon.endpoint);
         let events = peer.events("crash");
         // Everything acknowledged before, and the last announced checkpoint, survived.
@@ -203,7 +201,7 @@ fn crash_run(store: &str, senders: u64) {
         );
     }
     // A last restart, then a graceful stop: everything is still there.
-    let mut daemon = start_daemon(&data, config);
+    let mut daemon = Daemon::start(config, &data, free_port());
     let peer = Peer::connect(&daemon.endpoint);
     let st = peer.status("crash");
     assert!(st.transitions >= acked.len() as u64);

@@ -3,14 +3,12 @@
 //! the middle of a record, a flipped byte inside a record, a corrupt checkpoint and an
 //! unreadable spec file.
 
-mod daemon_util;
-
 use std::time::Duration;
 
-use daemon_util::{batch, start_daemon, transition, Peer};
 use foresight_proto::{encode, ActReply, ActRequest, EventKind, IngestAck};
 use foresight_server::store::LOG_FILE;
 use foresight_server::trainer::{checkpoint_name, CURRENT_FILE, MODEL_DIR};
+use foresight_testkit::{batch, free_port, transition, Daemon, Peer};
 
 const CONFIG: &str = r#"
 trainer_nice = 0
@@ -43,7 +41,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     let log = dir.join(LOG_FILE);
 
     // 1. 48 transitions, at least one trained model with a checkpoint, clean stop.
-    let mut d = start_daemon(&data, CONFIG);
+    let mut d = Daemon::start(CONFIG, &data, free_port());
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     for ep in 0..3u64 {
@@ -68,7 +66,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
 
     // 2. Torn write: the last record cut in half.
     std::fs::write(&log, &full[..full.len() - rec / 2]).unwrap();
-    let mut d = start_daemon(&data, CONFIG);
+    let mut d = Daemon::start(CONFIG, &data, free_port());
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events
@@ -91,7 +89,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     assert_eq!(bytes.len(), 47 * rec);
     bytes[9 * rec + 8 + 5] ^= 0x20;
     std::fs::write(&log, &bytes).unwrap();
-    let mut d = start_daemon(&data, CONFIG);
+    let mut d = Daemon::start(CONFIG, &data, free_port());
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events
@@ -126,7 +124,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     let n = w.len();
     w[n - 7] ^= 0x01;
     std::fs::write(&weights, &w).unwrap();
-    let mut d = start_daemon(&data, CONFIG);
+    let mut d = Daemon::start(CONFIG, &data, free_port());
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events
@@ -151,7 +149,7 @@ fn torn_log_flipped_byte_bad_checkpoint_and_spec_are_recovered_with_events() {
     // 5. An unreadable spec file: moved aside with an event; the agent comes back from
     //    the daemon's config with its data.
     std::fs::write(dir.join("spec.json"), b"{ not json").unwrap();
-    let mut d = start_daemon(&data, CONFIG);
+    let mut d = Daemon::start(CONFIG, &data, free_port());
     let peer = Peer::connect(&d.endpoint);
     let events = peer.events("rec");
     let ev = events

@@ -5,15 +5,15 @@ use std::time::Duration;
 
 use foresight_client::runner::{run_episodes, RunOptions};
 use foresight_client::{Client, ClientError};
-use foresight_e2e::{foresight_cli, free_port, pendulum_config, DaemonProcess};
 use foresight_proto::{
     encode, ActRequest, AgentSpec, ConfigPatch, ErrorCode, Transition, TransitionBatch,
     MAX_BATCH_TRANSITIONS, PROTOCOL_VERSION,
 };
+use foresight_testkit::{foresight_cli, free_port, pendulum_config, Daemon};
 
-fn start(budget: u32) -> (tempfile::TempDir, DaemonProcess) {
+fn start(budget: u32) -> (tempfile::TempDir, Daemon) {
     let dir = tempfile::tempdir().unwrap();
-    let d = DaemonProcess::start(
+    let d = Daemon::start(
         &pendulum_config(budget),
         &dir.path().join("data"),
         free_port(),
@@ -269,7 +269,7 @@ async fn agents_are_created_at_run_time_and_config_changes_persist() {
         .expect("exit status");
     assert!(status.success(), "foresightd exited with {status}");
     // Restart on the same data directory: both agents, the patch and the data are back.
-    let daemon = DaemonProcess::start(&pendulum_config(100), &dir.path().join("data"), free_port());
+    let daemon = Daemon::start(&pendulum_config(100), &dir.path().join("data"), free_port());
     let client = daemon.client().await;
     let mut names = client.list_agents().await.unwrap();
     names.sort();

@@ -10,7 +10,7 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use foresight_e2e::{foresight_cli, free_port, DaemonProcess};
+use foresight_testkit::{foresight_cli, free_port, Daemon};
 
 struct Run {
     returns: Vec<f64>,
@@ -18,7 +18,7 @@ struct Run {
     iterations: Vec<f64>,
 }
 
-fn run_cli(daemon: &DaemonProcess, env: &str, agent: &str, episodes: u32) -> Run {
+fn run_cli(daemon: &Daemon, env: &str, agent: &str, episodes: u32) -> Run {
     let out = Command::new(foresight_cli())
         .args([
             "--connect",
@@ -68,7 +68,7 @@ static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn mbrl(env: &str, config: &str, random_below: f64, goal: f64) {
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
-    let mut daemon = DaemonProcess::start(config, &tmp.path().join("data"), free_port());
+    let mut daemon = Daemon::start(config, &tmp.path().join("data"), free_port());
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         daemon.client().await.close().await.ok();
@@ -180,7 +180,7 @@ model = { ensemble = { members = 5, hidden_layers = 3, hidden_width = 200, parti
 planner = { kind = "icem", budget = 20, horizon = 10 }
 training = { every_transitions = 30, epochs = 300, patience = 300 }
 "#;
-    let mut daemon = DaemonProcess::start(config, &tmp.path().join("data"), free_port());
+    let mut daemon = Daemon::start(config, &tmp.path().join("data"), free_port());
     let out = Command::new(foresight_cli())
         .args(["--connect", &daemon.endpoint, "--timeout-ms", "60000"])
         .args(["--json", "run", "--env", "pendulum", "--agent", "pets"])

@@ -6,7 +6,7 @@
 use std::time::{Duration, Instant};
 
 use foresight_client::runner::{run_episodes, RunOptions};
-use foresight_e2e::{free_port, DaemonProcess};
+use foresight_testkit::{free_port, Daemon};
 
 const CLIENTS: u64 = 8;
 const DURATION: Duration = Duration::from_secs(30);
@@ -43,7 +43,7 @@ fn rss_kb_of(needle: &str) -> Option<u64> {
 async fn eight_simulators_for_30_seconds() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("load-data");
-    let mut daemon = DaemonProcess::start(CONFIG, &data, free_port());
+    let mut daemon = Daemon::start(CONFIG, &data, free_port());
     let first = daemon.client().await;
     let needle = data.to_string_lossy().into_owned();
 

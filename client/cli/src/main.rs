@@ -422,7 +422,7 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
             trainer_sched_idle,
             compute_threads,
         } => {
-            use foresight_client::bench_serve::{run, BenchServeOptions};
+            use foresight_cli::bench_serve::{run, BenchServeOptions};
             let r = run(BenchServeOptions {
                 queries: *queries,
                 trainer_sched_idle: *trainer_sched_idle,

@@ -3,7 +3,7 @@
 //! are not asserted (benchmarks carry the targets); the test guards that the benchmark runs
 //! and that its figures are consistent with each other.
 
-use foresight_e2e::foresight_cli;
+use foresight_testkit::foresight_cli;
 
 #[test]
 fn bench_serve_reports_every_phase_and_baseline() {

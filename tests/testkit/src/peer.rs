@@ -1,22 +1,12 @@
-//! Shared helpers of the `daemon_*` tests: spawn the real `foresightd` binary on a free
-//! loopback port ([`DaemonProcess`]), talk to it over a plain Zenoh peer session, collect
-//! its events, and generate deterministic transitions.
+//! A plain Zenoh peer session to a daemon: raw queries (to see exactly what the daemon
+//! answers, error replies included) and its event stream, without the client library's
+//! retries.
 
-#![allow(dead_code)]
-
-use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use foresight_proto::{decode, encode, ErrorReply, Event, Keys, Message, Transition};
+use foresight_proto::{decode, ErrorReply, Event, Keys, Message};
 use zenoh::Wait;
-
-pub use foresight_e2e::{free_port, DaemonProcess};
-
-/// Starts `foresightd` with `config` (TOML, written next to `data_dir`) on a free port.
-pub fn start_daemon(data_dir: &Path, config: &str) -> DaemonProcess {
-    DaemonProcess::start(config, data_dir, free_port())
-}
 
 /// A Zenoh peer connected to one daemon.
 pub struct Peer {
@@ -157,28 +147,4 @@ impl Events {
             std::thread::sleep(Duration::from_millis(20));
         }
     }
-}
-
-/// A deterministic pendulum-shaped transition (obs 3, act 1) for `(episode, step)`.
-pub fn transition(episode: u64, step: u32) -> Transition {
-    let th = (episode as f32 * 0.37 + step as f32 * 0.05).sin() * 3.0;
-    let thdot = ((episode * 31 + step as u64) % 17) as f32 * 0.5 - 4.0;
-    let u = ((episode * 7 + step as u64 * 3) % 11) as f32 / 2.5 - 2.0;
-    let th2 = th + 0.05 * thdot;
-    let thdot2 = thdot + 0.05 * (3.0 * th.sin() * 5.0 + 3.0 * u);
-    Transition {
-        episode,
-        step,
-        observation: vec![th.cos(), th.sin(), thdot],
-        action: vec![u],
-        reward: -(th * th + 0.1 * thdot * thdot),
-        next_observation: vec![th2.cos(), th2.sin(), thdot2],
-        terminated: false,
-        truncated: false,
-    }
-}
-
-/// Encodes a batch.
-pub fn batch(ts: Vec<Transition>) -> Vec<u8> {
-    encode(&foresight_proto::TransitionBatch::new(ts))
 }

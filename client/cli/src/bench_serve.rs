@@ -44,7 +44,7 @@ use foresight_server::store::{FsyncMode, ReplayStore, SharedStore, StoreConfig};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::{Client, ClientConfig};
+use foresight_client::{Client, ClientConfig};
 
 /// What to measure.
 #[derive(Debug, Clone, Serialize)]
