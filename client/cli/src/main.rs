@@ -104,6 +104,15 @@ enum Command {
         /// Spec file.
         spec: PathBuf,
     },
+    /// Delete an agent; its data directory is kept aside in the daemon's
+    /// `agents/.deleted/` unless --remove-data.
+    Delete {
+        /// Agent name.
+        name: String,
+        /// Also remove its data (replay log, checkpoints) instead of keeping it aside.
+        #[arg(long)]
+        remove_data: bool,
+    },
     /// List the environments with their observation and action specs.
     Envs,
     /// Benchmarks (tables, or JSON lines with --json); figures are ratios against baselines
@@ -313,6 +322,29 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 println!(
                     "created agent {} (obs {}, act {})",
                     created.name, created.obs_dim, created.act_dim
+                );
+            }
+            client.close().await?;
+            Ok(())
+        }
+        Command::Delete { name, remove_data } => {
+            let client = Client::connect(&client_config(&cli)).await?;
+            let left = client.delete_agent(name, *remove_data).await?;
+            if cli.json {
+                println!("{}", json!({ "deleted": name, "agents": left }));
+            } else {
+                println!(
+                    "deleted agent {name} (data {}); agents left: {}",
+                    if *remove_data {
+                        "removed"
+                    } else {
+                        "kept aside"
+                    },
+                    if left.is_empty() {
+                        "none".to_string()
+                    } else {
+                        left.join(", ")
+                    }
                 );
             }
             client.close().await?;
