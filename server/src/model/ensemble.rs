@@ -7,9 +7,10 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+pub use super::kernel::Decode;
 use super::kernel::{
-    exp_approx, run_batched, sigmoid, softplus, AdamW, BatchWorkspace, Members, Mlp, MlpBuffers,
-    PackedNets, TrainCache,
+    exp_approx, nll_grad, run_batched, AdamW, BatchWorkspace, Members, Mlp, MlpBuffers, PackedNets,
+    TrainCache,
 };
 use super::ModelError;
 
@@ -243,168 +244,6 @@ pub struct Ensemble {
     pub(crate) members: Members,
     pub(crate) norm: Normalizer,
     pub(crate) version: u64,
-}
-
-/// Per-output decoding constants shared by prediction, rollout and training: a network's
-/// raw output row `[μ_n (dim), raw log-variance (dim)]` becomes `[mean delta, variance]`
-/// in data units (obtained from [`Ensemble`]; passed to [`crate::model::kernel::run_batched`]).
-#[derive(Debug, Clone, Copy)]
-pub struct Decode<'a> {
-    /// Target dimension (observation delta, plus the reward when predicted).
-    pub dim: usize,
-    /// Soft lower bound of the log-variance.
-    pub lo: f32,
-    /// Soft upper bound of the log-variance.
-    pub hi: f32,
-    /// Target normaliser mean, `dim` values.
-    pub target_mean: &'a [f32],
-    /// Target normaliser standard deviation, `dim` values.
-    pub target_std: &'a [f32],
-}
-
-impl Decode<'_> {
-    /// Soft clamp of a raw log-variance.
-    #[inline(always)]
-    pub fn clamp_logvar(&self, raw: f32) -> f32 {
-        let a = self.hi - softplus(self.hi - raw);
-        self.lo + softplus(a - self.lo)
-    }
-
-    /// `(e^lo, e^hi)`, the constants of [`Decode::variance_n`].
-    #[inline(always)]
-    pub fn variance_bounds(&self) -> (f32, f32) {
-        (exp_approx(self.lo), exp_approx(self.hi))
-    }
-
-    /// `exp(clamp_logvar(raw))` in closed form, with `(elo, ehi)` from
-    /// [`Decode::variance_bounds`]: since `exp(softplus(z)) = 1 + eᶻ`,
-    /// `exp(lo + softplus(hi − softplus(hi − raw) − lo)) = e^lo + e^hi / (1 + e^(hi − raw))`:
-    /// one exponential and one division instead of three exponentials and two logarithms.
-    /// Equal to the soft-clamped variance up to rounding (relative error ≈ 1e-6).
-    #[inline(always)]
-    pub fn variance_n(&self, raw: f32, elo: f32, ehi: f32) -> f32 {
-        elo + ehi / (1.0 + exp_approx(self.hi - raw))
-    }
-
-    /// Replaces a raw output row `[μ_n (dim), raw lv (dim)]` by `[delta mean, variance]`
-    /// in data units.
-    #[inline(always)]
-    pub fn decode_in_place(&self, row: &mut [f32]) {
-        let (mu, lv) = row.split_at_mut(self.dim);
-        for ((m, &s), &t) in mu.iter_mut().zip(self.target_std).zip(self.target_mean) {
-            *m = *m * s + t;
-        }
-        // Fixed-width blocks (padded at the end) so the transcendental part always runs in
-        // vector registers, also for the last `dim mod 16` values.
-        const W: usize = 16;
-        let (elo, ehi) = self.variance_bounds();
-        for (l, s) in lv.chunks_mut(W).zip(self.target_std.chunks(W)) {
-            let n = l.len();
-            let mut v = [0.0f32; W];
-            let mut s2 = [0.0f32; W];
-            v[..n].copy_from_slice(l);
-            for (a, &b) in s2.iter_mut().zip(s) {
-                *a = b * b;
-            }
-            for (x, &q) in v.iter_mut().zip(&s2) {
-                *x = self.variance_n(*x, elo, ehi) * q;
-            }
-            l.copy_from_slice(&v[..n]);
-        }
-    }
-
-    /// [`Decode::decode_in_place`] on a feature-major block: `y[f·lanes + r]` is output
-    /// `f` of row `r`, for `2·dim` outputs. Same arithmetic per value (bit-identical), on
-    /// contiguous lanes; `#[inline(always)]` so that it is compiled with the caller's
-    /// target features (the packed kernel's last layer).
-    #[inline(always)]
-    pub fn decode_lanes(&self, y: &mut [f32], lanes: usize) {
-        let dim = self.dim;
-        let (mu, lv) = y[..2 * dim * lanes].split_at_mut(dim * lanes);
-        for ((m, &s), &t) in mu
-            .chunks_exact_mut(lanes)
-            .zip(self.target_std)
-            .zip(self.target_mean)
-        {
-            for v in m {
-                *v = *v * s + t;
-            }
-        }
-        let (elo, ehi) = self.variance_bounds();
-        for (l, &s) in lv.chunks_exact_mut(lanes).zip(self.target_std) {
-            let q = s * s;
-            for v in l {
-                *v = self.variance_n(*v, elo, ehi) * q;
-            }
-        }
-    }
-
-    /// [`Decode::decode_in_place`] on every `2·dim` row of `rows`, vectorised (AVX-512 /
-    /// AVX2 builds chosen at run time; bit-identical to the baseline build).
-    pub fn decode_rows(&self, rows: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU supports the enabled features.
-                return unsafe { self.decode_rows_avx512(rows) };
-            }
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU supports the enabled features.
-                return unsafe { self.decode_rows_avx2(rows) };
-            }
-        }
-        self.decode_rows_generic(rows)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn decode_rows_avx512(&self, rows: &mut [f32]) {
-        self.decode_rows_generic(rows)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn decode_rows_avx2(&self, rows: &mut [f32]) {
-        self.decode_rows_generic(rows)
-    }
-
-    #[inline(always)]
-    fn decode_rows_generic(&self, rows: &mut [f32]) {
-        // The log-variances of several rows are gathered into one fixed-size block, so
-        // that the transcendental part runs on full vectors whatever `dim` is. Same
-        // arithmetic per value as `decode_in_place`.
-        const B: usize = 256;
-        let dim = self.dim;
-        if dim == 0 || dim > B {
-            for row in rows.chunks_exact_mut(2 * dim.max(1)) {
-                self.decode_in_place(row);
-            }
-            return;
-        }
-        let per = B / dim;
-        let mut s2 = [0.0f32; B];
-        for (i, q) in s2[..per * dim].iter_mut().enumerate() {
-            let s = self.target_std[i % dim];
-            *q = s * s;
-        }
-        let mut buf = [0.0f32; B];
-        let (elo, ehi) = self.variance_bounds();
-        for group in rows.chunks_mut(per * 2 * dim) {
-            for (r, row) in group.chunks_exact_mut(2 * dim).enumerate() {
-                let (mu, lv) = row.split_at_mut(dim);
-                for ((m, &s), &t) in mu.iter_mut().zip(self.target_std).zip(self.target_mean) {
-                    *m = *m * s + t;
-                }
-                buf[r * dim..(r + 1) * dim].copy_from_slice(lv);
-            }
-            for (x, &q) in buf.iter_mut().zip(&s2) {
-                *x = self.variance_n(*x, elo, ehi) * q;
-            }
-            for (r, row) in group.chunks_exact_mut(2 * dim).enumerate() {
-                row[dim..].copy_from_slice(&buf[r * dim..(r + 1) * dim]);
-            }
-        }
-    }
 }
 
 impl Ensemble {
@@ -665,77 +504,11 @@ impl Ensemble {
                 "need at least 2 transitions, got {n}"
             )));
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let mut idx: Vec<usize> = (0..n).collect();
-        idx.shuffle(&mut rng);
-        let n_val = ((n as f64 * cfg.validation_fraction.clamp(0.0, 0.5) as f64).round() as usize)
-            .min(n - 1);
-        let (val_idx, train_idx) = idx.split_at(n_val);
-        let (val_idx, train_idx) = (val_idx.to_vec(), train_idx.to_vec());
-
-        // Normalised inputs and targets of all rows.
-        let (od, ad) = (self.obs_dim, self.act_dim);
-        let ind = od + ad;
-        let dim = self.target_dim();
-        let mut x = vec![0.0f32; n * ind];
-        let mut y = vec![0.0f32; n * dim];
-        for r in 0..n {
-            x[r * ind..r * ind + od].copy_from_slice(&data.obs[r * od..(r + 1) * od]);
-            x[r * ind + od..(r + 1) * ind].copy_from_slice(&data.act[r * ad..(r + 1) * ad]);
-            for d in 0..od {
-                y[r * dim + d] = data.next_obs[r * od + d] - data.obs[r * od + d];
-            }
-            if let Some(rw) = data.reward {
-                y[r * dim + od] = rw[r];
-            }
-        }
-        let (im, is) = column_stats(&x, ind, &train_idx);
-        let (tm, ts) = column_stats(&y, dim, &train_idx);
-        self.norm = Normalizer {
-            input_mean: im,
-            input_std: is,
-            target_mean: tm,
-            target_std: ts,
-        };
-        let standardize = |data: &mut [f32], width: usize, mean: &[f32], std: &[f32]| {
-            for row in data.chunks_exact_mut(width) {
-                for ((v, &m), &s) in row.iter_mut().zip(mean).zip(std) {
-                    *v = (*v - m) / s;
-                }
-            }
-        };
-        standardize(&mut x, ind, &self.norm.input_mean, &self.norm.input_std);
-        standardize(&mut y, dim, &self.norm.target_mean, &self.norm.target_std);
-
-        let e = self.members();
+        let (val_idx, train_idx) = split_rows(n, cfg);
+        let (x, y) = self.fit_normalizer(data, n, &train_idx);
         let bs = cfg.batch_size.max(1).min(train_idx.len());
-        let mut states: Vec<MemberTrainer> = (0..e)
-            .map(|k| {
-                let mut mrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x9E37_79B9 + k as u64));
-                let order = if cfg.bootstrap {
-                    (0..train_idx.len())
-                        .map(|_| train_idx[mrng.random_range(0..train_idx.len())])
-                        .collect()
-                } else {
-                    train_idx.clone()
-                };
-                MemberTrainer {
-                    opt: AdamW::new(&self.members[k], cfg.learning_rate, cfg.weight_decay),
-                    grads: MlpBuffers::zeros_like(&self.members[k]),
-                    cache: TrainCache::default(),
-                    xb: vec![0.0; bs * ind],
-                    yb: vec![0.0; bs * dim],
-                    dout: vec![0.0; bs * 2 * dim],
-                    order,
-                    rng: mrng,
-                    loss: 0.0,
-                    best_mse: f32::INFINITY,
-                    best_nll: f32::INFINITY,
-                    best: None,
-                }
-            })
-            .collect();
         let n_batches = train_idx.len().div_ceil(bs);
+        let mut states = self.member_trainers(cfg, &train_idx, bs);
         let mut report = TrainReport {
             epochs: 0,
             train_rows: train_idx.len(),
@@ -746,72 +519,25 @@ impl Ensemble {
             best_validation_mse: vec![],
             stopped_early: false,
         };
-        let (lo, hi) = (self.spec.min_logvar, self.spec.max_logvar);
-        let clip = cfg.grad_clip;
         let mut since_improvement = 0usize;
         let mut ws = BatchWorkspace::default();
         for _epoch in 0..cfg.max_epochs {
-            states.iter_mut().for_each(|s| {
-                let MemberTrainer { order, rng, .. } = s;
-                order.shuffle(rng);
-                s.loss = 0.0;
-            });
-            for b in 0..n_batches {
-                self.members
-                    .par_iter_mut()
-                    .zip(states.par_iter_mut())
-                    .with_max_len(1)
-                    .for_each(|(mlp, st)| {
-                        let r0 = b * bs;
-                        let rows = (st.order.len() - r0).min(bs);
-                        for j in 0..rows {
-                            let r = st.order[r0 + j];
-                            st.xb[j * ind..(j + 1) * ind]
-                                .copy_from_slice(&x[r * ind..(r + 1) * ind]);
-                            st.yb[j * dim..(j + 1) * dim]
-                                .copy_from_slice(&y[r * dim..(r + 1) * dim]);
-                        }
-                        mlp.forward_train(rows, &st.xb, &mut st.cache);
-                        st.loss += nll_grad(&st.cache.out, &st.yb, rows, dim, lo, hi, &mut st.dout)
-                            * rows as f64;
-                        mlp.backward(&mut st.cache, &mut st.dout, &mut st.grads);
-                        if clip > 0.0 {
-                            let norm = st.grads.norm();
-                            if norm > clip {
-                                st.grads.scale(clip / norm);
-                            }
-                        }
-                        st.opt.step(mlp, &st.grads);
-                    });
-            }
+            let loss = self.train_epoch(&mut states, &x, &y, bs, n_batches, cfg.grad_clip);
             report.epochs += 1;
             report
                 .train_nll
-                .push((states.iter().map(|s| s.loss).sum::<f64>() / train_idx.len() as f64) as f32);
+                .push((loss / train_idx.len() as f64) as f32);
             if val_idx.is_empty() {
                 continue;
             }
             let scores = self.validation_scores(&x, &y, &val_idx, &mut ws);
             report
                 .validation_mse
-                .push(scores.iter().map(|s| s.0).sum::<f32>() / e as f32);
+                .push(scores.iter().map(|s| s.0).sum::<f32>() / self.members() as f32);
             report
                 .validation_nll
                 .push(scores.iter().map(|s| s.1).sum::<f32>());
-            let mut improved = false;
-            for (k, st) in states.iter_mut().enumerate() {
-                let (mse, nll) = scores[k];
-                let margin = 1e-3f32.max(0.005 * st.best_nll.abs());
-                if !st.best_nll.is_finite() || nll < st.best_nll - margin {
-                    improved = true;
-                }
-                if nll < st.best_nll {
-                    st.best_nll = nll;
-                    st.best_mse = mse;
-                    st.best = Some(self.members[k].clone());
-                }
-            }
-            if improved {
+            if self.keep_best(&mut states, &scores) {
                 since_improvement = 0;
             } else {
                 since_improvement += 1;
@@ -828,6 +554,151 @@ impl Ensemble {
         }
         report.best_validation_mse = states.iter().map(|s| s.best_mse).collect();
         Ok(report)
+    }
+
+    /// The network inputs `[obs, act]` (`n × (obs_dim + act_dim)`) and targets
+    /// `[next_obs − obs, reward?]` (`n × target_dim`) of the rows of `data`, standardised
+    /// with statistics of the rows `train_idx`, which become the normaliser.
+    fn fit_normalizer(
+        &mut self,
+        data: &Transitions<'_>,
+        n: usize,
+        train_idx: &[usize],
+    ) -> (Vec<f32>, Vec<f32>) {
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let ind = od + ad;
+        let dim = self.target_dim();
+        let mut x = vec![0.0f32; n * ind];
+        let mut y = vec![0.0f32; n * dim];
+        for r in 0..n {
+            x[r * ind..r * ind + od].copy_from_slice(&data.obs[r * od..(r + 1) * od]);
+            x[r * ind + od..(r + 1) * ind].copy_from_slice(&data.act[r * ad..(r + 1) * ad]);
+            for d in 0..od {
+                y[r * dim + d] = data.next_obs[r * od + d] - data.obs[r * od + d];
+            }
+            if let Some(rw) = data.reward {
+                y[r * dim + od] = rw[r];
+            }
+        }
+        let (im, is) = column_stats(&x, ind, train_idx);
+        let (tm, ts) = column_stats(&y, dim, train_idx);
+        self.norm = Normalizer {
+            input_mean: im,
+            input_std: is,
+            target_mean: tm,
+            target_std: ts,
+        };
+        standardize(&mut x, ind, &self.norm.input_mean, &self.norm.input_std);
+        standardize(&mut y, dim, &self.norm.target_mean, &self.norm.target_std);
+        (x, y)
+    }
+
+    /// Per-member training state for [`Ensemble::fit`]: AdamW, buffers for minibatches of
+    /// `bs` rows, and the member's row order (its bootstrap resample of `train_idx`, or
+    /// `train_idx` itself), each member with its own generator derived from `cfg.seed`.
+    fn member_trainers(
+        &self,
+        cfg: &TrainConfig,
+        train_idx: &[usize],
+        bs: usize,
+    ) -> Vec<MemberTrainer> {
+        let (ind, dim) = (self.obs_dim + self.act_dim, self.target_dim());
+        (0..self.members())
+            .map(|k| {
+                let mut mrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x9E37_79B9 + k as u64));
+                let order = if cfg.bootstrap {
+                    (0..train_idx.len())
+                        .map(|_| train_idx[mrng.random_range(0..train_idx.len())])
+                        .collect()
+                } else {
+                    train_idx.to_vec()
+                };
+                MemberTrainer {
+                    opt: AdamW::new(&self.members[k], cfg.learning_rate, cfg.weight_decay),
+                    grads: MlpBuffers::zeros_like(&self.members[k]),
+                    cache: TrainCache::default(),
+                    xb: vec![0.0; bs * ind],
+                    yb: vec![0.0; bs * dim],
+                    dout: vec![0.0; bs * 2 * dim],
+                    order,
+                    rng: mrng,
+                    loss: 0.0,
+                    best_mse: f32::INFINITY,
+                    best_nll: f32::INFINITY,
+                    best: None,
+                }
+            })
+            .collect()
+    }
+
+    /// One pass over the training split: every member reshuffles its row order, then
+    /// takes `n_batches` AdamW steps on minibatches of `bs` rows of the standardised `x`,
+    /// `y`, with its gradient clipped to norm `clip` (0 = off); members run in parallel.
+    /// Returns the summed NLL of all rows of all members.
+    fn train_epoch(
+        &mut self,
+        states: &mut [MemberTrainer],
+        x: &[f32],
+        y: &[f32],
+        bs: usize,
+        n_batches: usize,
+        clip: f32,
+    ) -> f64 {
+        let (ind, dim) = (self.obs_dim + self.act_dim, self.target_dim());
+        let (lo, hi) = (self.spec.min_logvar, self.spec.max_logvar);
+        states.iter_mut().for_each(|s| {
+            let MemberTrainer { order, rng, .. } = s;
+            order.shuffle(rng);
+            s.loss = 0.0;
+        });
+        for b in 0..n_batches {
+            self.members
+                .par_iter_mut()
+                .zip(states.par_iter_mut())
+                .with_max_len(1)
+                .for_each(|(mlp, st)| {
+                    let r0 = b * bs;
+                    let rows = (st.order.len() - r0).min(bs);
+                    for j in 0..rows {
+                        let r = st.order[r0 + j];
+                        st.xb[j * ind..(j + 1) * ind].copy_from_slice(&x[r * ind..(r + 1) * ind]);
+                        st.yb[j * dim..(j + 1) * dim].copy_from_slice(&y[r * dim..(r + 1) * dim]);
+                    }
+                    mlp.forward_train(rows, &st.xb, &mut st.cache);
+                    st.loss += nll_grad(&st.cache.out, &st.yb, rows, dim, lo, hi, &mut st.dout)
+                        * rows as f64;
+                    mlp.backward(&mut st.cache, &mut st.dout, &mut st.grads);
+                    if clip > 0.0 {
+                        let norm = st.grads.norm();
+                        if norm > clip {
+                            st.grads.scale(clip / norm);
+                        }
+                    }
+                    st.opt.step(mlp, &st.grads);
+                });
+        }
+        states.iter().map(|s| s.loss).sum::<f64>()
+    }
+
+    /// Early-stopping bookkeeping after a validation pass with per-member `(MSE, NLL)`
+    /// `scores`: a member at its best NLL so far keeps a copy of its weights (restored at
+    /// the end of [`Ensemble::fit`]). Returns whether any member improved on its previous
+    /// best by more than `max(1e-3, 0.5 %)` (or had none).
+    fn keep_best(&self, states: &mut [MemberTrainer], scores: &[(f32, f32)]) -> bool {
+        let mut improved = false;
+        for (k, st) in states.iter_mut().enumerate() {
+            let (mse, nll) = scores[k];
+            let margin = 1e-3f32.max(0.005 * st.best_nll.abs());
+            if !st.best_nll.is_finite() || nll < st.best_nll - margin {
+                improved = true;
+            }
+            if nll < st.best_nll {
+                st.best_nll = nll;
+                st.best_mse = mse;
+                st.best = Some(self.members[k].clone());
+            }
+        }
+        improved
     }
 
     /// Per-member `(MSE, NLL)` of the normalised prediction on rows `idx` of `x`/`y`.
@@ -915,6 +786,29 @@ impl Ensemble {
     }
 }
 
+/// The validation rows and the training rows of [`Ensemble::fit`]: a shuffle of `0..n`
+/// seeded by `cfg.seed`, its first `validation_fraction` (at most half, and at least one
+/// training row left) held out.
+fn split_rows(n: usize, cfg: &TrainConfig) -> (Vec<usize>, Vec<usize>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut idx: Vec<usize> = (0..n).collect();
+    idx.shuffle(&mut rng);
+    let n_val =
+        ((n as f64 * cfg.validation_fraction.clamp(0.0, 0.5) as f64).round() as usize).min(n - 1);
+    let train_idx = idx.split_off(n_val);
+    (idx, train_idx)
+}
+
+/// `(v − mean) / std` per column of the row-major `data` (`width` columns), in place.
+fn standardize(data: &mut [f32], width: usize, mean: &[f32], std: &[f32]) {
+    for row in data.chunks_exact_mut(width) {
+        for ((v, &m), &s) in row.iter_mut().zip(mean).zip(std) {
+            *v = (*v - m) / s;
+        }
+    }
+}
+
+/// One member's state during [`Ensemble::fit`].
 struct MemberTrainer {
     opt: AdamW,
     grads: MlpBuffers,
@@ -928,133 +822,4 @@ struct MemberTrainer {
     best_mse: f32,
     best_nll: f32,
     best: Option<Mlp>,
-}
-
-/// Mean Gaussian NLL over `rows` of raw outputs `out` (`rows × 2·dim`: mean, raw
-/// log-variance) against `y` (`rows × dim`), with the soft clamp between `lo` and `hi`;
-/// writes ∂NLL/∂out into `d`. Dispatched to AVX-512 / AVX2 builds at run time.
-fn nll_grad(
-    out: &[f32],
-    y: &[f32],
-    rows: usize,
-    dim: usize,
-    lo: f32,
-    hi: f32,
-    d: &mut [f32],
-) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the enabled features.
-            return unsafe { nll_grad_avx512(out, y, rows, dim, lo, hi, d) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports the enabled features.
-            return unsafe { nll_grad_avx2(out, y, rows, dim, lo, hi, d) };
-        }
-    }
-    nll_grad_generic(out, y, rows, dim, lo, hi, d)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn nll_grad_avx512(
-    out: &[f32],
-    y: &[f32],
-    rows: usize,
-    dim: usize,
-    lo: f32,
-    hi: f32,
-    d: &mut [f32],
-) -> f64 {
-    nll_grad_generic(out, y, rows, dim, lo, hi, d)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn nll_grad_avx2(
-    out: &[f32],
-    y: &[f32],
-    rows: usize,
-    dim: usize,
-    lo: f32,
-    hi: f32,
-    d: &mut [f32],
-) -> f64 {
-    nll_grad_generic(out, y, rows, dim, lo, hi, d)
-}
-
-/// Per-value NLL term and gradients: `(term, ∂/∂mean, ∂/∂raw)`, the gradients scaled by
-/// `inv`.
-#[inline(always)]
-fn nll_value(err: f32, raw: f32, lo: f32, hi: f32, inv: f32) -> (f32, f32, f32) {
-    let a = hi - softplus(hi - raw);
-    let da = sigmoid(hi - raw);
-    let lv = lo + softplus(a - lo);
-    let dlv = sigmoid(a - lo) * da;
-    let iv = exp_approx(-lv);
-    (
-        0.5 * (err * err * iv + lv),
-        err * iv * inv,
-        0.5 * (1.0 - err * err * iv) * dlv * inv,
-    )
-}
-
-#[inline(always)]
-fn nll_grad_generic(
-    out: &[f32],
-    y: &[f32],
-    rows: usize,
-    dim: usize,
-    lo: f32,
-    hi: f32,
-    d: &mut [f32],
-) -> f64 {
-    let inv = 1.0 / rows as f32;
-    // Values of several rows are processed as one fixed-size block, so the
-    // transcendental part runs on full vectors whatever `dim` is.
-    const B: usize = 256;
-    if dim == 0 || dim > B {
-        let mut total = 0.0f64;
-        for r in 0..rows {
-            for j in 0..dim {
-                let o = &out[r * 2 * dim..(r + 1) * 2 * dim];
-                let (t, gm, gl) = nll_value(o[j] - y[r * dim + j], o[dim + j], lo, hi, inv);
-                total += t as f64;
-                d[r * 2 * dim + j] = gm;
-                d[r * 2 * dim + dim + j] = gl;
-            }
-        }
-        return total / rows.max(1) as f64;
-    }
-    let per = B / dim;
-    let mut total = 0.0f64;
-    let (mut err, mut raw) = ([0.0f32; B], [0.0f32; B]);
-    let (mut term, mut gmu, mut glv) = ([0.0f32; B], [0.0f32; B], [0.0f32; B]);
-    let mut r0 = 0;
-    while r0 < rows {
-        let nr = per.min(rows - r0);
-        for r in 0..nr {
-            let o = &out[(r0 + r) * 2 * dim..(r0 + r + 1) * 2 * dim];
-            let t = &y[(r0 + r) * dim..(r0 + r + 1) * dim];
-            for ((e, &m), &t) in err[r * dim..(r + 1) * dim].iter_mut().zip(&o[..dim]).zip(t) {
-                *e = m - t;
-            }
-            raw[r * dim..(r + 1) * dim].copy_from_slice(&o[dim..]);
-        }
-        for i in 0..B {
-            let (t, gm, gl) = nll_value(err[i], raw[i], lo, hi, inv);
-            term[i] = t;
-            gmu[i] = gm;
-            glv[i] = gl;
-        }
-        total += term[..nr * dim].iter().map(|&t| t as f64).sum::<f64>();
-        for r in 0..nr {
-            let g = &mut d[(r0 + r) * 2 * dim..(r0 + r + 1) * 2 * dim];
-            g[..dim].copy_from_slice(&gmu[r * dim..(r + 1) * dim]);
-            g[dim..].copy_from_slice(&glv[r * dim..(r + 1) * dim]);
-        }
-        r0 += nr;
-    }
-    total / rows as f64
 }

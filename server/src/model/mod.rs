@@ -88,28 +88,27 @@
 //! # Performance
 //!
 //! Predictions and rollouts use the members' weights packed once per model snapshot
-//! ([`kernel::Members::packed`], dropped whenever the weights may change) into blocks of 12
-//! output columns ([`kernel::PackedNets`]). Rows go through all layers in blocks of 32,
-//! held feature-major on the stack, so that one layer's output is the next one's input
-//! without transposition: a micro-kernel of 2 row vectors × 12 columns (24 zmm
-//! accumulators initialised with the bias, 2 loads + 12 broadcasts at constant offsets per
-//! 24 FMAs) with the hidden activation applied in registers before the store (vector
-//! `exp` by `vscalefps`, `rcp14` + one Newton step). A member segment of up to
-//! [`kernel::ROW_CHUNK`] rows is one call; only the block's input and output are
-//! transposed. Without AVX-512F+FMA, for layers wider than 512, and in training, each layer is one
-//! `matrixmultiply::sgemm` call followed by a fused bias + activation pass (AVX-512+FMA /
-//! AVX2+FMA builds of the activation are selected at run time; results are reproducible on
-//! a given machine and may differ in the last bits between CPU generations). sgemm is
-//! single-threaded — the workspace depends on `matrixmultiply` **without** its
+//! ([`kernel::Members::packed`], dropped whenever the weights may change) for an AVX-512
+//! kernel ([`kernel::PackedNets`]) that runs rows through all layers in blocks held
+//! feature-major on the stack, with the activation and the output decoding applied in
+//! registers: small row batches then cost no weight repacking. Without AVX-512F + FMA,
+//! for layers wider than 512, and in training, each layer is one `matrixmultiply::sgemm`
+//! call followed by a fused bias + activation pass. The vectorised loops run in an
+//! AVX-512, AVX2 or baseline build chosen once per process ([`kernel::isa`];
+//! `FORESIGHT_ISA=avx2|generic` forces a lower one): results are reproducible on a given
+//! machine and may differ in the last bits between instruction sets.
+//!
+//! sgemm is single-threaded — the workspace depends on `matrixmultiply` **without** its
 //! `threading` feature, which is the `MATMUL_NUM_THREADS=1` behaviour; do not enable it —
 //! and rayon parallelises: predictions and training batches go through
 //! [`kernel::run_batched`], which cuts the rows of all members into equal contiguous
 //! ranges, a few tasks per thread (so that the others can steal from a preempted thread);
 //! rollouts run one whole-horizon task per set of sequences ([`kernel::run_members`]
-//! inside each). Results never depend on the split or the thread count; rollout noise is counter-based for that
-//! reason ([`kernel::counter_normal`]). The hot path does not allocate except
-//! matrixmultiply's own packing buffer inside each sgemm call (training, non-AVX-512).
-
+//! inside each). Results never depend on the split or the thread count; rollout noise is
+//! counter-based for that reason ([`kernel::counter_normal`]). The hot path does not
+//! allocate except matrixmultiply's own packing buffer inside each sgemm call (training,
+//! non-AVX-512).
+//!
 //! # Benchmark
 //!
 //! [`bench::run`] measures this machine's sgemm peak and the ensemble forward pass,

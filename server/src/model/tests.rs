@@ -1,6 +1,10 @@
-//! Acceptance tests of issue 4 (gradient check, calibration, uncertainty separation,
-//! Pendulum / CartPole one-step accuracy, rollout semantics). Checkpoint round trips are
-//! tested in [`super::checkpoint`].
+//! Tests of the ensemble model as a whole: the NLL gradient against finite differences,
+//! calibration of the aleatoric variance, separation of aleatoric and epistemic
+//! uncertainty, one-step accuracy on Pendulum and CartPole (also with a reward head),
+//! reproducible training, and the rollout semantics (agreement with prediction, TS1 /
+//! TS∞ propagation, the mean path, early stop, independence of the thread count,
+//! workspace reuse, weight changes reaching the packed kernel). Checkpoint round trips
+//! are tested in [`super::checkpoint`], the kernel's parts next to their code.
 
 use std::sync::OnceLock;
 
@@ -512,82 +516,6 @@ fn results_do_not_depend_on_thread_count() {
     let (t4, p4) = run(4);
     assert_eq!(t1, t4);
     assert_eq!(p1, p4);
-}
-
-/// The blocked, vectorised decoding equals the row-by-row reference bit for bit.
-#[test]
-fn blocked_decode_matches_row_decode() {
-    for dim in [1usize, 3, 18, 19, 40] {
-        let tm: Vec<f32> = (0..dim).map(|d| d as f32 * 0.1 - 0.3).collect();
-        let ts: Vec<f32> = (0..dim).map(|d| 0.5 + d as f32 * 0.07).collect();
-        let dec = ensemble::Decode {
-            dim,
-            lo: -10.0,
-            hi: 0.5,
-            target_mean: &tm,
-            target_std: &ts,
-        };
-        let rows = 37;
-        let raw: Vec<f32> = (0..rows * 2 * dim)
-            .map(|i| ((i * 7919 % 1000) as f32 / 50.0) - 10.0)
-            .collect();
-        let mut a = raw.clone();
-        dec.decode_rows(&mut a);
-        let mut b = raw.clone();
-        for row in b.chunks_exact_mut(2 * dim) {
-            dec.decode_in_place(row);
-        }
-        assert_eq!(
-            a.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-            b.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-            "dim {dim}"
-        );
-        // The feature-major form the packed kernel fuses into its last layer: same bits.
-        let lanes = 40;
-        let mut fm = vec![0.0f32; 2 * dim * lanes];
-        for r in 0..rows.min(lanes) {
-            for f in 0..2 * dim {
-                fm[f * lanes + r] = raw[r * 2 * dim + f];
-            }
-        }
-        dec.decode_lanes(&mut fm, lanes);
-        for r in 0..rows.min(lanes) {
-            for f in 0..2 * dim {
-                assert_eq!(
-                    fm[f * lanes + r].to_bits(),
-                    b[r * 2 * dim + f].to_bits(),
-                    "dim {dim} row {r} output {f}"
-                );
-            }
-        }
-    }
-}
-
-/// The closed-form variance `e^lo + e^hi / (1 + e^(hi − raw))` equals the exponential of
-/// the soft-clamped log-variance (what training's likelihood uses) over the whole range,
-/// including raw values far outside the bounds.
-#[test]
-fn closed_form_variance_matches_soft_clamp() {
-    for (lo, hi) in [(-10.0f32, 0.5f32), (-30.0, -29.0), (-5.0, 2.0)] {
-        let dec = ensemble::Decode {
-            dim: 1,
-            lo,
-            hi,
-            target_mean: &[0.0],
-            target_std: &[1.0],
-        };
-        let (elo, ehi) = dec.variance_bounds();
-        let mut raw = -200.0f32;
-        while raw < 200.0 {
-            let want = (dec.clamp_logvar(raw) as f64).exp();
-            let got = dec.variance_n(raw, elo, ehi) as f64;
-            assert!(
-                ((got - want) / want).abs() < 2e-6,
-                "lo {lo} hi {hi} raw {raw}: {got} vs {want}"
-            );
-            raw += 0.173;
-        }
-    }
 }
 
 /// TSinf keeps particle j with member j mod E for the whole horizon, TS1 reassigns: with

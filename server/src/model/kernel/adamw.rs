@@ -1,0 +1,72 @@
+//! AdamW, the optimiser of the members' weights.
+
+use super::mlp::{Mlp, MlpBuffers};
+
+/// AdamW (decoupled weight decay on the weight matrices, not on biases).
+#[derive(Debug, Clone)]
+pub struct AdamW {
+    /// Learning rate.
+    pub lr: f32,
+    /// β₁.
+    pub beta1: f32,
+    /// β₂.
+    pub beta2: f32,
+    /// ε.
+    pub eps: f32,
+    /// Decoupled weight decay.
+    pub weight_decay: f32,
+    m: MlpBuffers,
+    v: MlpBuffers,
+    t: u32,
+}
+
+impl AdamW {
+    /// Optimiser state for one member.
+    pub fn new(mlp: &Mlp, lr: f32, weight_decay: f32) -> Self {
+        Self {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay,
+            m: MlpBuffers::zeros_like(mlp),
+            v: MlpBuffers::zeros_like(mlp),
+            t: 0,
+        }
+    }
+
+    /// One update of `mlp` with gradients `g`.
+    pub fn step(&mut self, mlp: &mut Mlp, g: &MlpBuffers) {
+        self.t += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powi(self.t as i32);
+        let c2 = 1.0 - b2.powi(self.t as i32);
+        let step = self.lr / c1;
+        let c2s = 1.0 / c2.sqrt();
+        let (eps, decay) = (self.eps, self.lr * self.weight_decay);
+        for (i, l) in mlp.layers.iter_mut().enumerate() {
+            for (((w, &gw), m), v) in l
+                .weight
+                .iter_mut()
+                .zip(&g.weight[i])
+                .zip(self.m.weight[i].iter_mut())
+                .zip(self.v.weight[i].iter_mut())
+            {
+                *m = b1 * *m + (1.0 - b1) * gw;
+                *v = b2 * *v + (1.0 - b2) * gw * gw;
+                *w -= step * *m / (v.sqrt() * c2s + eps) + decay * *w;
+            }
+            for (((w, &gw), m), v) in l
+                .bias
+                .iter_mut()
+                .zip(&g.bias[i])
+                .zip(self.m.bias[i].iter_mut())
+                .zip(self.v.bias[i].iter_mut())
+            {
+                *m = b1 * *m + (1.0 - b1) * gw;
+                *v = b2 * *v + (1.0 - b2) * gw * gw;
+                *w -= step * *m / (v.sqrt() * c2s + eps);
+            }
+        }
+    }
+}

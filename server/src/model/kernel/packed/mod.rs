@@ -1,0 +1,296 @@
+//! The inference kernel: the members' weights packed once per model snapshot for a
+//! hand-written AVX-512 forward pass ([`PackedNets`]), and the member list that keeps the
+//! packing in step with the weights ([`Members`]).
+//!
+//! sgemm repacks its right-hand matrix on every call, which dominates for the small row
+//! batches of planning; packing once per snapshot removes that. Rows go through all
+//! layers in blocks of [`RB`] held feature-major on the stack, so that one layer's output
+//! is the next one's input without transposition, and the hidden activation (and, in the
+//! last layer, the output decoding) is applied in registers before the store. The
+//! instruction-set-specific part is the forward pass of one block (`avx512.rs`); a kernel
+//! for another [`Isa`] is another such file, dispatched in [`PackedNets::forward`] and
+//! enabled in [`PackedNets::pack`].
+
+use super::dispatch::{isa, Isa};
+use super::head::Decode;
+use super::mlp::Mlp;
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+
+/// Output columns of one weight block of [`PackedNets`] (one broadcast each per `k` step
+/// of the micro-kernel).
+const NB: usize = 12;
+/// Rows of one block of [`PackedNets::forward`]: two vectors of 16 rows.
+const RB: usize = 32;
+/// Widest layer (input or output) the packed kernel takes; its two per-block activation
+/// buffers (`RB × MAX_WIDTH` each, 64 KiB) live on the stack. Wider networks use sgemm.
+const MAX_WIDTH: usize = 512;
+
+/// The members' weights repacked for the inference kernel: per layer, blocks of 12
+/// output columns, each `in × NB` contiguous (`w[kk·NB + c]`, zero-padded), and the bias
+/// padded to whole blocks. Built once per model snapshot ([`Members::packed`]) instead of
+/// sgemm repacking the weights on every call, which is what makes small row batches cheap.
+/// Empty (not [`PackedNets::is_ready`]) unless the CPU has AVX-512F and FMA and no layer
+/// is wider than 512.
+#[derive(Debug, Clone, Default)]
+pub struct PackedNets {
+    data: Vec<f32>,
+    /// Per member and layer: offset of the blocks, offset of the padded bias.
+    offsets: Vec<(usize, usize)>,
+    layers: usize,
+    ready: bool,
+}
+
+impl PackedNets {
+    /// `members` packed (see [`PackedNets::pack`]).
+    pub fn new(members: &[Mlp]) -> Self {
+        let mut p = Self::default();
+        p.pack(members);
+        p
+    }
+
+    /// Whether the packing is usable: the CPU has AVX-512F and FMA, the members have
+    /// equally many layers and none is wider than 512.
+    pub fn is_ready(&self) -> bool {
+        self.ready
+    }
+
+    /// Repacks `members` (allocates only when growing). Leaves the packing unused on CPUs
+    /// without AVX-512F and FMA.
+    pub fn pack(&mut self, members: &[Mlp]) {
+        self.ready = false;
+        if !cfg!(target_arch = "x86_64") || isa() != Isa::Avx512 {
+            return;
+        }
+        let layers = members[0].layers.len();
+        if members.iter().any(|m| {
+            m.layers.len() != layers
+                || m.layers
+                    .iter()
+                    .any(|l| l.in_dim > MAX_WIDTH || l.out_dim > MAX_WIDTH || l.in_dim == 0)
+        }) {
+            return;
+        }
+        self.layers = layers;
+        self.offsets.clear();
+        let mut len = 0;
+        for m in members {
+            for l in &m.layers {
+                let nb = l.out_dim.div_ceil(NB);
+                self.offsets.push((len, len + nb * NB * l.in_dim));
+                len += nb * NB * (l.in_dim + 1);
+            }
+        }
+        if self.data.len() < len {
+            self.data.resize(len, 0.0);
+        }
+        let mut i = 0;
+        for m in members {
+            for l in &m.layers {
+                let (w0, b0) = self.offsets[i];
+                i += 1;
+                let (k, n) = (l.in_dim, l.out_dim);
+                let nb = n.div_ceil(NB);
+                for p in 0..nb {
+                    for kk in 0..k {
+                        let dst = &mut self.data[w0 + (p * k + kk) * NB..][..NB];
+                        for (c, d) in dst.iter_mut().enumerate() {
+                            let col = p * NB + c;
+                            *d = if col < n { l.weight[kk * n + col] } else { 0.0 };
+                        }
+                    }
+                }
+                for (c, d) in self.data[b0..b0 + nb * NB].iter_mut().enumerate() {
+                    *d = if c < n { l.bias[c] } else { 0.0 };
+                }
+            }
+        }
+        self.ready = true;
+    }
+
+    /// Forward pass of member `k` like [`Mlp::forward`]: `rows` row-major rows of `x` into
+    /// row-major `out`. Rows go through all layers in blocks of [`RB`], held feature-major
+    /// (`h[f·RB + r]`) in two stack buffers, so that one layer's output is the next one's
+    /// input without any transposition; only the block's input and output are transposed.
+    /// Results depend only on each row's input (not on `rows` or the block). With `dec`,
+    /// the block's output is decoded while still feature-major ([`Decode::decode_lanes`],
+    /// the same values as [`Decode::decode_rows`] on the row-major output).
+    pub(super) fn forward(
+        &self,
+        net: &Mlp,
+        k: usize,
+        rows: usize,
+        x: &[f32],
+        out: &mut [f32],
+        dec: Option<&Decode<'_>>,
+    ) {
+        let (din, dout) = (net.in_dim(), net.out_dim());
+        assert!(x.len() >= rows * din && out.len() >= rows * dout);
+        assert!(dec.is_none_or(|d| {
+            2 * d.dim == dout && d.target_std.len() >= d.dim && d.target_mean.len() >= d.dim
+        }));
+        assert!(self.ready, "PackedNets::forward on an unusable packing");
+        match isa() {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `pack` made the packing ready only on AVX-512F + FMA (and `isa` is
+            // constant) and checked every width against the buffers; the asserts above
+            // bound the row-major accesses.
+            Isa::Avx512 => unsafe { self.forward_avx512(net, k, rows, x, out, dec) },
+            _ => unreachable!("the packing is only made ready for the AVX-512 kernel"),
+        }
+    }
+}
+
+/// An ensemble's member networks with their [`PackedNets`], packed lazily on first use
+/// and dropped by every mutable access ([`DerefMut`](std::ops::DerefMut)), so that the
+/// packed copy can never be stale: it always belongs to the weights it is read with.
+/// A clone starts without a packed copy (clones are made to be trained).
+#[derive(Default)]
+pub struct Members {
+    nets: Vec<Mlp>,
+    packed: std::sync::OnceLock<PackedNets>,
+}
+
+impl Members {
+    /// Wraps `nets` (packed on first [`Members::packed`]).
+    pub fn new(nets: Vec<Mlp>) -> Self {
+        Self {
+            nets,
+            packed: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// The packed weights for the inference kernel, built on the first call after the
+    /// last change of the weights; `None` on CPUs without AVX-512F + FMA (use sgemm).
+    pub fn packed(&self) -> Option<&PackedNets> {
+        let p = self.packed.get_or_init(|| PackedNets::new(&self.nets));
+        p.is_ready().then_some(p)
+    }
+}
+
+impl std::ops::Deref for Members {
+    type Target = Vec<Mlp>;
+    fn deref(&self) -> &Vec<Mlp> {
+        &self.nets
+    }
+}
+
+impl std::ops::DerefMut for Members {
+    /// Drops the packed copy: the caller may change the weights.
+    fn deref_mut(&mut self) -> &mut Vec<Mlp> {
+        self.packed = std::sync::OnceLock::new();
+        &mut self.nets
+    }
+}
+
+impl Clone for Members {
+    fn clone(&self) -> Self {
+        Self::new(self.nets.clone())
+    }
+}
+
+impl PartialEq for Members {
+    fn eq(&self, other: &Self) -> bool {
+        self.nets == other.nets
+    }
+}
+
+impl std::fmt::Debug for Members {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Members")
+            .field("nets", &self.nets)
+            .field("packed", &self.packed.get().is_some())
+            .finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use foresight_proto::Activation;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+    use crate::model::kernel::{run_batched, BatchWorkspace};
+
+    /// The packed kernel agrees with sgemm + bias + activation for every shape class
+    /// (one or two row vectors, partial row blocks and column blocks, several blocks per
+    /// call, inputs wider than the packed kernel takes, which fall back to sgemm), and its
+    /// rows do not depend on how many rows a call has.
+    #[test]
+    fn packed_forward_matches_sgemm_forward() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for (sizes, act) in [
+            (vec![24usize, 200, 200, 36], Activation::Silu),
+            (vec![3, 5, 17], Activation::Silu),
+            (vec![300, 33, 16, 1], Activation::Silu),
+            (vec![600, 8, 3], Activation::Silu),
+            (vec![7, 64], Activation::Silu),
+            (vec![24, 40, 40, 36], Activation::Tanh),
+            (vec![24, 40, 40, 36], Activation::Relu),
+        ] {
+            let members: Vec<Mlp> = (0..3)
+                .map(|_| {
+                    let mut m = Mlp::new(&sizes, act, &mut rng);
+                    for l in &mut m.layers {
+                        l.bias
+                            .iter_mut()
+                            .for_each(|b| *b = rng.random_range(-0.5..0.5));
+                    }
+                    m
+                })
+                .collect();
+            let (din, dout) = (sizes[0], *sizes.last().unwrap());
+            for rows in [1usize, 5, 8, 9, 12, 13, 16, 17, 24, 25, 40, 56, 70] {
+                let x: Vec<f32> = (0..rows * din)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect();
+                let counts = vec![rows; 3];
+                let run = |packed: bool| {
+                    let mut ws = BatchWorkspace::default();
+                    ws.reserve(&members, rows);
+                    let pk = PackedNets::new(&members);
+                    run_batched(
+                        &members,
+                        packed.then_some(&pk),
+                        &counts,
+                        &mut ws,
+                        None,
+                        |_, r0, inp| inp.copy_from_slice(&x[r0 * din..r0 * din + inp.len()]),
+                        |_, _, _| {},
+                    );
+                    (0..3)
+                        .flat_map(|k| ws.output(&members, k)[..rows * dout].to_vec())
+                        .collect::<Vec<f32>>()
+                };
+                let (p, u) = (run(true), run(false));
+                for (a, b) in p.iter().zip(&u) {
+                    assert!(
+                        (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                        "{sizes:?} rows {rows}: {a} vs {b}"
+                    );
+                }
+                // Row 0 alone gives the same bits as row 0 of the batch.
+                if rows > 1 {
+                    let mut ws = BatchWorkspace::default();
+                    ws.reserve(&members, 1);
+                    let pk = PackedNets::new(&members);
+                    run_batched(
+                        &members,
+                        Some(&pk),
+                        &[1, 1, 1],
+                        &mut ws,
+                        None,
+                        |_, _, inp| inp.copy_from_slice(&x[..din]),
+                        |_, _, _| {},
+                    );
+                    assert_eq!(
+                        ws.output(&members, 1)[..dout],
+                        p[rows * dout..rows * dout + dout]
+                    );
+                }
+            }
+        }
+    }
+}
