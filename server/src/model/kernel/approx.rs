@@ -108,7 +108,7 @@ simd_dispatch! {
 /// Giles' single-precision `erfinv` ("Approximating the erfinv function", GPU Computing
 /// Gems, 2011): both polynomial branches are evaluated and one selected, so that the
 /// function is branch-free and vectorises. `1 − u` and `1 + (2u − 1)` are formed as
-/// `4u(1 − u)`, exact for the dyadic `u` of [`counter_normal`].
+/// `4u(1 − u)`, exact for the dyadic `u` of [`counter_normal`](super::counter_normal).
 #[inline(always)]
 pub fn normal_quantile(u: f32) -> f32 {
     let x = 2.0 * u - 1.0;

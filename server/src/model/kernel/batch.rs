@@ -179,7 +179,7 @@ fn batch_shape(
 /// [`ROW_CHUNK`] rows. For each call, `gather(k, row0, input)` fills the call's
 /// input rows (`input.len() / in_dim` rows starting at member row `row0`), the rows are
 /// pushed through member `k` (the packed kernel with `packed`, which must be
-/// `members` packed, e.g. [`Members::packed`]; sgemm without), and `post(k, row0, out)`
+/// `members` packed, e.g. [`Members::packed`](super::Members::packed); sgemm without), and `post(k, row0, out)`
 /// may transform the output rows in place. Afterwards [`BatchWorkspace::output`] holds the
 /// outputs. With `dec`, every output row is decoded ([`Decode::decode_rows`]: data-unit
 /// mean delta and variance) before `post` sees it; on the packed kernel this is fused into

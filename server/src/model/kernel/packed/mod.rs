@@ -4,11 +4,11 @@
 //!
 //! sgemm repacks its right-hand matrix on every call, which dominates for the small row
 //! batches of planning; packing once per snapshot removes that. Rows go through all
-//! layers in blocks of [`RB`] held feature-major on the stack, so that one layer's output
+//! layers in blocks of 32 held feature-major on the stack, so that one layer's output
 //! is the next one's input without transposition, and the hidden activation (and, in the
 //! last layer, the output decoding) is applied in registers before the store. The
 //! instruction-set-specific part is the forward pass of one block (`avx512.rs`); a kernel
-//! for another [`Isa`] is another such file, dispatched in [`PackedNets::forward`] and
+//! for another [`Isa`] is another such file, dispatched in `PackedNets::forward` and
 //! enabled in [`PackedNets::pack`].
 
 use super::dispatch::{isa, Isa};
