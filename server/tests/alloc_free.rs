@@ -57,16 +57,9 @@ fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
         .unwrap();
     pool.install(|| {
         let (od, ad, h) = (18usize, 6usize, 30usize);
-        let avx512 = {
-            #[cfg(target_arch = "x86_64")]
-            {
-                is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma")
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            {
-                false
-            }
-        };
+        // The path the kernel dispatches to (a forced FORESIGHT_ISA included).
+        let avx512 =
+            foresight_server::model::kernel::isa() == foresight_server::model::kernel::Isa::Avx512;
         // 200 wide: the packed AVX-512 kernel where the CPU has it; 520 wide: sgemm.
         for width in [200u32, 520] {
             let packed = avx512 && width <= 512;

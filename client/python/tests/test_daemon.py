@@ -95,6 +95,22 @@ def test_create_agent_from_a_spec_and_configure(client: Client) -> None:
     assert e.value.code == ErrorCode.INVALID_SPEC
 
 
+def test_delete_agent_and_over_limit_specs(client: Client) -> None:
+    client.create_agent(AgentSpec(name="pend-deleted", env="pendulum"))
+    left = client.delete_agent("pend-deleted", remove_data=True)
+    assert "pend-deleted" not in left and "pendulum" in left
+    with pytest.raises(DaemonError) as e:
+        client.agent("pend-deleted").act([1.0, 0.0, 0.0])
+    assert e.value.code == ErrorCode.UNKNOWN_AGENT
+    with pytest.raises(DaemonError) as e:
+        client.delete_agent("pend-deleted")
+    assert e.value.code == ErrorCode.UNKNOWN_AGENT
+    huge = AgentSpec(name="pend-huge", env="pendulum", planner=PlannerSpec(population=2**32 - 1))
+    with pytest.raises(DaemonError) as e:
+        client.create_agent(huge)
+    assert e.value.code == ErrorCode.OVER_LIMIT and "limits." in str(e.value)
+
+
 def test_gym_runner_streams_every_transition(client: Client) -> None:
     agent = client.agent("pendulum")
     before = agent.status()
