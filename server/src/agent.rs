@@ -1,14 +1,19 @@
 //! Agents: one hosted controller each.
 //!
-//! An [`Agent`] owns its resolved spec, the rollout model it plans on (swapped atomically
-//! when the trainer publishes a new one: a query keeps the snapshot it started with), its
-//! [`Planner`], planner memory per live episode, its replay store and its statistics. It
-//! knows nothing of Zenoh: the service layer decodes messages and calls [`Agent::act`],
-//! [`Agent::ingest`], [`Agent::status`] and [`Agent::reconfigure`].
+//! An [`Agent`] owns its resolved spec, the rollout model it plans on, its [`Planner`],
+//! planner memory per live episode, its replay store, its [`Events`], its statistics and,
+//! for a learned ensemble, the model [`Slot`] and the [`Trainer`] running its learning
+//! jobs. It knows nothing of Zenoh: the service layer decodes messages and calls
+//! [`Agent::act`], [`Agent::ingest`], [`Agent::status`] and [`Agent::reconfigure`].
+//!
+//! The agent hands its jobs only what they need (the replay store, a read handle on the
+//! spec, a clone of its events and the slot each publishes to); the trainer never sees the
+//! agent. When the model fit publishes into the slot, the slot's publish hook rebuilds
+//! the served rollout model with the current spec and swaps it in atomically: a query
+//! keeps the snapshot it started with and never waits for training.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -19,15 +24,17 @@ use foresight_proto::{
 };
 use hdrhistogram::Histogram;
 
+use crate::fsutil::write_atomic;
 use crate::model::Ensemble;
 use crate::planning::{
     EnsembleModel, EpisodeMemory, GroundTruthModel, PlanInput, Planner, RolloutModel,
 };
 use crate::store::{AppendOutcome, Recovery, ReplayStore, SharedStore, StoreConfig};
-use crate::trainer::{Learned, TrainerOptions, TrainingData};
+use crate::trainer::{
+    model_fit, Events, JobEnv, ModelFit, Slot, SpecHandle, Trainer, TrainerOptions,
+};
 
-/// Where an agent's events go (the service publishes them on the agent's events key).
-pub type EventSink = Arc<dyn Fn(Event) + Send + Sync>;
+pub use crate::trainer::EventSink;
 
 /// Fills in an agent spec's dimensions and action bounds from its environment and
 /// validates the result.
@@ -125,6 +132,32 @@ struct LiveEpisode {
     last_used: Instant,
 }
 
+/// The rollout model served now. Rebuilt (with the current spec) when the model fit
+/// publishes and when the cost changes; the lock makes each rebuild read the newest model
+/// and spec, so the last rebuild wins with both.
+struct Served {
+    model: ArcSwap<Arc<dyn RolloutModel>>,
+    lock: Mutex<()>,
+}
+
+impl Served {
+    fn new(model: Arc<dyn RolloutModel>) -> Self {
+        Self {
+            model: ArcSwap::from_pointee(model),
+            lock: Mutex::new(()),
+        }
+    }
+
+    fn version(&self) -> u64 {
+        self.model.load().version()
+    }
+
+    fn serve(&self, build: impl FnOnce() -> Arc<dyn RolloutModel>) {
+        let _g = self.lock.lock().expect("serve lock");
+        self.model.store(Arc::new(build()));
+    }
+}
+
 struct Stats {
     latency_us: Histogram<u64>,
     acts: u64,
@@ -145,30 +178,22 @@ struct Stats {
 /// while the first job ran). The training worker ([`crate::trainer`]) runs on its own
 /// threads once [`Agent::start_training`] is called.
 pub struct Agent {
-    spec: ArcSwap<AgentSpec>,
+    spec: SpecHandle,
     planner: ArcSwap<Planner>,
-    model: ArcSwap<Arc<dyn RolloutModel>>,
-    learned: Option<Learned>,
+    served: Arc<Served>,
+    /// The learned ensemble the model fit publishes into (ensemble agents).
+    ensemble: Option<Arc<Slot<Ensemble>>>,
+    trainer: Option<Trainer>,
     episodes: Mutex<HashMap<u64, LiveEpisode>>,
-    store: SharedStore,
+    store: Arc<SharedStore>,
     stats: Mutex<Stats>,
     dir: PathBuf,
     started: Instant,
-    event_seq: AtomicU64,
-    sink: Mutex<Option<EventSink>>,
-    queued_events: Mutex<Vec<Event>>,
-    serve_lock: Mutex<()>,
+    events: Events,
 }
 
 /// Name of the persisted spec inside an agent's directory.
 pub const SPEC_FILE: &str = "spec.json";
-
-fn unix_ms() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as u64)
-        .unwrap_or(0)
-}
 
 impl Agent {
     /// Opens an agent from a resolved spec, with its data in `dir` (created if needed; the
@@ -210,24 +235,52 @@ impl Agent {
                 ),
             ));
         }
-        let (model, learned): (Arc<dyn RolloutModel>, _) = match &spec.model {
-            ModelSpec::GroundTruth => (build_model(&spec)?, None),
+        let stored = store.len();
+        let store = Arc::new(SharedStore::new(store, store_config));
+        let spec_handle: SpecHandle = Arc::new(ArcSwap::from_pointee(spec.clone()));
+        let (served, ensemble) = match &spec.model {
+            ModelSpec::GroundTruth => (Arc::new(Served::new(build_model(&spec)?)), None),
             ModelSpec::Ensemble(e) => {
-                let (learned, events) = Learned::open(&spec, e, dir, store.len())
-                    .map_err(|m| ProtoError::new(ErrorCode::InvalidSpec, m))?;
+                let (ens, events) = model_fit::open_ensemble(&spec, e, dir).map_err(|e| {
+                    ProtoError::new(ErrorCode::InvalidSpec, format!("ensemble: {e}"))
+                })?;
                 startup.extend(events);
-                (ensemble_model(learned.ensemble(), &spec), Some(learned))
+                let version = ens.version();
+                let ens = Arc::new(ens);
+                let served = Arc::new(Served::new(ensemble_model(ens.clone(), &spec)));
+                let slot = Slot::new(ens, version).on_publish({
+                    let (served, spec) = (served.clone(), spec_handle.clone());
+                    move |ens| served.serve(|| ensemble_model(ens.clone(), &spec.load()))
+                });
+                (served, Some(Arc::new(slot)))
             }
         };
         write_spec(dir, &spec).map_err(storage)?;
         let last_error = startup.last().map(|(_, m)| m.clone());
+        let events = Events::new(spec.name.clone(), {
+            let served = served.clone();
+            move || served.version()
+        });
+        let trainer = ensemble.as_ref().map(|slot| {
+            let env = JobEnv {
+                agent: spec.name.clone(),
+                spec: spec_handle.clone(),
+                transitions: store.clone(),
+                events: events.clone(),
+            };
+            Trainer::new(
+                env,
+                vec![Box::new(ModelFit::new(slot.clone(), dir, stored))],
+            )
+        });
         let agent = Self {
-            spec: ArcSwap::from_pointee(spec),
+            spec: spec_handle,
             planner: ArcSwap::from_pointee(planner),
-            model: ArcSwap::from_pointee(model),
-            learned,
+            served,
+            ensemble,
+            trainer,
             episodes: Mutex::new(HashMap::new()),
-            store: SharedStore::new(store, store_config),
+            store,
             stats: Mutex::new(Stats {
                 latency_us: Histogram::new_with_bounds(1, 600_000_000, 3).expect("bounds"),
                 acts: 0,
@@ -236,10 +289,7 @@ impl Agent {
             }),
             dir: dir.to_path_buf(),
             started: Instant::now(),
-            event_seq: AtomicU64::new(0),
-            sink: Mutex::new(None),
-            queued_events: Mutex::new(Vec::new()),
-            serve_lock: Mutex::new(()),
+            events,
         };
         for (kind, msg) in startup {
             tracing::error!(agent = %agent.name(), "{msg}");
@@ -249,40 +299,26 @@ impl Agent {
     }
 
     /// Starts the training worker (ensemble agents only; a no-op otherwise).
-    pub fn start_training(self: &Arc<Self>, opts: TrainerOptions) {
-        let threads = self.spec.load().training.threads as usize;
-        Learned::start(self, threads, opts);
+    pub fn start_training(&self, opts: TrainerOptions) {
+        if let Some(t) = &self.trainer {
+            t.start(self.spec.load().training.threads as usize, opts);
+        }
     }
 
-    /// The learned-model state, for ensemble agents.
-    pub fn learned(&self) -> Option<&Learned> {
-        self.learned.as_ref()
+    /// The trainer running the agent's learning jobs (ensemble agents).
+    pub fn trainer(&self) -> Option<&Trainer> {
+        self.trainer.as_ref()
     }
 
     /// Sets where events go from now on and returns the events queued until now (the
     /// startup problems), for the caller to deliver.
     pub fn set_event_sink(&self, sink: EventSink) -> Vec<Event> {
-        let mut queued = self.queued_events.lock().expect("events");
-        *self.sink.lock().expect("sink") = Some(sink);
-        std::mem::take(&mut *queued)
+        self.events.set_sink(sink)
     }
 
     /// Publishes an event (numbered per agent) or queues it until a sink is set.
     pub fn emit(&self, kind: EventKind, message: String) {
-        let ev = Event {
-            version: PROTOCOL_VERSION,
-            agent: self.name(),
-            seq: self.event_seq.fetch_add(1, Ordering::Relaxed),
-            unix_ms: unix_ms(),
-            kind,
-            model_version: self.model.load().version(),
-            message,
-        };
-        let sink = self.sink.lock().expect("sink").clone();
-        match sink {
-            Some(s) => s(ev),
-            None => self.queued_events.lock().expect("events").push(ev),
-        }
+        self.events.emit(kind, message)
     }
 
     /// The current effective spec.
@@ -297,7 +333,7 @@ impl Agent {
 
     /// The version of the model served now.
     pub fn model_version(&self) -> u64 {
-        self.model.load().version()
+        self.served.version()
     }
 
     /// Answers an `act` query. `received` is when the query arrived (the deadline and the
@@ -305,7 +341,7 @@ impl Agent {
     pub fn act(&self, req: &ActRequest, received: Instant) -> Result<ActReply, ProtoError> {
         let spec = self.spec.load_full();
         validate::act_request(req, spec.obs_dim as usize)?;
-        let model = self.model.load_full();
+        let model = self.served.model.load_full();
         let planner = self.planner.load_full();
         let mut live = self.take_episode(req.episode, req.step);
         let input = PlanInput {
@@ -412,8 +448,8 @@ impl Agent {
             self.stats.lock().expect("stats lock").last_error = Some(e.message.clone());
             e
         })?;
-        if let Some(l) = &self.learned {
-            l.notify_new(out.accepted as u64);
+        if let Some(t) = &self.trainer {
+            t.notify_new(out.accepted as u64);
         }
         Ok(ack(out))
     }
@@ -429,57 +465,19 @@ impl Agent {
         self.store.lock().len()
     }
 
-    /// Copies the retained transitions into training arrays.
-    pub fn training_data(&self, with_reward: bool) -> TrainingData {
-        let store = self.store.lock();
-        let ts = store.transitions();
-        let n = ts.len();
-        let (od, ad) = ts
-            .first()
-            .map(|t| (t.observation.len(), t.action.len()))
-            .unwrap_or((0, 0));
-        let mut d = TrainingData {
-            rows: n,
-            obs: Vec::with_capacity(n * od),
-            act: Vec::with_capacity(n * ad),
-            next_obs: Vec::with_capacity(n * od),
-            reward: with_reward.then(|| Vec::with_capacity(n)),
-        };
-        for t in ts {
-            d.obs.extend_from_slice(&t.observation);
-            d.act.extend_from_slice(&t.action);
-            d.next_obs.extend_from_slice(&t.next_observation);
-            if let Some(r) = &mut d.reward {
-                r.push(t.reward);
-            }
-        }
-        d
-    }
-
-    /// Serves the learned ensemble's current snapshot with the current spec (the trainer
-    /// calls this after publishing a model, `reconfigure` after a cost change).
-    pub fn refresh_model(&self) {
-        if let Some(l) = &self.learned {
-            let _g = self.serve_lock.lock().expect("serve lock");
-            let spec = self.spec.load();
-            self.model
-                .store(Arc::new(ensemble_model(l.ensemble(), &spec)));
-        }
-    }
-
     /// The agent's status.
     pub fn status(&self) -> AgentStatus {
         let (transitions, episodes) = {
             let s = self.store.lock();
             (s.len(), s.episodes())
         };
-        let train = self.learned.as_ref().map(|l| l.stats()).unwrap_or_default();
+        let train = self.trainer.as_ref().map(|t| t.stats()).unwrap_or_default();
         let st = self.stats.lock().expect("stats lock");
         let live = self.episodes.lock().expect("episodes lock").len() as u32;
         AgentStatus {
             version: PROTOCOL_VERSION,
             name: self.name(),
-            model_version: self.model.load().version(),
+            model_version: self.served.version(),
             transitions,
             episodes,
             training: train.training,
@@ -515,10 +513,13 @@ impl Agent {
         })?;
         self.planner.store(Arc::new(planner));
         self.spec.store(Arc::new(next.clone()));
-        if let Some(l) = &self.learned {
+        if let Some(slot) = &self.ensemble {
             // The cost weights decide whether the mean path runs.
-            self.refresh_model();
-            l.poke();
+            self.served
+                .serve(|| ensemble_model(slot.load(), &self.spec.load()));
+        }
+        if let Some(t) = &self.trainer {
+            t.poke();
         }
         Ok(next)
     }
@@ -534,8 +535,8 @@ impl Agent {
     pub fn shutdown(&self, grace: Duration) -> Vec<String> {
         let mut problems = Vec::new();
         let name = self.name();
-        if let Some(l) = &self.learned {
-            if !l.stop(grace) {
+        if let Some(t) = &self.trainer {
+            if !t.stop(grace) {
                 problems.push(format!(
                     "agent {name}: a training job was still running after {grace:?}; its result is discarded"
                 ));
@@ -544,12 +545,13 @@ impl Agent {
         if let Err(e) = self.flush() {
             problems.push(format!("agent {name}: flushing the replay log: {e}"));
         }
-        if let Some(l) = &self.learned {
-            match l.checkpoint_if_needed() {
-                Ok(Some(v)) => {
-                    tracing::info!(agent = %name, version = v, "checkpoint written at shutdown")
+        if let Some(t) = &self.trainer {
+            match t.checkpoint_if_needed() {
+                Ok(written) => {
+                    for v in written {
+                        tracing::info!(agent = %name, version = v, "checkpoint written at shutdown")
+                    }
                 }
-                Ok(None) => {}
                 Err(e) => problems.push(format!("agent {name}: checkpoint at shutdown: {e}")),
             }
         }
@@ -576,25 +578,10 @@ fn ack(out: AppendOutcome) -> IngestAck {
     }
 }
 
-/// Writes `spec.json` atomically (temp file, fsync, rename, fsync of the directory).
+/// Writes `spec.json` atomically ([`write_atomic`]).
 pub fn write_spec(dir: &Path, spec: &AgentSpec) -> std::io::Result<()> {
     let json = serde_json::to_vec_pretty(spec).map_err(std::io::Error::other)?;
     write_atomic(&dir.join(SPEC_FILE), &json)
-}
-
-/// Writes a file atomically: temp file in the same directory, fsync, rename, fsync dir.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
-    let tmp = path.with_extension("tmp");
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)?;
-    std::fs::File::open(dir)?.sync_all()
 }
 
 /// Reads a persisted spec.

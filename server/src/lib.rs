@@ -4,16 +4,21 @@
 //!
 //! - [`model`], [`planning`]: the mathematics (ensembles, propagation, optimizers, costs).
 //!   No I/O, no async, no Zenoh.
-//! - [`agent`]: one hosted controller — its resolved spec, model slot, planner memory per
-//!   episode, replay store and statistics. Knows nothing of Zenoh.
+//! - [`fsutil`]: the one atomic, durable file write and the wall-clock helper.
 //! - [`store`]: the durable replay log. Knows nothing of the mathematics.
-//! - [`trainer`]: the training worker of ensemble agents and their checkpoints.
+//! - [`trainer`]: the worker that runs an agent's learning jobs (the dynamics-model fit
+//!   first). A job sees a narrow handle — the replay store, a read handle on the spec, an
+//!   event sink, its thread pool — and publishes into its own slot and checkpoint
+//!   directory. Knows nothing of the agent.
+//! - [`agent`]: one hosted controller — its resolved spec, served model, planner memory
+//!   per episode, replay store, events, statistics and trainer. Knows nothing of Zenoh.
 //! - [`service`] (feature `service`): the Zenoh queryables, the compute pool, the daemon's
 //!   configuration and its lifecycle.
 
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod fsutil;
 pub mod model;
 pub mod planning;
 pub mod store;

@@ -1,7 +1,13 @@
 //! Ensemble checkpoints: the only part of [`crate::model`] that does I/O.
 //!
-//! A checkpoint is a directory with two files, each written atomically (temporary file,
-//! `fsync`, `rename`, `fsync` of the directory):
+//! Two layers: the format of one checkpoint (this module: [`save`], [`load`],
+//! [`EnsembleFormat`]) and the policy of a directory of versioned checkpoints
+//! ([`CheckpointDir`]: `CURRENT`, retention, quarantine, torn saves), which works with any
+//! [`CheckpointFormat`] so that other learned state can reuse it.
+//!
+//! A checkpoint is a directory with two files, each written atomically
+//! ([`crate::fsutil::write_atomic`]: temporary file, `fsync`, `rename`, `fsync` of the
+//! directory):
 //!
 //! - `model.safetensors` — little-endian `F32` tensors (open it in Python with
 //!   `safetensors.numpy.load_file("model.safetensors")`):
@@ -42,8 +48,7 @@
 //! ```
 
 use std::collections::HashMap;
-use std::fs::{self, File};
-use std::io::Write;
+use std::fs;
 use std::path::Path;
 
 use foresight_proto::{Activation, EnsembleSpec};
@@ -53,6 +58,11 @@ use serde::{Deserialize, Serialize};
 use super::ensemble::{Ensemble, Normalizer};
 use super::kernel::{Dense, Members, Mlp};
 use super::ModelError;
+use crate::fsutil::write_atomic;
+
+mod dir;
+
+pub use dir::{checkpoint_name, CheckpointDir, CheckpointError, CheckpointFormat, CURRENT_FILE};
 
 /// Name of the weights file inside a checkpoint directory.
 pub const WEIGHTS_FILE: &str = "model.safetensors";
@@ -256,29 +266,16 @@ pub fn from_bytes(bytes: &[u8], header: &Header) -> Result<Ensemble, ModelError>
     })
 }
 
-/// Writes `bytes` to `dir/name` atomically: temporary file, fsync, rename, fsync of `dir`.
-pub fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), ModelError> {
-    let tmp = dir.join(format!(".{name}.tmp"));
-    {
-        let mut f = File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    fs::rename(&tmp, dir.join(name))?;
-    File::open(dir)?.sync_all()?;
-    Ok(())
-}
-
 /// Saves `model` into the directory `dir` (created if missing): first the weights, then
 /// the header, each atomically. A reader sees either the old or the new checkpoint, or a
 /// mismatched pair that [`load`] rejects.
 pub fn save(model: &Ensemble, dir: &Path) -> Result<Header, ModelError> {
     let (bytes, header) = to_bytes(model)?;
     fs::create_dir_all(dir)?;
-    write_atomic(dir, WEIGHTS_FILE, &bytes)?;
+    write_atomic(&dir.join(WEIGHTS_FILE), &bytes)?;
     let json = serde_json::to_vec_pretty(&header)
         .map_err(|err| ModelError::Checkpoint(format!("header: {err}")))?;
-    write_atomic(dir, HEADER_FILE, &json)?;
+    write_atomic(&dir.join(HEADER_FILE), &json)?;
     Ok(header)
 }
 
@@ -289,6 +286,21 @@ pub fn load(dir: &Path) -> Result<Ensemble, ModelError> {
         .map_err(|err| ModelError::Checkpoint(format!("{HEADER_FILE}: {err}")))?;
     let bytes = fs::read(dir.join(&header.weights_file))?;
     from_bytes(&bytes, &header)
+}
+
+/// The ensemble checkpoint format ([`save`], [`load`]) for a [`CheckpointDir`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EnsembleFormat;
+
+impl CheckpointFormat for EnsembleFormat {
+    type Value = Ensemble;
+    type Error = ModelError;
+    fn save(&self, value: &Ensemble, dir: &Path) -> Result<(), ModelError> {
+        save(value, dir).map(|_| ())
+    }
+    fn load(&self, dir: &Path) -> Result<Ensemble, ModelError> {
+        load(dir)
+    }
 }
 
 #[cfg(test)]
@@ -348,7 +360,7 @@ mod tests {
         let mut other = m.clone();
         other.members[0].layers[0].weight[0] += 1.0;
         let (bytes2, _) = to_bytes(&other).unwrap();
-        write_atomic(&path, WEIGHTS_FILE, &bytes2).unwrap();
+        write_atomic(&path.join(WEIGHTS_FILE), &bytes2).unwrap();
         assert!(matches!(load(&path), Err(ModelError::Checkpoint(_))));
     }
 

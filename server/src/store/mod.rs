@@ -36,6 +36,8 @@ use std::time::{Duration, Instant};
 use foresight_proto::Transition;
 use serde::{Deserialize, Serialize};
 
+use crate::fsutil::write_atomic;
+
 /// Name of the log file inside an agent's directory.
 pub const LOG_FILE: &str = "replay.log";
 const HEADER: usize = 8;
@@ -351,10 +353,9 @@ impl ReplayStore {
         Ok(())
     }
 
-    /// Rewrites the log with only the retained transitions and the pending records (temp
-    /// file, fsync, rename), which commits the pending records: they are on disk now.
+    /// Rewrites the log with only the retained transitions and the pending records
+    /// ([`write_atomic`]), which commits the pending records: they are on disk now.
     fn compact(&mut self) -> io::Result<()> {
-        let tmp = self.path.with_extension("log.tmp");
         let mut buf = Vec::new();
         for t in &self.transitions {
             encode_record(t, &mut buf);
@@ -363,15 +364,7 @@ impl ReplayStore {
         for (t, _) in &self.pending {
             encode_record(t, &mut buf);
         }
-        {
-            let mut f = File::create(&tmp)?;
-            f.write_all(&buf)?;
-            f.sync_all()?;
-        }
-        fs::rename(&tmp, &self.path)?;
-        if let Some(dir) = self.path.parent() {
-            File::open(dir)?.sync_all()?;
-        }
+        write_atomic(&self.path, &buf)?;
         self.file = Arc::new(
             OpenOptions::new()
                 .read(true)
