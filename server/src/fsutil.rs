@@ -45,18 +45,23 @@ pub fn write_atomic_with(
     let dir = parent_dir(path);
     fs::create_dir_all(dir)?;
     let tmp = temp_path(path);
-    let written = (|| {
-        let mut w = BufWriter::new(File::create(&tmp)?);
-        write(&mut w)?;
-        let f = w.into_inner().map_err(|e| e.into_error())?;
-        f.sync_all()?;
-        fs::rename(&tmp, path)
-    })();
-    if let Err(e) = written {
+    if let Err(e) = write_and_rename(&tmp, path, write) {
         let _ = fs::remove_file(&tmp);
         return Err(e);
     }
     File::open(dir)?.sync_all()
+}
+
+fn write_and_rename(
+    tmp: &Path,
+    path: &Path,
+    write: impl FnOnce(&mut BufWriter<File>) -> io::Result<()>,
+) -> io::Result<()> {
+    let mut w = BufWriter::new(File::create(tmp)?);
+    write(&mut w)?;
+    let f = w.into_inner().map_err(|e| e.into_error())?;
+    f.sync_all()?;
+    fs::rename(tmp, path)
 }
 
 /// Milliseconds since the Unix epoch (0 if the clock is before it).

@@ -115,6 +115,9 @@ pub struct JobEnv {
     pub events: Events,
 }
 
+/// The jobs of one trainer, in the order they are asked whether they are due.
+type Jobs = Vec<Box<dyn LearningJob>>;
+
 struct Schedule {
     /// One clock per job, in the order of the jobs.
     clocks: Vec<JobClock>,
@@ -131,7 +134,7 @@ struct Shared {
 pub struct Trainer {
     shared: Arc<Shared>,
     /// The jobs and their environment until the worker takes them.
-    pending: Mutex<Option<(JobEnv, Vec<Box<dyn LearningJob>>)>>,
+    pending: Mutex<Option<(JobEnv, Jobs)>>,
     checkpointed: Vec<Arc<dyn Checkpointed>>,
     events: Events,
     thread: Mutex<Option<std::thread::JoinHandle<()>>>,
@@ -293,13 +296,7 @@ fn lower_priority(opts: TrainerOptions) {
     let _ = opts;
 }
 
-fn worker(
-    shared: Arc<Shared>,
-    env: JobEnv,
-    mut jobs: Vec<Box<dyn LearningJob>>,
-    threads: usize,
-    opts: TrainerOptions,
-) {
+fn worker(shared: Arc<Shared>, env: JobEnv, mut jobs: Jobs, threads: usize, opts: TrainerOptions) {
     lower_priority(opts);
     let pool = match rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

@@ -31,7 +31,7 @@ pub fn model_checkpoints(agent_dir: &Path) -> CheckpointDir<EnsembleFormat> {
 }
 
 /// Loads the newest good checkpoint under `model_dir` (see
-/// [`CheckpointDir`](crate::model::checkpoint::CheckpointDir)), checking that it matches
+/// [`CheckpointDir`]), checking that it matches
 /// the agent's dimensions and architecture. Returns the problems found as events.
 pub fn load_checkpoint(
     model_dir: &Path,
