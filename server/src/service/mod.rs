@@ -32,6 +32,7 @@ use foresight_proto::{
 use zenoh::Wait;
 
 use crate::agent::{read_spec, resolve_spec, Agent, SPEC_FILE};
+use crate::fsutil::{unix_ms, write_atomic};
 use crate::resources::Limits;
 use crate::store::StoreConfig;
 use crate::trainer::TrainerOptions;
@@ -314,16 +315,13 @@ impl Inner {
                 ),
             )
         };
-        crate::agent::write_atomic(&self.tombstone(&req.name), b"").map_err(storage)?;
+        write_atomic(&self.tombstone(&req.name), b"").map_err(storage)?;
         if req.remove_data {
             std::fs::remove_dir_all(&dir).map_err(storage)?;
         } else {
             let aside = self.data_dir.join("agents").join(DELETED_DIR);
             std::fs::create_dir_all(&aside).map_err(storage)?;
-            let ms = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_millis())
-                .unwrap_or(0);
+            let ms = unix_ms();
             std::fs::rename(&dir, aside.join(format!("{}-{ms}", req.name))).map_err(storage)?;
         }
         tracing::info!(agent = %req.name, remove_data = req.remove_data, "agent deleted");
@@ -461,10 +459,7 @@ impl Daemon {
                     version: PROTOCOL_VERSION,
                     agent: name,
                     seq: 0,
-                    unix_ms: std::time::SystemTime::now()
-                        .duration_since(std::time::UNIX_EPOCH)
-                        .map(|d| d.as_millis() as u64)
-                        .unwrap_or(0),
+                    unix_ms: unix_ms(),
                     kind: EventKind::AgentRefused,
                     model_version: 0,
                     message: msg,
@@ -478,10 +473,7 @@ impl Daemon {
                 version: PROTOCOL_VERSION,
                 agent,
                 seq: 0,
-                unix_ms: std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map(|d| d.as_millis() as u64)
-                    .unwrap_or(0),
+                unix_ms: unix_ms(),
                 kind: EventKind::StoreQuarantined,
                 model_version,
                 message: msg,
@@ -662,10 +654,7 @@ fn startup_specs(cfg: &DaemonConfig) -> anyhow::Result<(Vec<AgentSpec>, Vec<(Str
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
             Err(e) => {
-                let ms = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map(|d| d.as_millis())
-                    .unwrap_or(0);
+                let ms = unix_ms();
                 let from = path.join(SPEC_FILE);
                 let to = path.join(format!("{SPEC_FILE}.quarantine-{ms}"));
                 let moved = std::fs::rename(&from, &to);
