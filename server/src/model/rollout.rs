@@ -411,7 +411,10 @@ impl Ensemble {
     }
 
     /// One rollout task: sequences `s0..s1` for the whole horizon. Returns whether every
-    /// step ran.
+    /// step ran. Each step: deal the rows to the members ([`deal_rows`]), run them through
+    /// the members with sampling in the same pass ([`Ensemble::predict_step`]), let
+    /// expectation particles follow their mean path ([`follow_mean_paths`]), compute the
+    /// mean-path uncertainties ([`mean_path_uncertainty`]), report and advance.
     fn rollout_task<F>(
         &self,
         ctx: &TaskCtx<'_>,
@@ -424,22 +427,50 @@ impl Ensemble {
         F: Fn(&RolloutStep<'_>) -> ControlFlow<()> + Sync,
     {
         let req = ctx.req;
-        let (od, ad, dim, e) = (
-            self.obs_dim,
-            self.act_dim,
-            self.target_dim(),
-            self.members(),
-        );
-        let (ns, hz, p) = (s1 - s0, req.horizon, req.particles);
+        let sh = self.prepare_task(req, ws, s0, s1);
+        for h in 0..sh.hz {
+            if h > 0 && ctx.stop.load(Ordering::Relaxed) {
+                return false;
+            }
+            deal_rows(&sh, req, h, ws);
+            self.predict_step(ctx, &sh, h, ws);
+            if sh.expectation {
+                follow_mean_paths(&sh, ws);
+            }
+            if req.uncertainty {
+                mean_path_uncertainty(&sh, ws);
+            }
+            let flow = on_step(&report(&sh, h, req.uncertainty, ws));
+            std::mem::swap(&mut ws.cur, &mut ws.next);
+            std::mem::swap(&mut ws.mean_cur, &mut ws.mean_next);
+            if flow.is_break() {
+                if h + 1 < sh.hz {
+                    ctx.stop.store(true, Ordering::Relaxed);
+                }
+                return h + 1 == sh.hz;
+            }
+        }
+        true
+    }
+
+    /// The shape of the task for sequences `s0..s1`: grows its buffers to it and starts
+    /// every particle and mean-path row at the start observation.
+    fn prepare_task(
+        &self,
+        req: &RolloutRequest<'_>,
+        ws: &mut TaskWorkspace,
+        s0: usize,
+        s1: usize,
+    ) -> TaskShape {
+        let (od, dim, e) = (self.obs_dim, self.target_dim(), self.members());
+        let (ns, p) = (s1 - s0, req.particles);
         let expectation = req.propagation == Propagation::Expectation;
         let sample = !expectation;
         let mean_path = req.uncertainty || expectation;
         let n = ns * p;
-
-        // Sizes and buffers.
         let per_seq = if sample { p.div_ceil(e) } else { 0 };
-        let cap = ns * per_seq + if mean_path { ns } else { 0 };
-        ws.batch.reserve(&self.members, cap);
+        ws.batch
+            .reserve(&self.members, ns * per_seq + if mean_path { ns } else { 0 });
         let cap = ws.batch.capacity();
         if ws.rows.len() < e * cap {
             ws.rows.resize(e * cap, 0);
@@ -467,272 +498,89 @@ impl Ensemble {
         for i in 0..ns * e {
             ws.mean_cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
         }
-
-        let dec = self.decoder();
-        let ind = od + ad;
-        let has_reward = self.predicts_reward();
-        // Global index of the task's first particle: noise keys use global indices.
-        let p0 = s0 * p;
-        for h in 0..hz {
-            if h > 0 && ctx.stop.load(Ordering::Relaxed) {
-                return false;
-            }
-            // 1. Deal particles (and mean-path rows) to members. Rows are task-local:
-            // particle `s·P + j` of local sequence `s`, mean-path row `n + s`.
-            let TaskWorkspace {
-                batch,
-                cur,
-                next,
-                reward,
-                mean_cur,
-                mean_next,
-                mean_var,
-                mean_reward,
-                rows,
-                counts,
-                perm,
-                unc,
-                ln_var,
-                ent,
-            } = &mut *ws;
-            counts.iter_mut().for_each(|c| *c = 0);
-            if sample {
-                let perm = &mut perm[..p];
-                let perm_key = mix(req.seed ^ mix(PERM_TAG ^ h as u64));
-                for s in 0..ns {
-                    if req.propagation == Propagation::Ts1 {
-                        // Fisher–Yates with counter-based draws keyed by (seed, h, sequence).
-                        let key = mix(perm_key ^ (s0 + s) as u64);
-                        for (j, v) in perm.iter_mut().enumerate() {
-                            *v = j as u32;
-                        }
-                        for j in (1..p).rev() {
-                            let r = mix(key ^ j as u64);
-                            let i = ((r as u128 * (j as u128 + 1)) >> 64) as usize;
-                            perm.swap(i, j);
-                        }
-                    }
-                    for (j, &pj) in perm.iter().enumerate() {
-                        let slot = if req.propagation == Propagation::Ts1 {
-                            pj as usize
-                        } else {
-                            j
-                        };
-                        let k = slot % e;
-                        rows[k * cap + counts[k]] = (s * p + j) as u32;
-                        counts[k] += 1;
-                    }
-                }
-            }
-            if mean_path {
-                for k in 0..e {
-                    for s in 0..ns {
-                        rows[k * cap + counts[k]] = (n + s) as u32;
-                        counts[k] += 1;
-                    }
-                }
-            }
-
-            // 2. The task's rows through the members; sampling in the same pass.
-            let step_key = mix(req.seed ^ mix(NOISE_TAG ^ h as u64));
-            let (rows_r, cur_r, mean_cur_r) = (&*rows, &*cur, &*mean_cur);
-            let state_of = |k: usize, idx: usize| -> (&[f32], usize) {
-                if idx < n {
-                    (&cur_r[idx * od..(idx + 1) * od], idx / p)
-                } else {
-                    let s = idx - n;
-                    (&mean_cur_r[(s * e + k) * od..(s * e + k + 1) * od], s)
-                }
-            };
-            let (next_w, reward_w) = (&mut next[..n * od], &mut reward[..n]);
-            let (mnext_w, mvar_w, mreward_w) = (
-                &mut mean_next[..ns * e * od],
-                &mut mean_var[..ns * e * dim],
-                &mut mean_reward[..ns * e],
-            );
-            run_members(
-                &self.members,
-                ctx.packed,
-                &counts[..],
-                batch,
-                Some(&dec),
-                |k, r0, inp| {
-                    for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
-                        let idx = rows_r[k * cap + r0 + j] as usize;
-                        let (st, s) = state_of(k, idx);
-                        let s = s0 + s;
-                        let a = &req.actions[(s * hz + h) * ad..(s * hz + h + 1) * ad];
-                        self.normalize_input(st, a, row);
-                    }
-                },
-                |k, r0, o| {
-                    let rows_of = |j: usize| rows_r[k * cap + r0 + j] as usize;
-                    if sample {
-                        // Noise of the particle rows of a block, generated in one
-                        // vectorised pass, then `s' = s + μ + √Σ·ε` row by row.
-                        const NB: usize = 1024;
-                        let per = (NB / dim.max(1)).max(1);
-                        let mut keys = [0u64; NB];
-                        let mut z = [0.0f32; NB];
-                        for (b, block) in o.chunks_mut(per * 2 * dim).enumerate() {
-                            let j0 = b * per;
-                            let nrows = block.len() / (2 * dim);
-                            let mut np = 0;
-                            for j in 0..nrows {
-                                let idx = rows_of(j0 + j);
-                                if idx < n {
-                                    keys[np] = mix(step_key ^ (p0 + idx) as u64);
-                                    np += 1;
-                                }
-                            }
-                            let vectorised = np * dim <= NB;
-                            if vectorised {
-                                fill_normals(&keys[..np], dim, &mut z[..np * dim]);
-                            }
-                            let mut q = 0;
-                            for (j, row) in block.chunks_exact_mut(2 * dim).enumerate() {
-                                let idx = rows_of(j0 + j);
-                                let (st, _) = state_of(k, idx);
-                                if idx < n {
-                                    for d in 0..dim {
-                                        let eps = if vectorised {
-                                            z[q * dim + d]
-                                        } else {
-                                            counter_normal(keys[q], d as u32)
-                                        };
-                                        let base = if d < od { st[d] } else { 0.0 };
-                                        row[d] = base + row[d] + row[dim + d].sqrt() * eps;
-                                    }
-                                    q += 1;
-                                } else {
-                                    for d in 0..od {
-                                        row[d] += st[d];
-                                    }
-                                }
-                            }
-                        }
-                    } else {
-                        for (j, row) in o.chunks_exact_mut(2 * dim).enumerate() {
-                            let (st, _) = state_of(k, rows_of(j));
-                            for d in 0..od {
-                                row[d] += st[d];
-                            }
-                        }
-                    }
-                    // Rows straight into particle / mean-path order.
-                    for (j, row) in o.chunks_exact(2 * dim).enumerate() {
-                        let idx = rows_of(j);
-                        if idx < n {
-                            next_w[idx * od..(idx + 1) * od].copy_from_slice(&row[..od]);
-                            if has_reward {
-                                reward_w[idx] = row[od];
-                            }
-                        } else {
-                            let m = (idx - n) * e + k;
-                            mnext_w[m * od..(m + 1) * od].copy_from_slice(&row[..od]);
-                            mvar_w[m * dim..(m + 1) * dim].copy_from_slice(&row[dim..]);
-                            if has_reward {
-                                mreward_w[m] = row[od];
-                            }
-                        }
-                    }
-                },
-            );
-
-            // 3. Particles following a mean path (expectation) copy it.
-            if expectation {
-                for s in 0..ns {
-                    for j in 0..p {
-                        let (i, m) = (s * p + j, s * e + j % e);
-                        next[i * od..(i + 1) * od]
-                            .copy_from_slice(&mean_next[m * od..(m + 1) * od]);
-                        if has_reward {
-                            reward[i] = mean_reward[m];
-                        }
-                    }
-                }
-            }
-
-            // 4. Uncertainties of the mean path.
-            if req.uncertainty {
-                let ef = e as f32;
-                // Logarithms in two flat vectorised passes instead of scalar `ln` calls.
-                let ln_var = &mut ln_var[..ns * e * dim];
-                ln_var.copy_from_slice(&mean_var[..ns * e * dim]);
-                ln_in_place(ln_var);
-                let ent = &mut ent[..2 * ns * od];
-                let (ale_v, rest) = unc[..4 * ns].split_at_mut(ns);
-                let (epi_v, rest) = rest.split_at_mut(ns);
-                let (ale_h, epi_h) = rest.split_at_mut(ns);
-                for s in 0..ns {
-                    let (mut av, mut ev, mut ah) = (0.0f32, 0.0f32, 0.0f32);
-                    for d in 0..od {
-                        let (mut m1, mut v1, mut v2, mut lv) = (0.0f32, 0.0, 0.0, 0.0);
-                        for k in 0..e {
-                            let mu = mean_next[(s * e + k) * od + d];
-                            let var = mean_var[(s * e + k) * dim + d];
-                            m1 += mu;
-                            v1 += var;
-                            v2 += var * var;
-                            lv += ln_var[(s * e + k) * dim + d];
-                        }
-                        let (m1, v1) = (m1 / ef, v1 / ef);
-                        // Two-pass variance of the means for accuracy at large offsets.
-                        let mut vm = 0.0f32;
-                        for k in 0..e {
-                            let mu = mean_next[(s * e + k) * od + d] - m1;
-                            vm += mu * mu;
-                        }
-                        let vm = vm / ef;
-                        let vv = (v2 / ef - v1 * v1).max(0.0);
-                        av += v1;
-                        ev += vm + vv;
-                        ah += HALF_LN_2PI_E + 0.5 * lv / ef;
-                        ent[2 * (s * od + d)] = vm + ENTROPY_VAR_FLOOR;
-                        ent[2 * (s * od + d) + 1] = vv + ENTROPY_VAR_FLOOR;
-                    }
-                    ale_v[s] = av;
-                    epi_v[s] = ev;
-                    ale_h[s] = ah;
-                }
-                ln_in_place(ent);
-                for (s, eh) in epi_h.iter_mut().enumerate() {
-                    let lns = &ent[2 * s * od..2 * (s + 1) * od];
-                    *eh = od as f32 * 2.0 * HALF_LN_2PI_E + 0.5 * lns.iter().sum::<f32>();
-                }
-            }
-
-            // 5. Report and advance.
-            let unc_view = req.uncertainty.then(|| StepUncertainty {
-                aleatoric_var: &unc[..ns],
-                epistemic_var: &unc[ns..2 * ns],
-                aleatoric_entropy: &unc[2 * ns..3 * ns],
-                epistemic_entropy: &unc[3 * ns..4 * ns],
-                mean_path: &mean_next[..ns * e * od],
-                mean_path_var: &mean_var[..ns * e * dim],
-            });
-            let step = RolloutStep {
-                h,
-                seq0: s0,
-                n_seq: ns,
-                particles: p,
-                obs_dim: od,
-                states: &cur[..n * od],
-                next_states: &next[..n * od],
-                reward: has_reward.then(|| &reward[..n]),
-                uncertainty: unc_view,
-            };
-            let flow = on_step(&step);
-            std::mem::swap(cur, next);
-            std::mem::swap(mean_cur, mean_next);
-            if flow.is_break() {
-                if h + 1 < hz {
-                    ctx.stop.store(true, Ordering::Relaxed);
-                }
-                return h + 1 == hz;
-            }
+        TaskShape {
+            od,
+            ad: self.act_dim,
+            dim,
+            e,
+            s0,
+            ns,
+            hz: req.horizon,
+            p,
+            n,
+            cap,
+            sample,
+            expectation,
+            mean_path,
+            ts1: req.propagation == Propagation::Ts1,
+            has_reward: self.predicts_reward(),
         }
-        true
+    }
+
+    /// Step `h` of the task's rows through the members (as dealt by [`deal_rows`]):
+    /// gathers and normalises each row's input, and in the same pass over each output
+    /// row adds the residual to the state (with sampling noise for particle rows) and
+    /// writes the row straight into particle / mean-path order.
+    fn predict_step(&self, ctx: &TaskCtx<'_>, sh: &TaskShape, h: usize, ws: &mut TaskWorkspace) {
+        let req = ctx.req;
+        let TaskWorkspace {
+            batch,
+            cur,
+            next,
+            reward,
+            mean_cur,
+            mean_next,
+            mean_var,
+            mean_reward,
+            rows,
+            counts,
+            ..
+        } = ws;
+        let (n, ns, e, od, dim) = (sh.n, sh.ns, sh.e, sh.od, sh.dim);
+        let step_key = mix(req.seed ^ mix(NOISE_TAG ^ h as u64));
+        let rows = &*rows;
+        let states = RowStates {
+            cur: &cur[..],
+            mean_cur: &mean_cur[..],
+            n,
+            p: sh.p,
+            e,
+            od,
+        };
+        let mut out = StepOut {
+            next: &mut next[..n * od],
+            reward: &mut reward[..n],
+            mean_next: &mut mean_next[..ns * e * od],
+            mean_var: &mut mean_var[..ns * e * dim],
+            mean_reward: &mut mean_reward[..ns * e],
+        };
+        let dec = self.decoder();
+        let (ind, cap) = (od + sh.ad, sh.cap);
+        run_members(
+            &self.members,
+            ctx.packed,
+            &counts[..],
+            batch,
+            Some(&dec),
+            |k, r0, inp| {
+                for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
+                    let idx = rows[k * cap + r0 + j] as usize;
+                    let (st, s) = states.of(k, idx);
+                    let s = sh.s0 + s;
+                    let a = &req.actions[(s * sh.hz + h) * sh.ad..(s * sh.hz + h + 1) * sh.ad];
+                    self.normalize_input(st, a, row);
+                }
+            },
+            |k, r0, o| {
+                let rows = &rows[k * cap + r0..];
+                if sh.sample {
+                    add_sampled_residuals(sh, step_key, rows, &states, k, o);
+                } else {
+                    add_residuals(sh, rows, &states, k, o);
+                }
+                out.scatter(sh, rows, k, o);
+            },
+        );
     }
 
     /// [`Ensemble::rollout`] that stores everything (for tests and diagnostics):
@@ -754,6 +602,316 @@ impl Ensemble {
             }
         })?;
         Ok(t)
+    }
+}
+
+/// The fixed sizes of one rollout task.
+#[derive(Debug, Clone, Copy)]
+struct TaskShape {
+    /// Observation, action and target dimensions; ensemble members.
+    od: usize,
+    ad: usize,
+    dim: usize,
+    e: usize,
+    /// First (global) sequence of the task, its sequences, the horizon, particles per
+    /// sequence.
+    s0: usize,
+    ns: usize,
+    hz: usize,
+    p: usize,
+    /// Particle rows `ns·P`; mean-path row `n + s` follows them for local sequence `s`.
+    n: usize,
+    /// Row capacity per member (the stride of `rows`).
+    cap: usize,
+    /// Particles sample `s' = s + μ + √Σ·ε` (TS1, TS∞).
+    sample: bool,
+    /// Particles follow the mean path of member `j mod E` (no sampling).
+    expectation: bool,
+    /// The PETSUS mean path runs (uncertainties requested, or expectation).
+    mean_path: bool,
+    /// TS1: particles are reshuffled to the members at every step.
+    ts1: bool,
+    /// The ensemble predicts a reward (target coordinate `od`).
+    has_reward: bool,
+}
+
+/// Fisher–Yates permutation of `0..perm.len()` with counter-based draws keyed by `key`.
+#[inline]
+fn ts1_shuffle(perm: &mut [u32], key: u64) {
+    for (j, v) in perm.iter_mut().enumerate() {
+        *v = j as u32;
+    }
+    for j in (1..perm.len()).rev() {
+        let r = mix(key ^ j as u64);
+        let i = ((r as u128 * (j as u128 + 1)) >> 64) as usize;
+        perm.swap(i, j);
+    }
+}
+
+/// Deals the task's rows of step `h` to the members. Rows are task-local: particle
+/// `s·P + j` of local sequence `s`, mean-path row `n + s`. TS1 permutes each sequence's
+/// particles first (keyed by seed, step and global sequence: independent of the split);
+/// TS∞ keeps particle `j` on member `j mod E`; every member gets every mean-path row.
+fn deal_rows(sh: &TaskShape, req: &RolloutRequest<'_>, h: usize, ws: &mut TaskWorkspace) {
+    let (p, e, cap) = (sh.p, sh.e, sh.cap);
+    let TaskWorkspace {
+        rows, counts, perm, ..
+    } = ws;
+    counts.iter_mut().for_each(|c| *c = 0);
+    if sh.sample {
+        let perm = &mut perm[..p];
+        let perm_key = mix(req.seed ^ mix(PERM_TAG ^ h as u64));
+        for s in 0..sh.ns {
+            if sh.ts1 {
+                ts1_shuffle(perm, mix(perm_key ^ (sh.s0 + s) as u64));
+            }
+            for (j, &pj) in perm.iter().enumerate() {
+                let slot = if sh.ts1 { pj as usize } else { j };
+                let k = slot % e;
+                rows[k * cap + counts[k]] = (s * p + j) as u32;
+                counts[k] += 1;
+            }
+        }
+    }
+    if sh.mean_path {
+        for k in 0..e {
+            for s in 0..sh.ns {
+                rows[k * cap + counts[k]] = (sh.n + s) as u32;
+                counts[k] += 1;
+            }
+        }
+    }
+}
+
+/// The states rows start from in a step.
+struct RowStates<'a> {
+    cur: &'a [f32],
+    mean_cur: &'a [f32],
+    n: usize,
+    p: usize,
+    e: usize,
+    od: usize,
+}
+
+impl<'a> RowStates<'a> {
+    /// The state of row `idx` on member `k` (a mean-path row has one state per member)
+    /// and its local sequence.
+    #[inline]
+    fn of(&self, k: usize, idx: usize) -> (&'a [f32], usize) {
+        let od = self.od;
+        if idx < self.n {
+            (&self.cur[idx * od..(idx + 1) * od], idx / self.p)
+        } else {
+            let s = idx - self.n;
+            let m = s * self.e + k;
+            (&self.mean_cur[m * od..(m + 1) * od], s)
+        }
+    }
+}
+
+/// `s' = s + μ + √Σ·ε` for the particle rows of member `k`'s output block `o` (rows
+/// listed in `rows`), `s' = s + μ` for its mean-path rows. The noise of each sub-block
+/// of particle rows is generated in one vectorised pass, keyed by (seed, step, global
+/// particle).
+#[inline]
+fn add_sampled_residuals(
+    sh: &TaskShape,
+    step_key: u64,
+    rows: &[u32],
+    states: &RowStates<'_>,
+    k: usize,
+    o: &mut [f32],
+) {
+    const NB: usize = 1024;
+    let (n, dim, od) = (sh.n, sh.dim, sh.od);
+    // Global index of the task's first particle: noise keys use global indices.
+    let p0 = sh.s0 * sh.p;
+    let per = (NB / dim.max(1)).max(1);
+    let mut keys = [0u64; NB];
+    let mut z = [0.0f32; NB];
+    for (b, block) in o.chunks_mut(per * 2 * dim).enumerate() {
+        let j0 = b * per;
+        let nrows = block.len() / (2 * dim);
+        let mut np = 0;
+        for j in 0..nrows {
+            let idx = rows[j0 + j] as usize;
+            if idx < n {
+                keys[np] = mix(step_key ^ (p0 + idx) as u64);
+                np += 1;
+            }
+        }
+        let vectorised = np * dim <= NB;
+        if vectorised {
+            fill_normals(&keys[..np], dim, &mut z[..np * dim]);
+        }
+        let mut q = 0;
+        for (j, row) in block.chunks_exact_mut(2 * dim).enumerate() {
+            let idx = rows[j0 + j] as usize;
+            let (st, _) = states.of(k, idx);
+            if idx < n {
+                for d in 0..dim {
+                    let eps = if vectorised {
+                        z[q * dim + d]
+                    } else {
+                        counter_normal(keys[q], d as u32)
+                    };
+                    let base = if d < od { st[d] } else { 0.0 };
+                    row[d] = base + row[d] + row[dim + d].sqrt() * eps;
+                }
+                q += 1;
+            } else {
+                for d in 0..od {
+                    row[d] += st[d];
+                }
+            }
+        }
+    }
+}
+
+/// `s' = s + μ` for every row of member `k`'s output block `o` (expectation).
+#[inline]
+fn add_residuals(sh: &TaskShape, rows: &[u32], states: &RowStates<'_>, k: usize, o: &mut [f32]) {
+    for (j, row) in o.chunks_exact_mut(2 * sh.dim).enumerate() {
+        let (st, _) = states.of(k, rows[j] as usize);
+        for d in 0..sh.od {
+            row[d] += st[d];
+        }
+    }
+}
+
+/// Where a step's output rows go: particle order and mean-path order.
+struct StepOut<'a> {
+    next: &'a mut [f32],
+    reward: &'a mut [f32],
+    mean_next: &'a mut [f32],
+    mean_var: &'a mut [f32],
+    mean_reward: &'a mut [f32],
+}
+
+impl StepOut<'_> {
+    /// Writes member `k`'s output rows `o` (listed in `rows`) to their particle or
+    /// mean-path slots; mean-path rows keep their predicted variance too.
+    #[inline]
+    fn scatter(&mut self, sh: &TaskShape, rows: &[u32], k: usize, o: &[f32]) {
+        let (n, e, od, dim) = (sh.n, sh.e, sh.od, sh.dim);
+        for (j, row) in o.chunks_exact(2 * dim).enumerate() {
+            let idx = rows[j] as usize;
+            if idx < n {
+                self.next[idx * od..(idx + 1) * od].copy_from_slice(&row[..od]);
+                if sh.has_reward {
+                    self.reward[idx] = row[od];
+                }
+            } else {
+                let m = (idx - n) * e + k;
+                self.mean_next[m * od..(m + 1) * od].copy_from_slice(&row[..od]);
+                self.mean_var[m * dim..(m + 1) * dim].copy_from_slice(&row[dim..]);
+                if sh.has_reward {
+                    self.mean_reward[m] = row[od];
+                }
+            }
+        }
+    }
+}
+
+/// Expectation: particle `j` of each sequence copies the mean path of member `j mod E`.
+fn follow_mean_paths(sh: &TaskShape, ws: &mut TaskWorkspace) {
+    let (p, e, od) = (sh.p, sh.e, sh.od);
+    for s in 0..sh.ns {
+        for j in 0..p {
+            let (i, m) = (s * p + j, s * e + j % e);
+            ws.next[i * od..(i + 1) * od].copy_from_slice(&ws.mean_next[m * od..(m + 1) * od]);
+            if sh.has_reward {
+                ws.reward[i] = ws.mean_reward[m];
+            }
+        }
+    }
+}
+
+/// The uncertainties of eq. 5.13–5.16 per sequence from the mean path's member means and
+/// variances, into `ws.unc` (`[𝔄 var | 𝔈 var | 𝔄 entropy | 𝔈 entropy]`, `ns` each).
+fn mean_path_uncertainty(sh: &TaskShape, ws: &mut TaskWorkspace) {
+    let (ns, e, od, dim) = (sh.ns, sh.e, sh.od, sh.dim);
+    let TaskWorkspace {
+        mean_next,
+        mean_var,
+        unc,
+        ln_var,
+        ent,
+        ..
+    } = ws;
+    let ef = e as f32;
+    // Logarithms in two flat vectorised passes instead of scalar `ln` calls.
+    let ln_var = &mut ln_var[..ns * e * dim];
+    ln_var.copy_from_slice(&mean_var[..ns * e * dim]);
+    ln_in_place(ln_var);
+    let ent = &mut ent[..2 * ns * od];
+    let (ale_v, rest) = unc[..4 * ns].split_at_mut(ns);
+    let (epi_v, rest) = rest.split_at_mut(ns);
+    let (ale_h, epi_h) = rest.split_at_mut(ns);
+    for s in 0..ns {
+        let (mut av, mut ev, mut ah) = (0.0f32, 0.0f32, 0.0f32);
+        for d in 0..od {
+            let (mut m1, mut v1, mut v2, mut lv) = (0.0f32, 0.0, 0.0, 0.0);
+            for k in 0..e {
+                let mu = mean_next[(s * e + k) * od + d];
+                let var = mean_var[(s * e + k) * dim + d];
+                m1 += mu;
+                v1 += var;
+                v2 += var * var;
+                lv += ln_var[(s * e + k) * dim + d];
+            }
+            let (m1, v1) = (m1 / ef, v1 / ef);
+            // Two-pass variance of the means for accuracy at large offsets.
+            let mut vm = 0.0f32;
+            for k in 0..e {
+                let mu = mean_next[(s * e + k) * od + d] - m1;
+                vm += mu * mu;
+            }
+            let vm = vm / ef;
+            let vv = (v2 / ef - v1 * v1).max(0.0);
+            av += v1;
+            ev += vm + vv;
+            ah += HALF_LN_2PI_E + 0.5 * lv / ef;
+            ent[2 * (s * od + d)] = vm + ENTROPY_VAR_FLOOR;
+            ent[2 * (s * od + d) + 1] = vv + ENTROPY_VAR_FLOOR;
+        }
+        ale_v[s] = av;
+        epi_v[s] = ev;
+        ale_h[s] = ah;
+    }
+    ln_in_place(ent);
+    for (s, eh) in epi_h.iter_mut().enumerate() {
+        let lns = &ent[2 * s * od..2 * (s + 1) * od];
+        *eh = od as f32 * 2.0 * HALF_LN_2PI_E + 0.5 * lns.iter().sum::<f32>();
+    }
+}
+
+/// The callback's view of step `h` of the task.
+fn report<'a>(
+    sh: &TaskShape,
+    h: usize,
+    uncertainty: bool,
+    ws: &'a TaskWorkspace,
+) -> RolloutStep<'a> {
+    let (n, ns, e, od, dim) = (sh.n, sh.ns, sh.e, sh.od, sh.dim);
+    let unc = &ws.unc;
+    RolloutStep {
+        h,
+        seq0: sh.s0,
+        n_seq: ns,
+        particles: sh.p,
+        obs_dim: od,
+        states: &ws.cur[..n * od],
+        next_states: &ws.next[..n * od],
+        reward: sh.has_reward.then(|| &ws.reward[..n]),
+        uncertainty: uncertainty.then(|| StepUncertainty {
+            aleatoric_var: &unc[..ns],
+            epistemic_var: &unc[ns..2 * ns],
+            aleatoric_entropy: &unc[2 * ns..3 * ns],
+            epistemic_entropy: &unc[3 * ns..4 * ns],
+            mean_path: &ws.mean_next[..ns * e * od],
+            mean_path_var: &ws.mean_var[..ns * e * dim],
+        }),
     }
 }
 
