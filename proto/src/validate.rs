@@ -97,9 +97,19 @@ fn in_range(what: &str, v: f32, lo: f32, hi: f32) -> Result<(), ProtoError> {
     }
 }
 
-/// Validates a *resolved* spec (dimensions and bounds filled in).
+/// Validates a *resolved* spec (dimensions and bounds filled in). The sections are checked
+/// in this order and the first failure is returned.
 pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
     check_agent_name(&s.name)?;
+    dimensions_and_bounds(s)?;
+    planner(&s.planner)?;
+    model(s)?;
+    cost(s)?;
+    training(&s.training)
+}
+
+/// `obs_dim`, `act_dim` and the action bounds.
+fn dimensions_and_bounds(s: &AgentSpec) -> Result<(), ProtoError> {
     let (od, ad) = (s.obs_dim as usize, s.act_dim as usize);
     if od == 0 || od > MAX_DIM || ad == 0 || ad > MAX_DIM {
         return Err(spec_err(format!(
@@ -124,7 +134,11 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
             s.action_low[i], s.action_high[i]
         )));
     }
-    let p = &s.planner;
+    Ok(())
+}
+
+/// `planner.*`.
+fn planner(p: &PlannerSpec) -> Result<(), ProtoError> {
     if p.budget == 0 || p.budget > MAX_BUDGET {
         return Err(spec_err(format!(
             "planner.budget is {}, must be in 1..={MAX_BUDGET}",
@@ -151,47 +165,56 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
     in_range("planner.decay", p.decay, 1.0, 100.0)?;
     in_range("planner.keep_elites", p.keep_elites, 0.0, 1.0)?;
     in_range("planner.beta", p.beta, 0.0, 8.0)?;
-    in_range("planner.temperature", p.temperature, 1e-6, 1e6)?;
-    if let ModelSpec::Ensemble(e) = &s.model {
-        if e.members == 0 || e.members > 64 {
-            return Err(spec_err(format!(
-                "model.members is {}, must be 1..=64",
-                e.members
-            )));
-        }
-        if e.hidden_layers == 0
-            || e.hidden_layers > 16
-            || e.hidden_width == 0
-            || e.hidden_width > 4096
-        {
-            return Err(spec_err(format!(
-                "model has {} hidden layers of {} units; allowed 1..=16 layers of 1..=4096",
-                e.hidden_layers, e.hidden_width
-            )));
-        }
-        if e.particles == 0 || e.particles > 1024 {
-            return Err(spec_err(format!(
-                "model.particles is {}, must be 1..=1024",
-                e.particles
-            )));
-        }
-        let bounds_ok =
-            e.min_logvar.is_finite() && e.max_logvar.is_finite() && e.min_logvar < e.max_logvar;
-        if !bounds_ok {
+    in_range("planner.temperature", p.temperature, 1e-6, 1e6)
+}
+
+/// `model.*`: the ensemble's sizes and training parameters, or an env for ground truth.
+fn model(s: &AgentSpec) -> Result<(), ProtoError> {
+    let ModelSpec::Ensemble(e) = &s.model else {
+        if s.env.is_none() {
             return Err(spec_err(
-                "model.min_logvar must be below model.max_logvar".into(),
+                "a ground-truth model needs an env; give one or use model = { ensemble = {} }"
+                    .into(),
             ));
         }
-        in_range("model.learning_rate", e.learning_rate, 1e-8, 1.0)?;
-        in_range("model.weight_decay", e.weight_decay, 0.0, 1.0)?;
-        if e.batch_size == 0 {
-            return Err(spec_err("model.batch_size must be at least 1".into()));
-        }
-    } else if s.env.is_none() {
+        return Ok(());
+    };
+    if e.members == 0 || e.members > 64 {
+        return Err(spec_err(format!(
+            "model.members is {}, must be 1..=64",
+            e.members
+        )));
+    }
+    if e.hidden_layers == 0 || e.hidden_layers > 16 || e.hidden_width == 0 || e.hidden_width > 4096
+    {
+        return Err(spec_err(format!(
+            "model has {} hidden layers of {} units; allowed 1..=16 layers of 1..=4096",
+            e.hidden_layers, e.hidden_width
+        )));
+    }
+    if e.particles == 0 || e.particles > 1024 {
+        return Err(spec_err(format!(
+            "model.particles is {}, must be 1..=1024",
+            e.particles
+        )));
+    }
+    let bounds_ok =
+        e.min_logvar.is_finite() && e.max_logvar.is_finite() && e.min_logvar < e.max_logvar;
+    if !bounds_ok {
         return Err(spec_err(
-            "a ground-truth model needs an env; give one or use model = { ensemble = {} }".into(),
+            "model.min_logvar must be below model.max_logvar".into(),
         ));
     }
+    in_range("model.learning_rate", e.learning_rate, 1e-8, 1.0)?;
+    in_range("model.weight_decay", e.weight_decay, 0.0, 1.0)?;
+    if e.batch_size == 0 {
+        return Err(spec_err("model.batch_size must be at least 1".into()));
+    }
+    Ok(())
+}
+
+/// `cost.*`: RAZER's weights, the safety boxes and the task cost.
+fn cost(s: &AgentSpec) -> Result<(), ProtoError> {
     let c = &s.cost;
     for (what, v) in [
         ("cost.aleatoric_weight", c.aleatoric_weight),
@@ -201,22 +224,7 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
         in_range(what, v, 0.0, 1e9)?;
     }
     in_range("cost.safety_delta", c.safety_delta, 0.0, 1.0)?;
-    for (b, sb) in c.safety_boxes.iter().enumerate() {
-        if sb.dims.len() != sb.low.len() || sb.dims.len() != sb.high.len() || sb.dims.is_empty() {
-            return Err(spec_err(format!(
-                "cost.safety_boxes[{b}]: dims, low and high must have the same non-zero length"
-            )));
-        }
-        for (j, &d) in sb.dims.iter().enumerate() {
-            check_dim(&format!("cost.safety_boxes[{b}]"), d, od)?;
-            let ok = sb.low[j].is_finite() && sb.high[j].is_finite() && sb.low[j] < sb.high[j];
-            if !ok {
-                return Err(spec_err(format!(
-                    "cost.safety_boxes[{b}]: low[{j}] >= high[{j}]"
-                )));
-            }
-        }
-    }
+    safety_boxes(&c.safety_boxes, s.obs_dim as usize)?;
     match &c.task {
         TaskCost::Env => {
             if s.env.is_none() {
@@ -234,67 +242,99 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
                 ))
             }
         },
-        TaskCost::Declarative(d) => {
-            if d.terms.is_empty() {
-                return Err(spec_err("declarative cost has no terms".into()));
-            }
-            in_range("cost.terminal_weight", d.terminal_weight, 0.0, 1e9)?;
-            for (i, t) in d.terms.iter().enumerate() {
-                let w = format!("cost.terms[{i}]");
-                match t {
-                    CostTerm::Goal {
-                        dims,
-                        weights,
-                        target,
-                    } => {
-                        if dims.is_empty() || dims.len() != weights.len() {
-                            return Err(spec_err(format!(
-                                "{w}: goal needs dims and as many weights"
-                            )));
-                        }
-                        if !target.is_empty() && target.len() != dims.len() {
-                            return Err(spec_err(format!(
-                                "{w}: goal target has {} values for {} dims",
-                                target.len(),
-                                dims.len()
-                            )));
-                        }
-                        for &d in dims {
-                            check_dim(&w, d, od)?;
-                        }
-                        finite(&w, weights).map_err(|e| spec_err(e.message))?;
-                        finite(&w, target).map_err(|e| spec_err(e.message))?;
-                    }
-                    CostTerm::Linear { dim, weight } => {
-                        check_dim(&w, *dim, od)?;
-                        finite(&w, &[*weight]).map_err(|e| spec_err(e.message))?;
-                    }
-                    CostTerm::Quadratic {
-                        dim,
-                        weight,
-                        center,
-                    } => {
-                        check_dim(&w, *dim, od)?;
-                        finite(&w, &[*weight, *center]).map_err(|e| spec_err(e.message))?;
-                    }
-                    CostTerm::Angle {
-                        cos_dim,
-                        sin_dim,
-                        weight,
-                        target,
-                    } => {
-                        check_dim(&w, *cos_dim, od)?;
-                        check_dim(&w, *sin_dim, od)?;
-                        finite(&w, &[*weight, *target]).map_err(|e| spec_err(e.message))?;
-                    }
-                    CostTerm::Action { weight } => {
-                        finite(&w, &[*weight]).map_err(|e| spec_err(e.message))?;
-                    }
-                }
+        TaskCost::Declarative(d) => declarative(d, s.obs_dim as usize)?,
+    }
+    Ok(())
+}
+
+/// `cost.safety_boxes`: matching lengths, coordinates below `obs_dim`, finite `low < high`.
+fn safety_boxes(boxes: &[SafetyBox], od: usize) -> Result<(), ProtoError> {
+    for (b, sb) in boxes.iter().enumerate() {
+        if sb.dims.len() != sb.low.len() || sb.dims.len() != sb.high.len() || sb.dims.is_empty() {
+            return Err(spec_err(format!(
+                "cost.safety_boxes[{b}]: dims, low and high must have the same non-zero length"
+            )));
+        }
+        for (j, &d) in sb.dims.iter().enumerate() {
+            check_dim(&format!("cost.safety_boxes[{b}]"), d, od)?;
+            let ok = sb.low[j].is_finite() && sb.high[j].is_finite() && sb.low[j] < sb.high[j];
+            if !ok {
+                return Err(spec_err(format!(
+                    "cost.safety_boxes[{b}]: low[{j}] >= high[{j}]"
+                )));
             }
         }
     }
-    let t = &s.training;
+    Ok(())
+}
+
+/// A declarative task cost: at least one term, each term well-formed.
+fn declarative(d: &DeclarativeCost, od: usize) -> Result<(), ProtoError> {
+    if d.terms.is_empty() {
+        return Err(spec_err("declarative cost has no terms".into()));
+    }
+    in_range("cost.terminal_weight", d.terminal_weight, 0.0, 1e9)?;
+    for (i, t) in d.terms.iter().enumerate() {
+        cost_term(&format!("cost.terms[{i}]"), t, od)?;
+    }
+    Ok(())
+}
+
+/// One declarative cost term, named `w` in messages.
+fn cost_term(w: &str, t: &CostTerm, od: usize) -> Result<(), ProtoError> {
+    let finite = |v: &[f32]| finite(w, v).map_err(|e| spec_err(e.message));
+    match t {
+        CostTerm::Goal {
+            dims,
+            weights,
+            target,
+        } => {
+            if dims.is_empty() || dims.len() != weights.len() {
+                return Err(spec_err(format!(
+                    "{w}: goal needs dims and as many weights"
+                )));
+            }
+            if !target.is_empty() && target.len() != dims.len() {
+                return Err(spec_err(format!(
+                    "{w}: goal target has {} values for {} dims",
+                    target.len(),
+                    dims.len()
+                )));
+            }
+            for &d in dims {
+                check_dim(w, d, od)?;
+            }
+            finite(weights)?;
+            finite(target)
+        }
+        CostTerm::Linear { dim, weight } => {
+            check_dim(w, *dim, od)?;
+            finite(&[*weight])
+        }
+        CostTerm::Quadratic {
+            dim,
+            weight,
+            center,
+        } => {
+            check_dim(w, *dim, od)?;
+            finite(&[*weight, *center])
+        }
+        CostTerm::Angle {
+            cos_dim,
+            sin_dim,
+            weight,
+            target,
+        } => {
+            check_dim(w, *cos_dim, od)?;
+            check_dim(w, *sin_dim, od)?;
+            finite(&[*weight, *target])
+        }
+        CostTerm::Action { weight } => finite(&[*weight]),
+    }
+}
+
+/// `training.*`.
+fn training(t: &TrainingSpec) -> Result<(), ProtoError> {
     in_range(
         "training.validation_fraction",
         t.validation_fraction,
