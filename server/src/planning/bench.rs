@@ -11,22 +11,12 @@
 //! candidate costs `P + E` network rows per step. FLOPs count the network matrix products
 //! only (2 × multiply–adds per row).
 //!
-//! On the 2-core development VM (sgemm peak 281–285 GFLOP/s when quiet), with the packed
-//! feature-major kernel, whole-horizon rollout tasks and the decoding fused into the last
-//! layer, five full tables (ms per step, % of peak):
-//!
-//! | budget | 5 particles | 20 particles |
-//! | --- | --- | --- |
-//! | 100 | 36.8–41.5 (67.8–76.4 %) | 88.9–94.4 (74.4–79.6 %) |
-//! | 300 | 101.8–106.7 (78.5–81.8 %) | 247–292 (71.3–84.7 %) |
-//! | 1000 | 317–324 (85.7–88.0 %) | 776–804 (86.5–89.9 %) |
-//!
-//! The binary before the fused decoding, interleaved with two of them: 42.2–42.7 /
-//! 111–119 / 342–362 ms with 5 particles (66.0–67.1 / 70.4–75.1 / 77.3–81.6 %), 97–100 /
-//! 259–271 / 834–853 ms with 20. The lows are runs where other load on the host slowed
-//! some steps (the median of a 1 s row moves, the best sgemm repetition does not); the
-//! ratio also depends on the run's peak (the best repetition: an outlier of 344 GFLOP/s
-//! was seen once). Compare rows of one run, and repeat (see ARCHITECTURE.md).
+//! Run it with `foresight bench plan` (or, from the repository, `cargo test --release -p
+//! foresight-server planning::bench -- --ignored --nocapture`). The table gives, per budget
+//! and particle count, the median and best milliseconds per planning step, the network rows
+//! per second, the achieved GFLOP/s and their ratio to the run's sgemm peak. Timings move
+//! with other load on the host (the median of a row moves, the best sgemm repetition does
+//! not), so compare rows of one run and repeat.
 
 use std::sync::Arc;
 use std::time::Instant;
