@@ -1,5 +1,6 @@
 //! The sampling-based optimizers: one loop, thesis Algorithm 2 (iCEM, section 4.2.1 and
-//! appendix C.1), with the per-variant pieces of [`variant`]:
+//! appendix C.1), with small per-kind pieces (sampling, distribution update, start and shift
+//! of the mean, executed action) chosen once per step from [`Settings::kind`]:
 //!
 //! | kind | sampling | distribution update | memory across steps | executes |
 //! | --- | --- | --- | --- | --- |
@@ -22,21 +23,21 @@
 //! σ for all Gaussian variants starts at `init_std·(high − low)/2` per action coordinate.
 //! Std refits use the population standard deviation (ddof 0) of the elites.
 //!
-//! [`optimize`] is the algorithm's loop, step by step (line numbers of Alg. 2):
+//! `optimize` is the algorithm's loop, step by step (line numbers of Alg. 2):
 //!
 //! | Alg. 2 | here |
 //! | --- | --- |
-//! | 6–10: μ_t (constant or shifted), σ_t = σ_init | [`Gaussian::start`](workspace::Gaussian) |
-//! | 12: N_i | [`Settings::population_at`], shrunk or cut by the deadline ([`pacing`]) |
-//! | 13–14: sample | [`Sampling::draw`](variant::Sampling) |
-//! | 15–16: add the shifted elite-set of step t − 1 | `iteration::add_shifted_elites` |
-//! | 19–20: add the mean (last iteration) | `iteration::add_mean` |
-//! | 21: costs | `iteration::evaluate`: rollout through the model, costs, auxiliary costs |
-//! | 17–18: add the elite-set of iteration i − 1 | `iteration::add_kept_elites` (known costs, after the rollout) |
-//! | 22: elite-set ← best K | `iteration::rank`, `Elites::select` |
-//! | 23: fit μ_t, σ_t with momentum | [`Update::fit`](variant::Update) |
-//! | 24–25: execute | [`Executes`](variant::Executes), `iteration::Best::output` |
-//! | 9 (next step): shift μ | [`Carry::advance`](workspace::Carry) |
+//! | 6–10: μ_t (constant or shifted), σ_t = σ_init | `Gaussian::start` |
+//! | 12: N_i | [`Settings::population_at`], shrunk or cut by the deadline (`Pacer`) |
+//! | 13–14: sample | `Sampling::draw` |
+//! | 15–16: add the shifted elite-set of step t − 1 | `add_shifted_elites` |
+//! | 19–20: add the mean (last iteration) | `add_mean` |
+//! | 21: costs | `evaluate`: rollout through the model, costs, auxiliary costs |
+//! | 17–18: add the elite-set of iteration i − 1 | `add_kept_elites` (known costs, after the rollout) |
+//! | 22: elite-set ← best K | `rank`, `Elites::select` |
+//! | 23: fit μ_t, σ_t with momentum | `Update::fit` |
+//! | 24–25: execute | `Best::output` |
+//! | 9 (next step): shift μ | `Carry::advance` |
 //!
 //! The same random draws happen in the same order for a given seed: the rollout seed first,
 //! then per iteration the new samples (candidate by candidate) and, in iteration 0, the
