@@ -25,10 +25,9 @@
 //! memory, encoding and the reply. Goals ([`Goals`]): busy/idle p99 ≤ 1.5, and overhead ≤
 //! 1.5 × the raw Zenoh round trip **after the same wait** (both medians; `act` and the raw
 //! reply then differ only by the daemon's work). The ratio to the instant echo is reported
-//! too: on the 2-vCPU development VM the instant echo takes ≈ 0.05–0.2 ms but any reply
-//! after a 20 ms idle gap ≈ 0.6–1.1 ms, a cost of waking idle threads that no server on
-//! that machine can avoid and that the instant echo does not pay (a plain thread or TCP
-//! loopback ping-pong shows the same: ≈ 3 µs hot, ≈ 15–100 µs per hop after 20 ms idle).
+//! too: a reply after an idle gap pays for waking idle threads (their vCPUs, on a VM), a
+//! cost no server avoids and the instant echo does not pay. Current figures:
+//! `server/BENCHMARKS.md`.
 //!
 //! Last, [`store_throughput`] measures the replay store alone: concurrent ingests per
 //! second with one `fsync` per ingest (`[store] fsync = "always"`) and with group commit.

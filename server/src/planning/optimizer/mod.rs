@@ -294,6 +294,6 @@ pub(crate) fn optimize(
     }
     // Lines 24–25: the executed action; line 9 of the next step: the shifted mean.
     let out = best.output(s, variant.executes, ws, iterations);
-    Carry::advance(carry, s, &variant, ws, iterations);
+    Carry::advance(carry, s, variant.shifted_tail, ws, iterations);
     Ok(out)
 }

@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use super::super::noise::{ColoredNoise, NoiseScratch};
-use super::workspace::{Gaussian, Population};
+use super::workspace::{Gaussian, Population, ShiftedTail, Start};
 use super::Settings;
 
 /// The per-kind pieces of one optimizer (the columns of the table in [`super`]).
@@ -264,24 +264,6 @@ fn cost_weighted(s: &Settings, dist: &mut Gaussian, pop: &mut Population, total:
         }
         dist.mean[q] = (acc / wsum) as f32;
     }
-}
-
-/// Where a step's mean starts (σ always starts at `init_std·(high − low)/2`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Start {
-    /// The centre of the bounds at every step (random shooting, CEM).
-    Centre,
-    /// The previous step's mean, shifted (the centre on an episode's first step).
-    Carried,
-}
-
-/// The last time step of the mean carried to the next step (eq. 4.9–4.10).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum ShiftedTail {
-    /// The centre of the bounds (CEM_MPC, CEM_PETS).
-    Centre,
-    /// The mean's last time step, repeated (iCEM, MPPI).
-    Repeat,
 }
 
 /// The action a step executes.

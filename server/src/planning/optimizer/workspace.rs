@@ -4,7 +4,6 @@
 
 use super::super::cost::CandidateCost;
 use super::super::noise::NoiseScratch;
-use super::variant::{ShiftedTail, Start, Variant};
 use super::Settings;
 
 /// What carries from one step of an episode to the next.
@@ -27,7 +26,7 @@ impl Carry {
     pub(super) fn advance(
         carry: &mut Option<Carry>,
         s: &Settings,
-        variant: &Variant,
+        tail: ShiftedTail,
         ws: &Workspace,
         iterations: u32,
     ) {
@@ -43,7 +42,7 @@ impl Carry {
         c.mean[..seq - a].copy_from_slice(&mean[a..seq]);
         for j in 0..a {
             let q = seq - a + j;
-            c.mean[q] = match variant.shifted_tail {
+            c.mean[q] = match tail {
                 ShiftedTail::Centre => s.centre(j),
                 ShiftedTail::Repeat => mean[q],
             };
@@ -188,4 +187,22 @@ impl Workspace {
         grow(&mut self.best, seq);
         grow(&mut pop.weights, cap);
     }
+}
+
+/// Where a step's mean starts (σ always starts at `init_std·(high − low)/2`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Start {
+    /// The centre of the bounds at every step (random shooting, CEM).
+    Centre,
+    /// The previous step's mean, shifted (the centre on an episode's first step).
+    Carried,
+}
+
+/// The last time step of the mean carried to the next step (eq. 4.9–4.10).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum ShiftedTail {
+    /// The centre of the bounds (CEM_MPC, CEM_PETS).
+    Centre,
+    /// The mean's last time step, repeated (iCEM, MPPI).
+    Repeat,
 }
