@@ -66,8 +66,11 @@ fn code(text: &str) -> String {
     cleaned
 }
 
+/// A path of a `use` tree and the name it makes visible.
+type UsePath = (Vec<String>, String);
+
 /// Expands a `use` tree (`a::{b, c::{d as e}, f::*}`) into (path, visible name) pairs.
-fn expand(tree: &str, prefix: &mut Vec<String>, out: &mut Vec<(Vec<String>, String)>) {
+fn expand(tree: &str, prefix: &mut Vec<String>, out: &mut Vec<UsePath>) {
     let tree = tree.trim();
     if let Some(open) = tree.find('{') {
         let head: Vec<String> = tree[..open]
@@ -109,7 +112,7 @@ fn expand(tree: &str, prefix: &mut Vec<String>, out: &mut Vec<(Vec<String>, Stri
 }
 
 /// `use` statements of a file: (is `pub`, expanded paths).
-fn uses(code: &str) -> Vec<(bool, Vec<(Vec<String>, String)>)> {
+fn uses(code: &str) -> Vec<(bool, Vec<UsePath>)> {
     let mut out = Vec::new();
     let mut rest = code;
     while let Some(i) = rest.find("use ") {
