@@ -77,6 +77,12 @@ enum Origin {
     Startup,
 }
 
+/// The tombstone of a deleted agent in the `agents/` directory `agents` (a file; the
+/// start-up scan reads directories only).
+fn tombstone_path(agents: &Path, name: &str) -> PathBuf {
+    agents.join(format!("{name}.deleted"))
+}
+
 /// Directory (under `agents/`) where deleted agents' data is kept.
 const DELETED_DIR: &str = ".deleted";
 
@@ -274,7 +280,7 @@ impl Inner {
     /// Marks a deleted agent's name so that an agent of the daemon's config file with that
     /// name is not created again at the next start.
     fn tombstone(&self, name: &str) -> PathBuf {
-        self.data_dir.join("agents").join(format!("{name}.deleted"))
+        tombstone_path(&self.data_dir.join("agents"), name)
     }
 
     /// Deletes an agent: unregistered first (new queries get `unknown_agent`), its queries
@@ -675,7 +681,7 @@ fn startup_specs(cfg: &DaemonConfig) -> anyhow::Result<(Vec<AgentSpec>, Vec<(Str
         }
     }
     for spec in &cfg.agents {
-        if dir.join(format!("{}.deleted", spec.name)).exists() {
+        if tombstone_path(&dir, &spec.name).exists() {
             tracing::info!(agent = %spec.name, "not created from the config: it was deleted");
             continue;
         }
