@@ -249,6 +249,9 @@ pub struct IngestAck {
 /// | `act_p99_us` | `u64` |
 /// | `mean_iterations` | `f32` |
 /// | `live_episodes` | `u32` |
+/// | `episodes_finished` | `u64` |
+/// | `episodes_trained` | `u64` |
+/// | `episodes_evicted` | `u64` |
 /// | `uptime_s` | `u64` |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentStatus {
@@ -280,8 +283,19 @@ pub struct AgentStatus {
     pub act_p99_us: u64,
     /// Mean optimizer iterations per `act` query.
     pub mean_iterations: f32,
-    /// Episodes with live planner memory.
+    /// Episodes with live planner memory: acted on, not yet ended by a terminal or
+    /// truncated transition, not evicted.
     pub live_episodes: u32,
+    /// Episodes ended (a terminal or truncated transition acknowledged) since the agent was
+    /// loaded.
+    pub episodes_finished: u64,
+    /// Of `episodes_finished`, how many the data of the last successful training job
+    /// covered: a client that ended an episode waits until this reaches the
+    /// `episodes_finished` it read after its last ingest.
+    pub episodes_trained: u64,
+    /// Episodes whose planner memory was evicted (least recently used first) because the
+    /// agent or the daemon held its cap of live episodes; their next act starts afresh.
+    pub episodes_evicted: u64,
     /// Seconds since the agent was loaded.
     pub uptime_s: u64,
 }
@@ -949,6 +963,7 @@ impl Default for CostSpec {
 /// | `enabled` | `bool` | true | train at all (ignored for ground-truth models) |
 /// | `every_transitions` | `u32` | 200 | train after this many new transitions (0 = never by count) |
 /// | `every_seconds` | `f32` | 0 | train at least this often while new data exists (0 = never by time) |
+/// | `every_episodes` | `u32` | 1 | train after this many episodes ended (a terminal or truncated transition; 0 = never by episode) |
 /// | `epochs` | `u32` | 50 | maximum epochs per job |
 /// | `patience` | `u32` | 5 | early-stopping patience in epochs |
 /// | `validation_fraction` | `f32` | 0.1 | held-out share of the data |
@@ -963,6 +978,8 @@ pub struct TrainingSpec {
     pub every_transitions: u32,
     /// Seconds between jobs while new data exists.
     pub every_seconds: f32,
+    /// Ended episodes that trigger a job.
+    pub every_episodes: u32,
     /// Maximum epochs per job.
     pub epochs: u32,
     /// Early-stopping patience.
@@ -981,6 +998,7 @@ impl Default for TrainingSpec {
             enabled: true,
             every_transitions: 200,
             every_seconds: 0.0,
+            every_episodes: 1,
             epochs: 50,
             patience: 5,
             validation_fraction: 0.1,
@@ -1008,6 +1026,7 @@ impl Default for TrainingSpec {
 /// | `train_every_transitions` | `Option<u32>` |
 /// | `train_every_seconds` | `Option<f32>` |
 /// | `train_epochs` | `Option<u32>` |
+/// | `train_every_episodes` | `Option<u32>` |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ConfigPatch {
@@ -1037,6 +1056,8 @@ pub struct ConfigPatch {
     pub train_every_seconds: Option<f32>,
     /// New maximum epochs.
     pub train_epochs: Option<u32>,
+    /// New training trigger by ended episodes.
+    pub train_every_episodes: Option<u32>,
 }
 
 impl Default for ConfigPatch {
@@ -1055,6 +1076,7 @@ impl Default for ConfigPatch {
             train_every_transitions: None,
             train_every_seconds: None,
             train_epochs: None,
+            train_every_episodes: None,
         }
     }
 }
@@ -1099,6 +1121,9 @@ impl ConfigPatch {
         }
         if let Some(v) = self.train_epochs {
             spec.training.epochs = v;
+        }
+        if let Some(v) = self.train_every_episodes {
+            spec.training.every_episodes = v;
         }
     }
 }

@@ -176,6 +176,9 @@ fn vectors() -> Vec<Vector> {
                 act_p99_us: 2500,
                 mean_iterations: 3.0,
                 live_episodes: 1,
+                episodes_finished: 3,
+                episodes_trained: 2,
+                episodes_evicted: 4,
                 uptime_s: 60,
             },
         ),
@@ -208,6 +211,7 @@ fn vectors() -> Vec<Vector> {
                 budget: Some(100),
                 aleatoric_weight: Some(0.5),
                 training_enabled: Some(false),
+                train_every_episodes: Some(2),
                 ..ConfigPatch::default()
             },
         ),

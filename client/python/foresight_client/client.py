@@ -392,6 +392,20 @@ class Agent:
                 return s
             time.sleep(0.05)
 
+    def wait_for_episode_training(self, timeout: float = 60.0) -> AgentStatus:
+        """Waits until a finished training job covers every episode that had ended when
+        this was called (``AgentStatus.episodes_trained`` reaches the
+        ``episodes_finished`` read first) and none is running, or ``timeout`` seconds pass;
+        returns the last status either way. Call it once the transitions that end an
+        episode are acknowledged."""
+        until = time.monotonic() + timeout
+        target = self.status().episodes_finished
+        while True:
+            s = self.status()
+            if (s.episodes_trained >= target and not s.training) or time.monotonic() > until:
+                return s
+            time.sleep(0.05)
+
     def spec(self) -> AgentSpec:
         """The agent's effective spec."""
         return self.client.request(self.client.key(self.name, "config"), b"", AgentSpec)

@@ -168,8 +168,10 @@ def run_gym(
     budget per step in seconds.
 
     ``train_between_episodes`` (seconds) makes the loop episodic model-based RL: after each
-    episode, wait up to that long for the daemon to finish a training job on the new data
-    (:meth:`Agent.wait_for_training`) before the next episode starts. Useful when the
+    episode, wait up to that long for the daemon to finish a training job whose data holds
+    the episode (:meth:`Agent.wait_for_episode_training`; with the default
+    ``training.every_episodes = 1`` every ended episode triggers one) before the next
+    episode starts. Useful when the
     simulator runs much faster than real time and would otherwise outrun the trainer.
     """
     stream = TransitionStream(agent, batch=batch) if ingest else None
@@ -177,8 +179,6 @@ def run_gym(
     try:
         for index in range(episodes):
             episode = agent.new_episode()
-            if train_between_episodes is not None:
-                trainings_before = agent.status().trainings_done
             obs, _ = env.reset(seed=None if seed is None else seed + index)
             obs = np.asarray(obs, dtype=np.float32).ravel()
             ret, act_s, model_version, terminated = 0.0, 0.0, 0, False
@@ -218,7 +218,7 @@ def run_gym(
             if stream is not None:
                 stream.flush()
                 if train_between_episodes is not None and index + 1 < episodes:
-                    agent.wait_for_training(trainings_before, train_between_episodes)
+                    agent.wait_for_episode_training(train_between_episodes)
             r = EpisodeResult(
                 index=index,
                 episode=episode,

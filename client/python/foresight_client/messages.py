@@ -261,6 +261,9 @@ class AgentStatus(Wire):
     act_p99_us: int
     mean_iterations: float
     live_episodes: int
+    episodes_finished: int
+    episodes_trained: int
+    episodes_evicted: int
     uptime_s: int
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
@@ -279,6 +282,9 @@ class AgentStatus(Wire):
         ("act_p99_us", U64),
         ("mean_iterations", F32),
         ("live_episodes", U32),
+        ("episodes_finished", U64),
+        ("episodes_trained", U64),
+        ("episodes_evicted", U64),
         ("uptime_s", U64),
     )
 
@@ -555,6 +561,7 @@ class TrainingSpec(Wire):
     enabled: bool = True
     every_transitions: int = 200
     every_seconds: float = 0.0
+    every_episodes: int = 1
     epochs: int = 50
     patience: int = 5
     validation_fraction: float = 0.1
@@ -564,6 +571,7 @@ class TrainingSpec(Wire):
         ("enabled", BOOL),
         ("every_transitions", U32),
         ("every_seconds", F32),
+        ("every_episodes", U32),
         ("epochs", U32),
         ("patience", U32),
         ("validation_fraction", F32),
@@ -625,6 +633,7 @@ class ConfigPatch(Wire):
     train_every_transitions: Optional[int] = None
     train_every_seconds: Optional[float] = None
     train_epochs: Optional[int] = None
+    train_every_episodes: Optional[int] = None
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
         ("version", U16),
@@ -640,6 +649,7 @@ class ConfigPatch(Wire):
         ("train_every_transitions", Opt(U32)),
         ("train_every_seconds", Opt(F32)),
         ("train_epochs", Opt(U32)),
+        ("train_every_episodes", Opt(U32)),
     )
 
 
