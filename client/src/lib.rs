@@ -674,6 +674,26 @@ impl AgentHandle {
         }
     }
 
+    /// Waits until a finished training job covers every episode that had ended when this
+    /// was called ([`AgentStatus::episodes_trained`] reaches the
+    /// [`AgentStatus::episodes_finished`] read first) and none is running, or `timeout`
+    /// passes; returns the last status either way. Call it after the transitions that end
+    /// an episode are acknowledged: the job waited for is one whose data holds them.
+    pub async fn wait_for_episode_training(
+        &self,
+        timeout: Duration,
+    ) -> Result<AgentStatus, ClientError> {
+        let until = Instant::now() + timeout;
+        let target = self.status().await?.episodes_finished;
+        loop {
+            let s = self.status().await?;
+            if (s.episodes_trained >= target && !s.training) || Instant::now() >= until {
+                return Ok(s);
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
     /// The agent's effective spec.
     pub async fn spec(&self) -> Result<AgentSpec, ClientError> {
         let key = self.client.keys.config(&self.name);

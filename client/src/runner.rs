@@ -30,8 +30,10 @@ pub struct RunOptions {
     /// Transitions that may wait for the daemon before the simulator is held back.
     pub queue: usize,
     /// Episodic model-based RL: after each episode (but the last), wait up to this long for
-    /// the daemon to finish a training job on the new data before the next one starts
-    /// ([`AgentHandle::wait_for_training`]). For simulators much faster than the trainer.
+    /// the daemon to finish a training job whose data holds the episode before the next
+    /// one starts ([`AgentHandle::wait_for_episode_training`]; with the default
+    /// `training.every_episodes = 1` every ended episode triggers one). For simulators
+    /// much faster than the trainer.
     pub wait_training: Option<Duration>,
 }
 
@@ -100,10 +102,6 @@ pub async fn run_episodes(
     let mut reports = Vec::new();
     let mut next = vec![0.0f32; env.obs_dim()];
     for index in 0..opts.episodes {
-        let trainings_before = match opts.wait_training {
-            Some(_) => Some(agent.status().await?.trainings_done),
-            None => None,
-        };
         let mut ep = episodes.begin();
         ep.set_options(act_opts.clone());
         let episode = ep.id();
@@ -149,10 +147,12 @@ pub async fn run_episodes(
         };
         on_episode(&report);
         reports.push(report);
-        if let (Some(wait), Some(before)) = (opts.wait_training, trainings_before) {
+        if let Some(wait) = opts.wait_training {
             if index + 1 < opts.episodes {
+                // The episode's last transition ended it; once it is acknowledged, wait
+                // for a job whose data holds the episode.
                 episodes.flush().await?;
-                agent.wait_for_training(before, wait).await?;
+                agent.wait_for_episode_training(wait).await?;
             }
         }
     }

@@ -12,7 +12,6 @@
 //! the served rollout model with the current spec and swaps it in atomically: a query
 //! keeps the snapshot it started with and never waits for training.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -24,10 +23,11 @@ use foresight_proto::{
 };
 use hdrhistogram::Histogram;
 
+use crate::episodes::{EpisodeCap, Episodes};
 use crate::fsutil::write_atomic;
 use crate::model::Ensemble;
 use crate::planning::{
-    EnsembleModel, EpisodeMemory, GroundTruthModel, PlanInput, Planner, RolloutModel,
+    EnsembleModel, GroundTruthModel, PlanInput, Planner, RolloutModel, WorkspacePool,
 };
 use crate::store::{AppendOutcome, Recovery, ReplayStore, SharedStore, StoreConfig};
 use crate::trainer::{
@@ -126,12 +126,6 @@ pub fn step_seed(agent_seed: u64, episode: u64, step: u32) -> u64 {
     z ^ (z >> 31)
 }
 
-struct LiveEpisode {
-    memory: EpisodeMemory,
-    last_step: u32,
-    last_used: Instant,
-}
-
 /// The rollout model served now. Rebuilt (with the current spec) when the model fit
 /// publishes and when the cost changes; the lock makes each rebuild read the newest model
 /// and spec, so the last rebuild wins with both.
@@ -184,12 +178,36 @@ pub struct Agent {
     /// The learned ensemble the model fit publishes into (ensemble agents).
     ensemble: Option<Arc<Slot<Ensemble>>>,
     trainer: Option<Trainer>,
-    episodes: Mutex<HashMap<u64, LiveEpisode>>,
+    episodes: Episodes,
+    workspaces: WorkspacePool,
     store: Arc<SharedStore>,
     stats: Mutex<Stats>,
     dir: PathBuf,
     started: Instant,
     events: Events,
+}
+
+/// Where an agent is hosted: the daemon's settings an agent needs beyond its spec.
+#[derive(Clone)]
+pub struct Hosting {
+    /// How the replay log is `fsync`ed (the daemon's `[store]`).
+    pub store: StoreConfig,
+    /// Live episodes of this agent (`limits.max_live_episodes`).
+    pub max_live_episodes: u32,
+    /// The daemon-wide cap on live episodes (`limits.max_live_episodes_total`).
+    pub episode_cap: Arc<EpisodeCap>,
+}
+
+impl Default for Hosting {
+    /// The defaults of [`crate::resources::Limits`], for an agent hosted alone.
+    fn default() -> Self {
+        let limits = crate::resources::Limits::default();
+        Self {
+            store: StoreConfig::default(),
+            max_live_episodes: limits.max_live_episodes,
+            episode_cap: EpisodeCap::new(limits.max_live_episodes_total),
+        }
+    }
 }
 
 /// Name of the persisted spec inside an agent's directory.
@@ -200,14 +218,14 @@ impl Agent {
     /// spec is persisted there): the replay log (a torn or corrupt tail is cut and
     /// quarantined) and, for an ensemble, the last good checkpoint (a corrupt one is
     /// quarantined). Returns what the replay store recovered; every problem found is also
-    /// queued as an event, sent once [`Agent::set_event_sink`] is called. `store` says how
-    /// the replay log is `fsync`ed (the daemon's `[store]` config).
+    /// queued as an event, sent once [`Agent::set_event_sink`] is called. `hosting` holds
+    /// the daemon's settings (how the log is `fsync`ed, the caps on live episodes).
     pub fn open(
         spec: AgentSpec,
         dir: &Path,
-        store: StoreConfig,
+        hosting: Hosting,
     ) -> Result<(Self, Recovery), ProtoError> {
-        let store_config = store;
+        let store_config = hosting.store;
         let spec = resolve_spec(spec)?;
         let planner = Planner::new(&spec)
             .map_err(|e| ProtoError::new(ErrorCode::InvalidSpec, e.to_string()))?;
@@ -279,7 +297,8 @@ impl Agent {
             served,
             ensemble,
             trainer,
-            episodes: Mutex::new(HashMap::new()),
+            episodes: Episodes::new(hosting.max_live_episodes, hosting.episode_cap),
+            workspaces: WorkspacePool::default(),
             store,
             stats: Mutex::new(Stats {
                 latency_us: Histogram::new_with_bounds(1, 600_000_000, 3).expect("bounds"),
@@ -343,7 +362,8 @@ impl Agent {
         validate::act_request(req, spec.obs_dim as usize)?;
         let model = self.served.model.load_full();
         let planner = self.planner.load_full();
-        let mut live = self.take_episode(req.episode, req.step);
+        let idle = Duration::from_secs(spec.planner.episode_idle_s as u64);
+        let mut memory = self.episodes.take(req.episode, req.step, idle);
         let input = PlanInput {
             observation: &req.observation,
             goal: req.goal.as_ref().map(|g| g.values.as_slice()),
@@ -353,16 +373,14 @@ impl Agent {
             seed: step_seed(spec.seed, req.episode, req.step),
         };
         let started = Instant::now();
-        let out = planner
-            .plan(model.as_ref().as_ref(), &input, &mut live.memory)
+        let out = self
+            .workspaces
+            .with(&mut memory, |m| {
+                planner.plan(model.as_ref().as_ref(), &input, m)
+            })
             .map_err(|e| ProtoError::new(ErrorCode::Internal, e.to_string()));
         let planning_us = started.elapsed().as_micros() as u64;
-        live.last_step = req.step;
-        live.last_used = Instant::now();
-        self.episodes
-            .lock()
-            .expect("episodes lock")
-            .insert(req.episode, live);
+        self.episodes.put(req.episode, req.step, memory);
         let out = out?;
         let reply = ActReply {
             version: PROTOCOL_VERSION,
@@ -389,29 +407,12 @@ impl Agent {
         st.iterations += iterations as u64;
     }
 
-    /// Takes the planner memory of an episode out of the map (a new one for step 0 or an
-    /// unknown episode), evicting episodes idle for longer than the spec allows.
-    fn take_episode(&self, episode: u64, step: u32) -> LiveEpisode {
-        let idle = Duration::from_secs(self.spec.load().planner.episode_idle_s as u64);
-        let mut map = self.episodes.lock().expect("episodes lock");
-        let now = Instant::now();
-        map.retain(|_, e| now.duration_since(e.last_used) <= idle);
-        match map.remove(&episode) {
-            Some(e) if step > e.last_step => e,
-            _ => LiveEpisode {
-                memory: EpisodeMemory::default(),
-                last_step: 0,
-                last_used: now,
-            },
-        }
-    }
-
     /// Validates and durably stores a batch of transitions (written and fsynced before
     /// this returns), then tells the training worker how many are new.
     pub fn ingest(&self, batch: &TransitionBatch) -> Result<IngestAck, ProtoError> {
         self.validate_batch(batch)?;
         let out = self.store.append(&batch.transitions);
-        self.finish_ingest(out)
+        self.finish_ingest(out, ends(batch))
     }
 
     /// Like [`Agent::ingest`], but returns once the batch is written: `done` gets the
@@ -428,10 +429,11 @@ impl Agent {
             return done(Err(e));
         }
         let agent = Arc::downgrade(self);
+        let ended = ends(batch);
         self.store.append_then(
             &batch.transitions,
             Box::new(move |out| match agent.upgrade() {
-                Some(a) => done(a.finish_ingest(out)),
+                Some(a) => done(a.finish_ingest(out, ended)),
                 None => done(out.map(ack).map_err(storage_error)),
             }),
         );
@@ -442,14 +444,21 @@ impl Agent {
         validate::transition_batch(batch, spec.obs_dim as usize, spec.act_dim as usize)
     }
 
-    fn finish_ingest(&self, out: std::io::Result<AppendOutcome>) -> Result<IngestAck, ProtoError> {
+    /// After the batch is on disk: ends the episodes it ended (their planner memory is
+    /// freed) and tells the trainer what is new.
+    fn finish_ingest(
+        &self,
+        out: std::io::Result<AppendOutcome>,
+        ended: Vec<u64>,
+    ) -> Result<IngestAck, ProtoError> {
         let out = out.map_err(|e| {
             let e = storage_error(e);
             self.stats.lock().expect("stats lock").last_error = Some(e.message.clone());
             e
         })?;
+        let ended = self.episodes.end(ended);
         if let Some(t) = &self.trainer {
-            t.notify_new(out.accepted as u64);
+            t.notify_new(out.accepted as u64, ended);
         }
         Ok(ack(out))
     }
@@ -473,7 +482,7 @@ impl Agent {
         };
         let train = self.trainer.as_ref().map(|t| t.stats()).unwrap_or_default();
         let st = self.stats.lock().expect("stats lock");
-        let live = self.episodes.lock().expect("episodes lock").len() as u32;
+        let live = self.episodes.live() as u32;
         AgentStatus {
             version: PROTOCOL_VERSION,
             name: self.name(),
@@ -494,6 +503,9 @@ impl Agent {
                 st.iterations as f32 / st.acts as f32
             },
             live_episodes: live,
+            episodes_finished: self.episodes.finished(),
+            episodes_trained: train.episodes_trained,
+            episodes_evicted: self.episodes.evicted(),
             uptime_s: self.started.elapsed().as_secs(),
         }
     }
@@ -512,6 +524,8 @@ impl Agent {
             )
         })?;
         self.planner.store(Arc::new(planner));
+        // Workspaces grown for the old shape would stay at its size.
+        self.workspaces.clear();
         self.spec.store(Arc::new(next.clone()));
         if let Some(slot) = &self.ensemble {
             // The cost weights decide whether the mean path runs.
@@ -567,6 +581,16 @@ fn storage_error(e: std::io::Error) -> ProtoError {
         ErrorCode::Storage,
         format!("could not store the batch durably: {e}"),
     )
+}
+
+/// Episodes a batch ends: those with a terminal or truncated transition.
+fn ends(batch: &TransitionBatch) -> Vec<u64> {
+    batch
+        .transitions
+        .iter()
+        .filter(|t| t.terminated || t.truncated)
+        .map(|t| t.episode)
+        .collect()
 }
 
 fn ack(out: AppendOutcome) -> IngestAck {

@@ -10,6 +10,8 @@
 //!   first). A job sees a narrow handle — the replay store, a read handle on the spec, an
 //!   event sink, its thread pool — and publishes into its own slot and checkpoint
 //!   directory. Knows nothing of the agent.
+//! - [`episodes`]: planner memory of live episodes, ended by terminal transitions, capped
+//!   per agent and daemon-wide (least recently used evicted).
 //! - [`agent`]: one hosted controller — its resolved spec, served model, planner memory
 //!   per episode, replay store, events, statistics and trainer. Knows nothing of Zenoh.
 //! - [`service`] (feature `service`): the Zenoh queryables, the compute pool, the daemon's
@@ -18,6 +20,7 @@
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod episodes;
 pub mod fsutil;
 pub mod model;
 pub mod planning;

@@ -34,8 +34,10 @@ pub struct SpecCost {
     pub step_flops: f64,
     /// Candidate sequences simulated per planning step (all iterations).
     pub trajectories_per_step: u64,
-    /// Bytes of one live episode's planner workspace (samples, predicted states, costs,
-    /// elites) and the model's rollout buffers for it.
+    /// Bytes of one planning step's workspace (samples, predicted states, costs, elites)
+    /// and the model's rollout buffers for it: one per step running at once.
+    pub workspace_bytes: u64,
+    /// Bytes one live episode keeps between its steps (the shifted mean and elites).
     pub episode_bytes: u64,
     /// Bytes of the model: served weights, packed copy, and while training a second copy
     /// with gradients and two optimizer moments.
@@ -109,11 +111,13 @@ impl SpecCost {
             + 6.0 * capacity                                    // costs, order, weights
             + (elites as f64 + 3.0) * seq; // elites, mean, std, best
         let rollout_bytes = capacity * (particles + mean_path) * rollout_row_bytes;
-        let episode_bytes = planner_floats * 4.0 + rollout_bytes;
+        let workspace_bytes = planner_floats * 4.0 + rollout_bytes;
+        let episode_bytes = (elites as f64 + 1.0) * seq * 4.0 + 256.0;
 
         let max_t = spec.training.max_transitions as f64;
-        // In memory: the record (three vectors plus fixed fields); training copy: floats.
-        let per_transition = (2.0 * obs + act) * 4.0 + 100.0 + (2.0 * obs + act + 1.0) * 4.0;
+        // In memory: the record (three vectors plus fixed fields) and its key, once more
+        // when retention has retired it; training copy: floats.
+        let per_transition = (2.0 * obs + act) * 4.0 + 140.0 + (2.0 * obs + act + 1.0) * 4.0 + 40.0;
         let replay_bytes = match spec.model {
             ModelSpec::GroundTruth => 0.0,
             ModelSpec::Ensemble(_) => max_t * per_transition,
@@ -121,6 +125,7 @@ impl SpecCost {
         Self {
             step_flops,
             trajectories_per_step: trajectories,
+            workspace_bytes: to_u64(workspace_bytes),
             episode_bytes: to_u64(episode_bytes),
             model_bytes: to_u64(model_bytes),
             replay_bytes: to_u64(replay_bytes),
@@ -128,11 +133,13 @@ impl SpecCost {
         }
     }
 
-    /// Bytes the agent holds with `live` episodes planning.
-    pub fn agent_bytes(&self, live: u32) -> u64 {
+    /// Bytes the agent holds with `steps` planning steps running at once and `live`
+    /// episodes kept.
+    pub fn agent_bytes(&self, steps: u32, live: u32) -> u64 {
         self.model_bytes
             .saturating_add(self.replay_bytes)
-            .saturating_add(self.episode_bytes.saturating_mul(live.max(1) as u64))
+            .saturating_add(self.workspace_bytes.saturating_mul(steps.max(1) as u64))
+            .saturating_add(self.episode_bytes.saturating_mul(live as u64))
     }
 }
 
@@ -195,17 +202,22 @@ fn trajectories(spec: &AgentSpec, iterations: u64, population: u64) -> u64 {
 /// ```toml
 /// [limits]
 /// max_step_flops = 2e11        # work of one planning step
-/// max_agent_bytes = 2147483648 # model + replay + max_live_episodes workspaces
+/// max_agent_bytes = 2147483648 # model + replay + workspaces + live episodes
 /// max_agent_threads = 64       # training.threads
 /// max_agents = 64
 /// max_live_episodes = 64       # per agent; least recently used evicted beyond
+/// max_live_episodes_total = 1024 # over all agents; least recently used evicted beyond
 /// ```
+///
+/// An agent's bytes count one planning workspace per planning thread (the most steps of
+/// one agent that run at once) and `max_live_episodes` kept episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Limits {
     /// Floating-point operations of one planning step.
     pub max_step_flops: f64,
-    /// Bytes of one agent: model, replay buffer and `max_live_episodes` workspaces.
+    /// Bytes of one agent: model, replay buffer, a workspace per planning thread and
+    /// `max_live_episodes` kept episodes.
     pub max_agent_bytes: u64,
     /// Threads of one agent's training pool.
     pub max_agent_threads: u32,
@@ -214,6 +226,12 @@ pub struct Limits {
     /// Live episodes (with planner memory) per agent; the least recently used beyond it is
     /// evicted.
     pub max_live_episodes: u32,
+    /// Live episodes over all agents; the least recently used beyond it is evicted.
+    pub max_live_episodes_total: u32,
+    /// Planning threads of the daemon (not configured here: set from `compute_threads`),
+    /// the most steps of one agent that run at once.
+    #[serde(skip)]
+    pub planning_threads: u32,
 }
 
 impl Default for Limits {
@@ -226,6 +244,8 @@ impl Default for Limits {
             max_agent_threads: 64,
             max_agents: 64,
             max_live_episodes: 64,
+            max_live_episodes_total: 1024,
+            planning_threads: 2,
         }
     }
 }
@@ -279,11 +299,11 @@ impl Limits {
 
     /// Checks a spec's cost against the limits.
     pub fn check(&self, cost: &SpecCost) -> Result<(), OverLimit> {
-        let bytes = cost.agent_bytes(self.max_live_episodes);
+        let bytes = cost.agent_bytes(self.planning_threads, self.max_live_episodes);
         if bytes > self.max_agent_bytes {
             return Err(OverLimit {
                 limit: "max_agent_bytes",
-                fields: "model size, training.max_transitions, planner population/horizon, particles (× limits.max_live_episodes)",
+                fields: "model size, training.max_transitions, planner population/horizon/elites, particles",
                 cost: bytes as f64,
                 max: self.max_agent_bytes as f64,
             });
@@ -387,6 +407,46 @@ mod tests {
         let c = SpecCost::of(&s);
         let e = Limits::default().check(&c).unwrap_err();
         assert_eq!(e.limit, "max_agent_bytes", "{c:?}");
+    }
+
+    #[test]
+    fn the_memory_estimate_bounds_what_planning_holds() {
+        use crate::planning::{EpisodeMemory, GroundTruthModel, PlanInput, Planner, RolloutModel};
+        for (kind, budget, horizon, particles) in [
+            (PlannerKind::Icem, 300, 30, 1),
+            (PlannerKind::Icem, 2000, 50, 4),
+            (PlannerKind::CemMpc, 500, 20, 2),
+            (PlannerKind::Mppi, 400, 25, 1),
+        ] {
+            let mut s = pendulum();
+            s.planner.kind = kind;
+            s.planner.budget = budget;
+            s.planner.horizon = horizon;
+            s.planner.ground_truth_particles = particles;
+            let cost = SpecCost::of(&s);
+            let planner = Planner::new(&s).unwrap();
+            let model = GroundTruthModel::new(foresight_envs::make("pendulum").unwrap())
+                .unwrap()
+                .with_particles(particles as usize);
+            let mut mem = EpisodeMemory::default();
+            for t in 0..2 {
+                let inp = PlanInput {
+                    observation: &[1.0, 0.0, 0.0],
+                    goal: None,
+                    deadline: None,
+                    seed: t,
+                };
+                planner
+                    .plan(&model as &dyn RolloutModel, &inp, &mut mem)
+                    .unwrap();
+            }
+            let real = mem.bytes() as u64;
+            let priced = cost.workspace_bytes + cost.episode_bytes;
+            assert!(
+                priced >= real && priced <= 3 * real,
+                "{kind:?} budget {budget}: priced {priced} B, holds {real} B"
+            );
+        }
     }
 
     #[test]

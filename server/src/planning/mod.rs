@@ -211,9 +211,70 @@ pub struct EpisodeMemory {
 }
 
 impl EpisodeMemory {
+    /// Bytes the memory holds: what carries to the next step, and its own workspace when it
+    /// plans without a [`WorkspacePool`].
+    pub fn bytes(&self) -> usize {
+        self.carry.as_ref().map_or(0, |c| c.bytes()) + self.ws.bytes()
+    }
+
     /// Steps planned with this memory.
     pub fn steps(&self) -> u64 {
         self.steps
+    }
+}
+
+/// Optimizer workspaces lent to episodes one planning step at a time.
+///
+/// An episode keeps only what carries over between its steps (the shifted mean and
+/// elites, the measured pace); the large buffers of a step (samples, predicted states,
+/// costs) come from this pool for the step and go back after it. The pool holds as many
+/// workspaces as steps ran at once, so an agent's planner memory grows with its concurrent
+/// steps, not with its live episodes. A workspace holds no state between steps: every
+/// buffer is written before it is read, so which one a step gets does not change its result.
+#[derive(Debug, Default)]
+pub struct WorkspacePool(std::sync::Mutex<Vec<optimizer::Workspace>>);
+
+impl WorkspacePool {
+    /// Runs `f` (a planning step) with a pooled workspace in `memory`, then returns the
+    /// workspace to the pool.
+    pub fn with<R>(
+        &self,
+        memory: &mut EpisodeMemory,
+        f: impl FnOnce(&mut EpisodeMemory) -> R,
+    ) -> R {
+        let lent = self
+            .0
+            .lock()
+            .expect("workspace pool")
+            .pop()
+            .unwrap_or_default();
+        let own = std::mem::replace(&mut memory.ws, lent);
+        let out = f(memory);
+        let lent = std::mem::replace(&mut memory.ws, own);
+        self.0.lock().expect("workspace pool").push(lent);
+        out
+    }
+
+    /// Drops the pooled workspaces (after the planner's shape changed, so that buffers
+    /// grown for a larger one are not kept).
+    pub fn clear(&self) {
+        self.0.lock().expect("workspace pool").clear();
+    }
+
+    /// Bytes of the pooled workspaces.
+    pub fn bytes(&self) -> usize {
+        let pool = self.0.lock().expect("workspace pool");
+        pool.iter().map(|w| w.bytes()).sum()
+    }
+
+    /// Workspaces pooled now.
+    pub fn len(&self) -> usize {
+        self.0.lock().expect("workspace pool").len()
+    }
+
+    /// Whether no workspace is pooled.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
     }
 }
 
@@ -419,6 +480,59 @@ mod tests {
             let d = three.install(|| steps(&p, &m, 5));
             assert_eq!(a, c, "{kind:?}: 1 thread differs");
             assert_eq!(a, d, "{kind:?}: 3 threads differ");
+        }
+    }
+
+    #[test]
+    fn a_pooled_workspace_does_not_change_a_step() {
+        let es = foresight_proto::EnsembleSpec {
+            members: 3,
+            hidden_layers: 2,
+            hidden_width: 32,
+            particles: 4,
+            ..Default::default()
+        };
+        let ens = EnsembleModel::new(
+            Arc::new(crate::model::Ensemble::new(&es, 3, 1, 1).unwrap()),
+            &es,
+        );
+        let truth = model().with_particles(3);
+        let models: [&dyn RolloutModel; 2] = [&truth, &ens];
+        for (m, kind) in models
+            .into_iter()
+            .zip([PlannerKind::Icem, PlannerKind::Mppi])
+        {
+            let p = Planner::new(&spec(kind, 150)).unwrap();
+            let starts = [[-1.0f32, 0.0, 0.3], [0.5, 0.8, -1.0]];
+            let plan = |t: u64, e: usize, mem: &mut EpisodeMemory| {
+                let inp = PlanInput {
+                    observation: &starts[e],
+                    goal: None,
+                    deadline: None,
+                    seed: 7 + t * 2 + e as u64,
+                };
+                p.plan(m, &inp, mem).unwrap().action
+            };
+            // Alone, each episode with its own workspace.
+            let alone: Vec<Vec<Vec<f32>>> = (0..2)
+                .map(|e| {
+                    let mut mem = EpisodeMemory::default();
+                    (0..3).map(|t| plan(t, e, &mut mem)).collect()
+                })
+                .collect();
+            // Interleaved, the two episodes sharing one pooled workspace.
+            let pool = WorkspacePool::default();
+            let mut mems = [EpisodeMemory::default(), EpisodeMemory::default()];
+            let mut shared = vec![Vec::new(), Vec::new()];
+            for t in 0..3 {
+                for e in [1, 0] {
+                    let a = pool.with(&mut mems[e], |mem| plan(t, e, mem));
+                    shared[e].push(a);
+                }
+            }
+            assert_eq!(alone, shared, "{kind:?}");
+            assert_eq!(pool.len(), 1, "steps one at a time share one workspace");
+            assert_eq!(mems[0].ws.bytes(), 0, "episodes keep no workspace");
         }
     }
 

@@ -43,6 +43,13 @@ pub struct NoiseScratch {
     fft: Vec<Complex<f32>>,
 }
 
+impl NoiseScratch {
+    /// Bytes the buffers hold.
+    pub(crate) fn bytes(&self) -> usize {
+        (self.spectrum.capacity() + self.fft.capacity()) * std::mem::size_of::<Complex<f32>>()
+    }
+}
+
 impl ColoredNoise {
     /// A generator of sequences of length `len ≥ 1` with PSD ∝ 1/f^β.
     pub fn new(len: usize, beta: f32) -> Self {

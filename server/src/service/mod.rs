@@ -31,7 +31,8 @@ use foresight_proto::{
 };
 use zenoh::Wait;
 
-use crate::agent::{read_spec, resolve_spec, Agent, SPEC_FILE};
+use crate::agent::{read_spec, resolve_spec, Agent, Hosting, SPEC_FILE};
+use crate::episodes::EpisodeCap;
 use crate::fsutil::{unix_ms, write_atomic};
 use crate::resources::Limits;
 use crate::store::StoreConfig;
@@ -66,6 +67,7 @@ struct Inner {
     trainer: TrainerOptions,
     store: StoreConfig,
     limits: Limits,
+    episode_cap: Arc<EpisodeCap>,
 }
 
 /// Where a spec comes from, for the checks it gets.
@@ -192,7 +194,12 @@ impl Inner {
             // A new agent of a deleted one's name starts afresh.
             let _ = std::fs::remove_file(self.tombstone(&name));
         }
-        let (agent, recovery) = Agent::open(spec, &self.agent_dir(&name), self.store)?;
+        let hosting = Hosting {
+            store: self.store,
+            max_live_episodes: self.limits.max_live_episodes,
+            episode_cap: self.episode_cap.clone(),
+        };
+        let (agent, recovery) = Agent::open(spec, &self.agent_dir(&name), hosting)?;
         let agent = Arc::new(agent);
         {
             let mut map = self.agents.write().expect("agents lock");
@@ -451,7 +458,11 @@ impl Daemon {
                 sched_idle: cfg.trainer_sched_idle,
             },
             store: cfg.store,
-            limits: cfg.limits,
+            limits: Limits {
+                planning_threads: threads as u32,
+                ..cfg.limits
+            },
+            episode_cap: EpisodeCap::new(cfg.limits.max_live_episodes_total),
         });
         let (specs, quarantined) = startup_specs(&cfg)?;
         for spec in specs {

@@ -21,8 +21,14 @@
 //!   file is cut back to the valid prefix (a torn write from a crash) and the damage is
 //!   reported in [`Recovery`]. Anything after a corrupt record is kept in a quarantine file
 //!   next to the log, never silently dropped.
-//! - Retention: when more than `max_transitions` are stored, whole oldest episodes are
-//!   dropped from memory and the log is compacted (rewritten atomically).
+//! - Retention is by arrival order: when more than `max_transitions` are held, the
+//!   transitions that arrived first are dropped (down to 15/16 of the bound, so the drop
+//!   is amortised), never those the same commit acknowledges; the log is compacted
+//!   (rewritten atomically) once it holds twice what is retained. With retention on,
+//!   *acknowledged* means: on disk, held until at least `max_transitions − 1/16` newer
+//!   transitions have arrived, and a resend is counted as a duplicate while it is held and
+//!   for as many dropped transitions again after (keys of dropped transitions are
+//!   remembered in a bounded ring; across a restart only retained keys are).
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::fs::{self, File, OpenOptions};
@@ -87,6 +93,10 @@ pub struct ReplayStore {
     seen: HashSet<(u64, u32)>,
     episodes: BTreeMap<u64, u64>,
     max_transitions: u64,
+    /// Keys of transitions retention dropped, still recognised as duplicates (oldest
+    /// first, at most `max_transitions` of them).
+    retired: HashSet<(u64, u32)>,
+    retired_order: VecDeque<(u64, u32)>,
     log_records: u64,
     /// Written but not yet known to be on disk, in log order, with their encoded sizes.
     pending: VecDeque<(Transition, u64)>,
@@ -168,6 +178,8 @@ impl ReplayStore {
             seen: HashSet::new(),
             episodes: BTreeMap::new(),
             max_transitions,
+            retired: HashSet::new(),
+            retired_order: VecDeque::new(),
             log_records,
             pending: VecDeque::new(),
             pending_keys: HashSet::new(),
@@ -180,7 +192,7 @@ impl ReplayStore {
         for t in transitions {
             store.remember(t);
         }
-        store.enforce_retention()?;
+        store.enforce_retention(0)?;
         Ok((store, recovery))
     }
 
@@ -226,7 +238,7 @@ impl ReplayStore {
         let mut refers_to_pending = false;
         for t in batch {
             let key = (t.episode, t.step);
-            if self.seen.contains(&key) || !batch_keys.insert(key) {
+            if self.seen.contains(&key) || self.retired.contains(&key) || !batch_keys.insert(key) {
                 duplicates += 1;
                 continue;
             }
@@ -302,6 +314,7 @@ impl ReplayStore {
     /// too (and syncs them), so it may be past `target`. An error comes from compaction
     /// only: the committed records are on disk either way.
     pub fn commit(&mut self, target: u64) -> io::Result<u64> {
+        let before = self.transitions.len();
         while self.committed_seq < target {
             let Some((t, size)) = self.pending.pop_front() else {
                 break;
@@ -311,7 +324,7 @@ impl ReplayStore {
             self.committed_seq += 1;
             self.remember(t);
         }
-        self.enforce_retention()?;
+        self.enforce_retention(self.transitions.len() - before)?;
         Ok(self.committed_seq)
     }
 
@@ -329,24 +342,34 @@ impl ReplayStore {
         self.staged_seq = self.committed_seq;
     }
 
-    /// Drops whole oldest episodes while more than `max_transitions` are held, then
+    /// Drops the transitions that arrived first once more than `max_transitions` are held
+    /// (down to 15/16 of it), except the `keep_newest` this commit made visible, then
     /// compacts the log when it holds more than twice what is retained.
-    fn enforce_retention(&mut self) -> io::Result<()> {
-        if self.transitions.len() as u64 <= self.max_transitions {
+    fn enforce_retention(&mut self, keep_newest: usize) -> io::Result<()> {
+        let len = self.transitions.len();
+        if len as u64 <= self.max_transitions {
             return Ok(());
         }
-        let mut excess = self.transitions.len() as u64 - self.max_transitions;
-        let mut drop = HashSet::new();
-        for (&ep, &n) in &self.episodes {
-            if excess == 0 {
-                break;
+        let target = self.max_transitions - self.max_transitions / 16;
+        let n = (len - target as usize).min(len - keep_newest.min(len));
+        let ring = self.max_transitions.min(1 << 24) as usize;
+        for t in self.transitions.drain(..n) {
+            let key = (t.episode, t.step);
+            self.seen.remove(&key);
+            if let Some(c) = self.episodes.get_mut(&t.episode) {
+                *c -= 1;
+                if *c == 0 {
+                    self.episodes.remove(&t.episode);
+                }
             }
-            drop.insert(ep);
-            excess = excess.saturating_sub(n);
+            self.retired.insert(key);
+            self.retired_order.push_back(key);
         }
-        self.transitions.retain(|t| !drop.contains(&t.episode));
-        self.seen.retain(|(ep, _)| !drop.contains(ep));
-        self.episodes.retain(|ep, _| !drop.contains(ep));
+        while self.retired_order.len() > ring {
+            if let Some(k) = self.retired_order.pop_front() {
+                self.retired.remove(&k);
+            }
+        }
         if self.log_records > 2 * self.transitions.len() as u64 {
             self.compact()?;
         }
@@ -820,18 +843,35 @@ mod tests {
     }
 
     #[test]
-    fn retention_drops_oldest_whole_episodes() {
+    fn retention_drops_by_arrival_never_what_it_acknowledges() {
         let dir = tempfile::tempdir().unwrap();
         let (mut s, _) = ReplayStore::open(dir.path(), 5).unwrap();
-        for ep in 0..4u64 {
+        // Episode ids arrive out of order: the lowest id is the newest data.
+        for ep in [7u64, 5, 3, 1] {
             s.append(&[tr(ep, 0), tr(ep, 1)]).unwrap();
         }
-        // 8 > 5: episodes 0 and 1 go (whole episodes), 2 and 3 stay.
-        assert_eq!(s.len(), 4);
-        assert!(s.transitions().iter().all(|t| t.episode >= 2));
+        // 8 > 5: the three transitions that arrived first go, down to 5 (15/16 of 5).
+        let kept: Vec<(u64, u32)> = s
+            .transitions()
+            .iter()
+            .map(|t| (t.episode, t.step))
+            .collect();
+        assert_eq!(kept, [(5, 1), (3, 0), (3, 1), (1, 0), (1, 1)]);
+        assert_eq!(s.episodes(), 3);
+        // A resend of what was just acknowledged, or of what was dropped, is a duplicate.
+        let again = s.append(&[tr(1, 0), tr(1, 1), tr(7, 0)]).unwrap();
+        assert_eq!((again.accepted, again.duplicates), (0, 3));
+        // One batch larger than the bound is kept whole by the commit acknowledging it.
+        let big: Vec<_> = (0..9).map(|k| tr(9, k)).collect();
+        assert_eq!(s.append(&big).unwrap().accepted, 9);
+        assert!(s.transitions().iter().filter(|t| t.episode == 9).count() == 9);
         drop(s);
         let (s, _) = ReplayStore::open(dir.path(), 5).unwrap();
-        assert_eq!(s.len(), 4);
+        assert!(s.len() <= 5);
+        assert!(
+            s.transitions().iter().all(|t| t.episode == 9),
+            "the newest survive"
+        );
     }
 
     fn group(window_us: u64) -> StoreConfig {

@@ -58,6 +58,9 @@ impl JobContext {
 pub struct JobClock {
     /// New transitions committed since the job last started.
     pub pending: u64,
+    /// Episodes ended (their terminal or truncated transition committed) since the job
+    /// last started.
+    pub pending_episodes: u64,
     /// When the job last started (or the trainer was created).
     pub last_run: Instant,
 }

@@ -101,6 +101,8 @@ pub struct TrainStats {
     pub last_duration: Option<Duration>,
     /// The last failure.
     pub last_error: Option<String>,
+    /// Episodes ended before the last successful job started (its data covers them).
+    pub episodes_trained: u64,
 }
 
 /// What the agent hands its trainer: everything a [`JobContext`] holds but the pool.
@@ -121,6 +123,8 @@ type Jobs = Vec<Box<dyn LearningJob>>;
 struct Schedule {
     /// One clock per job, in the order of the jobs.
     clocks: Vec<JobClock>,
+    /// Episodes ended so far.
+    ended: u64,
     stop: bool,
 }
 
@@ -148,6 +152,7 @@ impl Trainer {
             .iter()
             .map(|_| JobClock {
                 pending: 0,
+                pending_episodes: 0,
                 last_run: now,
             })
             .collect();
@@ -155,6 +160,7 @@ impl Trainer {
             shared: Arc::new(Shared {
                 schedule: Mutex::new(Schedule {
                     clocks,
+                    ended: 0,
                     stop: false,
                 }),
                 wake: Condvar::new(),
@@ -172,14 +178,18 @@ impl Trainer {
         self.shared.stats.lock().expect("train stats").clone()
     }
 
-    /// Counts newly committed transitions and wakes the worker.
-    pub fn notify_new(&self, n: u64) {
-        if n == 0 {
+    /// Counts newly committed transitions and episodes they ended, and wakes the worker.
+    pub fn notify_new(&self, transitions: u64, episodes_ended: u64) {
+        if transitions == 0 && episodes_ended == 0 {
             return;
         }
-        for c in &mut self.shared.schedule.lock().expect("schedule").clocks {
-            c.pending += n;
+        let mut s = self.shared.schedule.lock().expect("schedule");
+        s.ended += episodes_ended;
+        for c in &mut s.clocks {
+            c.pending += transitions;
+            c.pending_episodes += episodes_ended;
         }
+        drop(s);
         self.shared.wake.notify_all();
     }
 
@@ -341,9 +351,10 @@ fn worker(shared: Arc<Shared>, env: JobEnv, mut jobs: Jobs, threads: usize, opts
                 Some(i) => {
                     s.clocks[i] = JobClock {
                         pending: 0,
+                        pending_episodes: 0,
                         last_run: Instant::now(),
                     };
-                    i
+                    (i, s.ended)
                 }
                 None => {
                     // Sleep until woken (new data, config, stop) or a time trigger.
@@ -355,12 +366,14 @@ fn worker(shared: Arc<Shared>, env: JobEnv, mut jobs: Jobs, threads: usize, opts
                 }
             }
         };
-        run_job(&shared, &ctx, jobs[next].as_mut());
+        let (next, covers) = next;
+        run_job(&shared, &ctx, jobs[next].as_mut(), covers);
     }
 }
 
-/// Runs one job; every failure ends as an event and in the stats.
-fn run_job(shared: &Shared, ctx: &JobContext, job: &mut dyn LearningJob) {
+/// Runs one job; every failure ends as an event and in the stats. `covers` is the count of
+/// episodes ended before it started: its data holds them.
+fn run_job(shared: &Shared, ctx: &JobContext, job: &mut dyn LearningJob, covers: u64) {
     shared.stats.lock().expect("train stats").training = true;
     let started = Instant::now();
     let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job.run(ctx)))
@@ -378,6 +391,7 @@ fn run_job(shared: &Shared, ctx: &JobContext, job: &mut dyn LearningJob) {
     match outcome {
         Ok(done) => {
             st.trainings_done += 1;
+            st.episodes_trained = st.episodes_trained.max(covers);
             st.last_loss = done.loss;
             st.last_validation = done.validation;
             st.last_epochs = done.epochs;
@@ -509,7 +523,7 @@ mod tests {
         };
         let trainer = Trainer::new(env, vec![Box::new(job)]);
         trainer.start(1, TrainerOptions::default());
-        trainer.notify_new(3);
+        trainer.notify_new(3, 0);
         let wait = |kind: EventKind| {
             let e = rx.recv_timeout(Duration::from_secs(20)).unwrap();
             assert_eq!(e.kind, kind, "{}", e.message);
@@ -524,7 +538,7 @@ mod tests {
         assert!(e.message.starts_with("checkpoint of toy v1 written to "));
         assert_eq!((slot.version(), published.load(Ordering::SeqCst)), (1, 10));
         assert_eq!(dir.load(|_| Ok(())).0, Some(10));
-        trainer.notify_new(1);
+        trainer.notify_new(1, 0);
         let e = wait(EventKind::TrainingFailed);
         assert!(e
             .message

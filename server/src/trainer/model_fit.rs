@@ -4,9 +4,10 @@
 //! for the copy), clones the served ensemble (warm start: training continues from the
 //! current weights; the served snapshot is never touched), fits the clone on the trainer's
 //! pool, and publishes it as the next version: checkpoint under `model/` first, then the
-//! swap of the [`Slot`]. Due every `every_transitions` new transitions and/or every
-//! `every_seconds` while new data exists ([`foresight_proto::TrainingSpec`]), and at once
-//! after a restart that found data but no trained model.
+//! swap of the [`Slot`]. Due every `every_transitions` new transitions, every
+//! `every_episodes` ended episodes and/or every `every_seconds` while new data exists
+//! ([`foresight_proto::TrainingSpec`]), and at once after a restart that found data but no
+//! trained model.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -110,7 +111,10 @@ impl LearningJob for ModelFit {
         let by_time = t.every_seconds > 0.0
             && clock.pending > 0
             && clock.last_run.elapsed().as_secs_f32() >= t.every_seconds;
-        if t.enabled && (by_count || by_time || (self.force && ctx.stored() >= 2)) {
+        let by_episode = t.every_episodes > 0
+            && clock.pending > 0
+            && clock.pending_episodes >= t.every_episodes as u64;
+        if t.enabled && (by_count || by_time || by_episode || (self.force && ctx.stored() >= 2)) {
             return Due::Now;
         }
         // Until woken (new data, config, stop), or the time trigger.

@@ -19,6 +19,11 @@ pub(crate) struct Carry {
 }
 
 impl Carry {
+    /// Bytes the carried mean and elites hold.
+    pub(crate) fn bytes(&self) -> usize {
+        (self.mean.capacity() + self.elites.capacity()) * std::mem::size_of::<f32>()
+    }
+
     /// Stores what the next step starts from (eq. 4.9–4.10): the mean shifted by one time
     /// step with the variant's tail, and the step's final elites; if no iteration completed,
     /// the stored elites are aged by one step instead, so that the next shift lines up.
@@ -152,6 +157,32 @@ fn grow<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
 }
 
 impl Workspace {
+    /// Bytes the buffers hold (their capacities), what the resource model prices.
+    pub(crate) fn bytes(&self) -> usize {
+        fn b<T>(v: &Vec<T>) -> usize {
+            v.capacity() * std::mem::size_of::<T>()
+        }
+        let (p, d, e) = (&self.pop, &self.pred, &self.elites);
+        b(&p.samples)
+            + b(&p.costs)
+            + b(&p.aux)
+            + b(&p.combined)
+            + b(&p.order)
+            + b(&p.weights)
+            + b(&d.states)
+            + b(&d.rewards)
+            + b(&d.alea)
+            + b(&d.epi)
+            + b(&d.scratch)
+            + b(&e.samples)
+            + b(&e.costs)
+            + b(&e.aux)
+            + b(&self.dist.mean)
+            + b(&self.dist.std)
+            + b(&self.best)
+            + self.noise.bytes()
+    }
+
     /// Grows the buffers to a population of at most `cap` candidates with `particles`
     /// particles each and `n_aux` auxiliary costs (`rewards`: the model predicts rewards).
     pub(super) fn ensure(
