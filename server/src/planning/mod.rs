@@ -537,6 +537,27 @@ mod tests {
     }
 
     #[test]
+    fn a_step_past_its_deadline_grows_no_workspace() {
+        let mut s = spec(PlannerKind::Icem, 20_000);
+        s.planner.horizon = 100;
+        let p = Planner::new(&s).unwrap();
+        let m = model().with_particles(8);
+        let mut mem = EpisodeMemory::default();
+        let inp = PlanInput {
+            observation: &[1.0, 0.0, 0.0],
+            goal: None,
+            deadline: Some(Instant::now()),
+            seed: 1,
+        };
+        let out = p.plan(&m, &inp, &mut mem).unwrap();
+        assert_eq!(out.iterations, 0);
+        assert!(out.action[0].abs() <= 2.0);
+        // Only the distribution and the carried mean (H × A each), not the population's
+        // predicted states (hundreds of MB at this size).
+        assert!(mem.bytes() < 64 << 10, "{} bytes", mem.bytes());
+    }
+
+    #[test]
     fn past_deadline_returns_quickly_with_few_iterations() {
         let p = Planner::new(&spec(PlannerKind::Icem, 4000)).unwrap();
         let mut mem = EpisodeMemory::default();

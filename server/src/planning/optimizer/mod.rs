@@ -211,7 +211,6 @@ pub(crate) fn optimize(
         ..
     } = memory;
     let particles = model.particles().max(1);
-    ws.ensure(s, s.capacity(), particles, n_aux, model.predicts_reward());
     if carry
         .as_ref()
         .is_some_and(|c| c.horizon != s.horizon || c.act_dim != s.act_dim)
@@ -233,11 +232,24 @@ pub(crate) fn optimize(
     };
 
     // Lines 6–10: μ_t constant or shifted from step t − 1, σ_t = σ_init.
+    ws.ensure_distribution(s);
     ws.dist.start(s, variant.start, carry.as_ref());
     let mut best = Best::new();
     let mut iterations = 0u32;
     ws.elites.n = 0;
-    for i in 0..s.iterations {
+    // Growing the buffers (an episode's first step at a large size) takes time too: a step
+    // whose deadline passed before it started (or while they grew) answers with the mean.
+    let planned = if pacer.expired() {
+        0
+    } else {
+        ws.ensure(s, s.capacity(), particles, n_aux, model.predicts_reward());
+        if pacer.expired() {
+            0
+        } else {
+            s.iterations
+        }
+    };
+    for i in 0..planned {
         let started = Instant::now();
         let last = i + 1 == s.iterations;
         // Line 12: N_i, unless the deadline shrinks or cuts the iteration.

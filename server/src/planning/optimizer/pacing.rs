@@ -32,6 +32,11 @@ impl<'a> Pacer<'a> {
         }
     }
 
+    /// The deadline's target has passed (a step then answers with what it has).
+    pub fn expired(&self) -> bool {
+        self.target.is_some_and(|t| Instant::now() >= t)
+    }
+
     /// The instant rollouts may stop at.
     pub fn target(&self) -> Option<Instant> {
         self.target

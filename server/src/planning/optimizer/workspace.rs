@@ -213,10 +213,17 @@ impl Workspace {
         grow(&mut el.samples, s.elites * seq);
         grow(&mut el.costs, s.elites);
         grow(&mut el.aux, s.elites * n_aux.max(1));
+        grow(&mut pop.weights, cap);
+        self.ensure_distribution(s);
+    }
+
+    /// Grows only the `H × A` buffers a reply needs (the distribution, the best sequence):
+    /// what a step whose deadline has passed before it started uses.
+    pub(super) fn ensure_distribution(&mut self, s: &Settings) {
+        let seq = s.horizon * s.act_dim;
         grow(&mut self.dist.mean, seq);
         grow(&mut self.dist.std, seq);
         grow(&mut self.best, seq);
-        grow(&mut pop.weights, cap);
     }
 }
 
