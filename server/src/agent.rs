@@ -29,6 +29,7 @@ use crate::model::Ensemble;
 use crate::planning::{
     EnsembleModel, GroundTruthModel, PlanInput, Planner, RolloutModel, WorkspacePool,
 };
+use crate::resources::SpecCost;
 use crate::store::{AppendOutcome, Recovery, ReplayStore, SharedStore, StoreConfig};
 use crate::trainer::{
     model_fit, Events, JobEnv, ModelFit, Slot, SpecHandle, Trainer, TrainerOptions,
@@ -180,6 +181,8 @@ pub struct Agent {
     trainer: Option<Trainer>,
     episodes: Episodes,
     workspaces: WorkspacePool,
+    /// Priced FLOPs of one planning step of the current spec (`f64` bits).
+    step_flops: std::sync::atomic::AtomicU64,
     store: Arc<SharedStore>,
     stats: Mutex<Stats>,
     dir: PathBuf,
@@ -299,6 +302,7 @@ impl Agent {
             trainer,
             episodes: Episodes::new(hosting.max_live_episodes, hosting.episode_cap),
             workspaces: WorkspacePool::default(),
+            step_flops: std::sync::atomic::AtomicU64::new(SpecCost::of(&spec).step_flops.to_bits()),
             store,
             stats: Mutex::new(Stats {
                 latency_us: Histogram::new_with_bounds(1, 600_000_000, 3).expect("bounds"),
@@ -348,6 +352,13 @@ impl Agent {
     /// The agent's name.
     pub fn name(&self) -> String {
         self.spec.load().name.clone()
+    }
+
+    /// FLOPs of one planning step of the current spec, as priced by
+    /// [`SpecCost::of`] (the service plans steps over `limits.heavy_step_flops` on its
+    /// low-priority pool).
+    pub fn step_flops(&self) -> f64 {
+        f64::from_bits(self.step_flops.load(std::sync::atomic::Ordering::Relaxed))
     }
 
     /// The version of the model served now.
@@ -526,6 +537,10 @@ impl Agent {
         self.planner.store(Arc::new(planner));
         // Workspaces grown for the old shape would stay at its size.
         self.workspaces.clear();
+        self.step_flops.store(
+            SpecCost::of(&next).step_flops.to_bits(),
+            std::sync::atomic::Ordering::Relaxed,
+        );
         self.spec.store(Arc::new(next.clone()));
         if let Some(slot) = &self.ensemble {
             // The cost weights decide whether the mean path runs.

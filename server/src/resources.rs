@@ -64,8 +64,16 @@ impl SpecCost {
             0
         };
         let trajectories = trajectories(spec, iterations, population);
-        // Candidates held at once: the largest iteration plus kept elites and the mean.
-        let capacity = population.saturating_add(keep).saturating_add(1) as f64;
+        // Candidates held at once: the largest iteration, the shifted elites of the last
+        // step and the kept ones of the last iteration, and the mean.
+        let largest = if p.kind == PlannerKind::Icem {
+            population.max(elites.saturating_mul(2))
+        } else {
+            population
+        };
+        let capacity = largest
+            .saturating_add(keep.saturating_mul(2))
+            .saturating_add(1) as f64;
 
         let (particles, row_flops, rollout_row_bytes, model_bytes, mean_path) = match &spec.model {
             ModelSpec::GroundTruth => (
@@ -108,10 +116,14 @@ impl SpecCost {
             + capacity * particles * (horizon + 1.0) * obs      // predicted states
             + capacity * particles * horizon                    // rewards
             + 3.0 * capacity * horizon                          // uncertainties, scratch
-            + 6.0 * capacity                                    // costs, order, weights
-            + (elites as f64 + 3.0) * seq; // elites, mean, std, best
+            + 11.0 * capacity                                   // costs, order, weights
+            + (elites as f64 + 3.0) * seq                       // elites, mean, std, best
+            + 6.0 * elites as f64; // elites' costs
         let rollout_bytes = capacity * (particles + mean_path) * rollout_row_bytes;
-        let workspace_bytes = planner_floats * 4.0 + rollout_bytes;
+        // The colored-noise scratch (two complex buffers of H, possibly the FFT's own) and
+        // the vectors' rounding: what dominates a tiny spec.
+        let fixed = 32.0 * (horizon + 2.0) + 4096.0;
+        let workspace_bytes = planner_floats * 4.0 + rollout_bytes + fixed;
         let episode_bytes = (elites as f64 + 1.0) * seq * 4.0 + 256.0;
 
         let max_t = spec.training.max_transitions as f64;
@@ -207,6 +219,7 @@ fn trajectories(spec: &AgentSpec, iterations: u64, population: u64) -> u64 {
 /// max_agents = 64
 /// max_live_episodes = 64       # per agent; least recently used evicted beyond
 /// max_live_episodes_total = 1024 # over all agents; least recently used evicted beyond
+/// heavy_step_flops = 2e9       # steps priced above plan on the low-priority pool
 /// ```
 ///
 /// An agent's bytes count one planning workspace per planning thread (the most steps of
@@ -228,6 +241,11 @@ pub struct Limits {
     pub max_live_episodes: u32,
     /// Live episodes over all agents; the least recently used beyond it is evicted.
     pub max_live_episodes_total: u32,
+    /// Planning steps priced above this many FLOPs run on the daemon's heavy planning pool,
+    /// whose threads run at a lower priority (`heavy_nice`): the OS scheduler then preempts
+    /// them for the light steps, so a large agent slows the others by a fraction of a
+    /// core, not by its whole step.
+    pub heavy_step_flops: f64,
     /// Planning threads of the daemon (not configured here: set from `compute_threads`),
     /// the most steps of one agent that run at once.
     #[serde(skip)]
@@ -245,6 +263,7 @@ impl Default for Limits {
             max_agents: 64,
             max_live_episodes: 64,
             max_live_episodes_total: 1024,
+            heavy_step_flops: 2.0e9,
             planning_threads: 2,
         }
     }

@@ -7,9 +7,9 @@ use std::time::{Duration, Instant};
 
 use foresight_proto::{
     decode, encode, ActRequest, AgentList, AgentSpec, ConfigPatch, DeleteAgent, EnsembleSpec,
-    ErrorCode, ErrorReply, EventKind, ModelSpec, PROTOCOL_VERSION,
+    ErrorCode, ErrorReply, EventKind, IngestAck, ModelSpec, PROTOCOL_VERSION,
 };
-use foresight_testkit::{free_port, pendulum_config, Daemon, Peer};
+use foresight_testkit::{free_port, pendulum_config, transition, Daemon, Peer};
 
 const PATIENCE: Duration = Duration::from_secs(10);
 
@@ -261,4 +261,144 @@ fn a_persisted_spec_over_the_limits_is_refused_at_start_and_the_others_are_serve
     assert!(ev.message.contains("limits."), "{}", ev.message);
     // Its data is left in place for the operator.
     assert!(agent_dir.join("spec.json").exists());
+}
+
+fn act_on(peer: &Peer, agent: &str, episode: u64, step: u32) {
+    let req = ActRequest::new(episode, step, vec![1.0, 0.0, 0.0]);
+    peer.raw(&peer.keys.act(agent), encode(&req), PATIENCE)
+        .expect("the daemon answers")
+        .expect("the act is served");
+}
+
+fn ingest(peer: &Peer, agent: &str, ts: Vec<foresight_proto::Transition>) -> IngestAck {
+    peer.query(
+        &peer.keys.ingest(agent),
+        foresight_testkit::batch(ts),
+        PATIENCE,
+    )
+    .expect("the daemon answers")
+    .expect("the ingest is acknowledged")
+}
+
+#[test]
+fn invented_episode_ids_are_capped_and_ended_episodes_are_freed_at_once() {
+    let config = format!(
+        "{}\n[limits]\nmax_live_episodes = 8\n",
+        pendulum_config(100)
+    );
+    let (_dir, _d, peer) = start(&config);
+    // One client inventing a new episode id per act: planner memory stays capped.
+    for ep in 0..40u64 {
+        act_on(&peer, "pendulum", 1000 + ep, 0);
+    }
+    let s = peer.status("pendulum");
+    assert_eq!(s.live_episodes, 8, "{s:?}");
+    assert_eq!(s.episodes_evicted, 32, "{s:?}");
+    // Terminal and truncated transitions end their episodes: memory is freed at once,
+    // and status no longer counts them as live.
+    let mut end = transition(1039, 0);
+    end.terminated = true;
+    let mut cut = transition(1038, 0);
+    cut.truncated = true;
+    ingest(
+        &peer,
+        "pendulum",
+        vec![end.clone(), cut, transition(1037, 0)],
+    );
+    let s = peer.status("pendulum");
+    assert_eq!((s.live_episodes, s.episodes_finished), (6, 2), "{s:?}");
+    // A resent terminal transition is a duplicate, not a second end.
+    let again = ingest(&peer, "pendulum", vec![end]);
+    assert_eq!((again.accepted, again.duplicates), (0, 1));
+    assert_eq!(peer.status("pendulum").episodes_finished, 2);
+    still_serves(&peer);
+}
+
+#[test]
+fn retention_drops_the_oldest_arrivals_and_never_what_it_just_acknowledged() {
+    let config = r#"
+[[agents]]
+name = "pendulum"
+env = "pendulum"
+planner = { kind = "random_shooting", budget = 100, horizon = 30 }
+training = { max_transitions = 20 }
+"#;
+    let (_dir, _d, peer) = start(config);
+    // Episode ids arrive in decreasing order: the newest data has the lowest id.
+    for ep in [30u64, 20, 10] {
+        let ack = ingest(
+            &peer,
+            "pendulum",
+            (0..10).map(|k| transition(ep, k)).collect(),
+        );
+        assert_eq!(ack.accepted, 10, "episode {ep}");
+    }
+    // What was just acknowledged is held, and its resend is a duplicate.
+    let again = ingest(
+        &peer,
+        "pendulum",
+        (0..10).map(|k| transition(10, k)).collect(),
+    );
+    assert_eq!((again.accepted, again.duplicates), (0, 10));
+    // So is a resend of what retention dropped (episode 30 arrived first).
+    let old = ingest(
+        &peer,
+        "pendulum",
+        (0..10).map(|k| transition(30, k)).collect(),
+    );
+    assert_eq!((old.accepted, old.duplicates), (0, 10));
+    let s = peer.status("pendulum");
+    assert!(s.transitions <= 20, "{s:?}");
+    still_serves(&peer);
+}
+
+#[test]
+fn a_heavy_agents_steps_do_not_hold_a_light_agents_acts() {
+    let (_dir, _d, peer) = start(&pendulum_config(100));
+    // At the edge of the default max_step_flops (2e11): seconds per step here, far
+    // over limits.heavy_step_flops, so its steps plan on the low-priority pool.
+    let mut heavy = AgentSpec::for_env("heavy", "pendulum");
+    heavy.planner.kind = foresight_proto::PlannerKind::Icem;
+    heavy.planner.budget = 6000;
+    heavy.planner.horizon = 30;
+    heavy.model = ModelSpec::Ensemble(EnsembleSpec {
+        members: 5,
+        hidden_layers: 3,
+        hidden_width: 200,
+        particles: 5,
+        ..EnsembleSpec::default()
+    });
+    create(&peer, &heavy).expect("the heavy agent fits the limits");
+    let key = peer.keys.act("heavy");
+    let steps: Vec<_> = (0..2u64)
+        .map(|ep| {
+            let (endpoint, key) = (_d.endpoint.clone(), key.clone());
+            std::thread::spawn(move || {
+                let p = Peer::connect(&endpoint);
+                let req = ActRequest::new(ep, 0, vec![1.0, 0.0, 0.0]);
+                let r = p.raw(&key, encode(&req), Duration::from_secs(120));
+                let r: foresight_proto::ActReply = decode(&r.unwrap().unwrap()).unwrap();
+                (r.planning_us, Instant::now())
+            })
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut slowest = Duration::ZERO;
+    for step in 0..5 {
+        let started = Instant::now();
+        act_on(&peer, "pendulum", 7, step);
+        slowest = slowest.max(started.elapsed());
+    }
+    let light_done = Instant::now();
+    let heavy: Vec<(u64, Instant)> = steps.into_iter().map(|t| t.join().unwrap()).collect();
+    let first = heavy.iter().map(|h| h.0).min().unwrap();
+    // The light acts ran while a heavy step was planning, and were not queued behind it.
+    assert!(
+        heavy.iter().any(|&(_, done)| done > light_done),
+        "the heavy steps ({first} µs) ended before the light acts: no overlap to test"
+    );
+    assert!(
+        slowest < Duration::from_micros(first / 4).max(Duration::from_millis(500)),
+        "a light act took {slowest:?} while heavy steps of {first} µs planned"
+    );
 }

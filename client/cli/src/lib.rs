@@ -7,4 +7,5 @@
 
 #![warn(missing_docs)]
 
+pub mod bench_adversarial;
 pub mod bench_serve;

@@ -153,6 +153,17 @@ enum BenchCommand {
         /// the one kept for training, `training_cores`).
         #[arg(long, default_value_t = 0)]
         compute_threads: usize,
+        /// Measure instead what an attacker costs well-behaved clients: their act p99
+        /// alone and while agents are created and patched at the largest sizes the
+        /// limits allow, and the peak RSS against what the limits allow.
+        #[arg(long)]
+        adversarial: bool,
+        /// Well-behaved clients (with `--adversarial`).
+        #[arg(long, default_value_t = 8)]
+        clients: u32,
+        /// Seconds per phase (with `--adversarial`).
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
     },
     /// iCEM planning steps on the learned ensemble at HalfCheetah sizes.
     Plan {
@@ -450,9 +461,66 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
             }
         }
         BenchCommand::Serve {
+            adversarial: true,
+            clients,
+            seconds,
+            compute_threads,
+            ..
+        } => {
+            use foresight_cli::bench_adversarial::{run, AdversarialOptions};
+            let r = run(AdversarialOptions {
+                clients: *clients,
+                seconds: *seconds,
+                compute_threads: *compute_threads,
+                ..AdversarialOptions::default()
+            })
+            .await?;
+            if json_out {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                let l = &r.options.limits;
+                println!(
+                    "limits: max_step_flops {:.1e}, max_agent_bytes {} MiB, max_agents {}; \
+                     attacker budget {} at horizon 100",
+                    l.max_step_flops,
+                    l.max_agent_bytes >> 20,
+                    l.max_agents,
+                    r.attack.budget
+                );
+                println!(
+                    "{:<10} {:>8} {:>8} {:>9} {:>9}",
+                    "phase", "acts", "errors", "p50 ms", "p99 ms"
+                );
+                for (name, p) in [("alone", &r.alone), ("attacked", &r.attacked)] {
+                    println!(
+                        "{:<10} {:>8} {:>8} {:>9.3} {:>9.3}",
+                        name,
+                        p.acts,
+                        p.errors,
+                        p.p50_us as f64 / 1e3,
+                        p.p99_us as f64 / 1e3
+                    );
+                }
+                let a = &r.attack;
+                println!(
+                    "attacker: {} agents created, {} patched, {} refused, {} deleted, {} acts",
+                    a.created, a.patched, a.refused, a.deleted, a.acts
+                );
+                println!(
+                    "p99 attacked/alone: {:.2} (goal ≤ 2); peak RSS {} MiB, before {} MiB, \
+                     the limits allow {} MiB",
+                    r.p99_ratio,
+                    r.rss_peak >> 20,
+                    r.rss_before >> 20,
+                    r.rss_allowed >> 20
+                );
+            }
+        }
+        BenchCommand::Serve {
             queries,
             trainer_sched_idle,
             compute_threads,
+            ..
         } => {
             use foresight_cli::bench_serve::{run, BenchServeOptions};
             let r = run(BenchServeOptions {

@@ -61,6 +61,7 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// training_cores = 1         # cores kept for the training workers
 /// trainer_nice = 10          # training threads run at lower priority than acting
 /// trainer_sched_idle = false # Linux: SCHED_IDLE instead (starves on a loaded machine)
+/// heavy_nice = 10            # planning steps over limits.heavy_step_flops run at this nice
 ///
 /// [store]                    # how ingests are made durable (acknowledged = fsynced)
 /// fsync = "group"            # "always": one fsync per ingest; "group": group commit
@@ -114,6 +115,9 @@ pub struct DaemonConfig {
     /// so on a machine loaded by anything else it starves and the model falls behind the
     /// data. Turn it on where the daemon has the machine to itself and act latency matters.
     pub trainer_sched_idle: bool,
+    /// `nice` increment (0–19) of the heavy planning pool, where steps priced above
+    /// `limits.heavy_step_flops` run (as many threads as the planning pool).
+    pub heavy_nice: i32,
     /// Log filter (`tracing` env-filter syntax).
     pub log_level: String,
     /// Logs as JSON lines.
@@ -142,6 +146,7 @@ impl Default for DaemonConfig {
             max_inflight_acts: 1024,
             trainer_nice: 10,
             trainer_sched_idle: false,
+            heavy_nice: 10,
             log_level: "info".to_string(),
             log_json: false,
             store: StoreConfig::default(),

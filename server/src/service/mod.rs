@@ -58,6 +58,9 @@ struct Inner {
     data_dir: PathBuf,
     compute: rayon::ThreadPool,
     fair: FairQueue,
+    /// Steps priced above `limits.heavy_step_flops`, at `heavy_nice`.
+    heavy: rayon::ThreadPool,
+    heavy_fair: FairQueue,
     io: rayon::ThreadPool,
     session: zenoh::Session,
     inflight_acts: AtomicUsize,
@@ -433,6 +436,15 @@ impl Daemon {
             .num_threads(threads)
             .thread_name(|i| format!("foresight-plan-{i}"))
             .build()?;
+        let heavy_opts = TrainerOptions {
+            nice: cfg.heavy_nice,
+            sched_idle: false,
+        };
+        let heavy = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("foresight-plan-heavy-{i}"))
+            .start_handler(move |_| crate::trainer::lower_priority(heavy_opts))
+            .build()?;
         let io = rayon::ThreadPoolBuilder::new()
             .num_threads(cfg.io_threads.max(1))
             .thread_name(|i| format!("foresight-io-{i}"))
@@ -447,6 +459,8 @@ impl Daemon {
             data_dir: cfg.data_dir.clone(),
             compute,
             fair: FairQueue::default(),
+            heavy,
+            heavy_fair: FairQueue::default(),
             io,
             session: session.clone(),
             inflight_acts: AtomicUsize::new(0),
@@ -529,7 +543,19 @@ impl Daemon {
                     job_inner.dispatch(query, received);
                 };
                 match act_of {
-                    Some(agent) => inner.fair.spawn(&inner.compute, &agent, job),
+                    Some(agent) => {
+                        let heavy = inner
+                            .agents
+                            .read()
+                            .expect("agents lock")
+                            .get(&agent)
+                            .is_some_and(|a| a.step_flops() > inner.limits.heavy_step_flops);
+                        if heavy {
+                            inner.heavy_fair.spawn(&inner.heavy, &agent, job)
+                        } else {
+                            inner.fair.spawn(&inner.compute, &agent, job)
+                        }
+                    }
                     None => inner.io.spawn(job),
                 }
             })

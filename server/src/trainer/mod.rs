@@ -271,7 +271,8 @@ impl Drop for Trainer {
 
 /// Lowers the calling thread's scheduling priority (Linux: per thread): `nice`, and the
 /// `SCHED_IDLE` class if asked.
-fn lower_priority(opts: TrainerOptions) {
+/// Lowers the calling thread's scheduling priority (`nice`, and `SCHED_IDLE` if asked).
+pub(crate) fn lower_priority(opts: TrainerOptions) {
     #[cfg(target_os = "linux")]
     {
         #[repr(C)]
