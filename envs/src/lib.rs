@@ -198,6 +198,36 @@ pub trait Env: Send + Sync {
     fn task_spaces(&self) -> Vec<TaskSpace> {
         Vec::new()
     }
+    /// Writes a goal for task `task` (its [`TaskSpace::dims`], in order) drawn for a trial
+    /// starting at `obs` (CWYC's final goals, Alg. 1 line 3). Default: uniform within the
+    /// observation bounds of the task's coordinates (±1 where a bound is infinite).
+    fn sample_goal(
+        &self,
+        task: usize,
+        _obs: &[f32],
+        rng: &mut dyn rand::RngCore,
+        goal: &mut [f32],
+    ) {
+        use rand::Rng;
+        let space = self.observation_space();
+        for (g, &d) in goal.iter_mut().zip(&self.task_spaces()[task].dims) {
+            let lo = if space.low[d].is_finite() {
+                space.low[d]
+            } else {
+                -1.0
+            };
+            let hi = if space.high[d].is_finite() {
+                space.high[d]
+            } else {
+                1.0
+            };
+            *g = if hi > lo {
+                rng.random_range(lo..hi)
+            } else {
+                lo
+            };
+        }
+    }
     /// Safety regions (for RAZER). Default: none.
     fn safety_regions(&self) -> Vec<SafetyRegion> {
         Vec::new()

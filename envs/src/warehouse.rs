@@ -8,7 +8,7 @@
 //! | 1 | forklift | picked up when the robot comes within 0.5 of it |
 //! | 2 | anvil | picked up when the *held* forklift comes within 0.5 of it |
 //! | 3 | cone | bolted (never moves) in a random half of the trials, else like the forklift |
-//! | 4 | drone | random walk (0.2 · U(−1, 1)² per step), never controllable |
+//! | 4 | drone | hovers: random walk (0.2 · U(−1, 1)² per step) kept within [`HOVER`] of its home, never controllable |
 //!
 //! Held objects keep their offset to the robot: each step they move by the robot's
 //! displacement (clamped to the arena). Possession lasts until the end of the trial. Objects
@@ -18,9 +18,9 @@
 //!   `oᵀ = (x, y)` of robot, forklift, anvil, cone, drone (dims `2T, 2T+1`), the robot's
 //!   velocity (dims 10, 11) and the possession indicators (dims 12–15, 0 or 1; `p⁴` is always 0).
 //!   The state is kept as exactly these 16 `f32`, so `o = s` (eq. 3.20) holds literally.
-//!   Hidden noise-process state: whether the cone is bolted and the drone's RNG; on
-//!   [`Env::set_state_from_observation`] both stay as they are, except that `p³ = 1` implies an
-//!   unbolted cone.
+//!   Hidden noise-process state: whether the cone is bolted, the drone's home and RNG; on
+//!   [`Env::set_state_from_observation`] they stay as they are, except that `p³ = 1` implies an
+//!   unbolted cone and a drone set farther than [`HOVER`] from home gets a new home there.
 //! - **Action** (2, eq. 3.22): `(F_x, F_y) ∈ [−1, 1]²` (clipped).
 //! - **Dynamics**: period 0.1; `v' = v + 0.1·(2·F − v)` (friction 1 s⁻¹, top speed 2 per
 //!   axis), `x' = clip(x + 0.1·v')` into the arena (the velocity component into a wall is
@@ -32,13 +32,24 @@
 //!   Never terminates; truncated after `T_max = 1600` steps (option `max_steps`).
 //! - **Reset**: the robot starts at rest in the middle; forklift, anvil, cone and drone are
 //!   placed uniformly in `[−9, 9]²`, at least 2 from the robot and from each other; the cone is
-//!   bolted with probability 1/2.
+//!   bolted with probability 1/2; the drone's home is where it starts.
+//! - **Goals** ([`Env::sample_goal`], Alg. 1 line 3): uniform in `[−9, 9]²`, at least
+//!   [`GOAL_MIN_DIST`] from the task's entity.
+//!
+//! **Competence ceiling: 70 %** (thesis 3.5.1), i.e. `(1 + 1 + 1 + ½ + 0) / 5`: robot,
+//! forklift and anvil can always be brought to their goals, the cone in the half of the trials
+//! where it is free, the drone never. That needs the uncontrollable entities to reach no goal
+//! by chance: a hovering drone stays within `HOVER` = 1 of its home and a bolted cone stays
+//! put, while goals lie at least `GOAL_MIN_DIST` = 3.5 from the entity, more than
+//! `HOVER + δ` = 2 away. (With a free random walk and goals uniform in the arena the drone
+//! reached its goal by chance in 11.7 % of 4000 random-action trials and a bolted cone in
+//! 0.8 %, a ceiling of 72.4 %; the test `competence_ceiling_is_seventy_percent` pins 0 %.)
 //!
 //! Differences from the thesis: an analytic simulator instead of MuJoCo, with our own
 //! constants (grab radius, forces, friction, drone flight); the thesis gives only the arena
 //! size, `T_max`, δ and the interaction rules.
 
-use rand::{Rng, SeedableRng};
+use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::{snapshot_as, Env, EnvError, Options, Snapshot, Space, StepInfo, TaskSpace};
@@ -51,6 +62,10 @@ pub const DELTA: f32 = 1.0;
 pub const HALF_ARENA: f32 = 10.0;
 /// Distance at which the robot (or the held forklift) picks an object up.
 pub const GRAB: f32 = 0.5;
+/// Largest distance of the drone from its home.
+pub const HOVER: f32 = 1.0;
+/// Smallest distance of a sampled goal from its task's entity.
+pub const GOAL_MIN_DIST: f32 = 3.5;
 const DT: f32 = 0.1;
 const FORCE: f32 = 2.0;
 const FRICTION: f32 = 1.0;
@@ -66,6 +81,7 @@ pub const POSSESS: usize = 12;
 struct State {
     s: [f32; OBS_DIM],
     bolted: bool,
+    home: [f32; 2],
     rng: ChaCha8Rng,
     steps: u32,
 }
@@ -98,6 +114,7 @@ impl Warehouse {
             st: State {
                 s: [0.0; OBS_DIM],
                 bolted: false,
+                home: [0.0; 2],
                 rng: ChaCha8Rng::seed_from_u64(0),
                 steps: 0,
             },
@@ -181,6 +198,7 @@ impl Env for Warehouse {
         self.st = State {
             s,
             bolted,
+            home: [s[8], s[9]],
             rng,
             steps: 0,
         };
@@ -228,8 +246,16 @@ impl Env for Warehouse {
             st.rng.random_range(-1.0..1.0),
             st.rng.random_range(-1.0..1.0),
         );
-        s[8] = (s[8] + DRONE_STEP * dx).clamp(-h, h);
-        s[9] = (s[9] + DRONE_STEP * dy).clamp(-h, h);
+        let mut d = [
+            s[8] + DRONE_STEP * dx - st.home[0],
+            s[9] + DRONE_STEP * dy - st.home[1],
+        ];
+        let r = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        if r > HOVER {
+            d = [d[0] * HOVER / r, d[1] * HOVER / r];
+        }
+        s[8] = (st.home[0] + d[0]).clamp(-h, h);
+        s[9] = (st.home[1] + d[1]).clamp(-h, h);
         st.steps += 1;
         obs.copy_from_slice(s);
         StepInfo {
@@ -267,6 +293,9 @@ impl Env for Warehouse {
         if s[POSSESS + 2] == 1.0 {
             self.st.bolted = false;
         }
+        if dist2(&s[8..10], &self.st.home) > HOVER * HOVER {
+            self.st.home = [s[8], s[9]];
+        }
         Ok(())
     }
     fn observation_is_state(&self) -> bool {
@@ -289,6 +318,16 @@ impl Env for Warehouse {
                 dims: vec![2 * t, 2 * t + 1],
             })
             .collect()
+    }
+    fn sample_goal(&self, task: usize, obs: &[f32], rng: &mut dyn RngCore, goal: &mut [f32]) {
+        let at = [obs[2 * task], obs[2 * task + 1]];
+        loop {
+            let p = [rng.random_range(-9.0..9.0), rng.random_range(-9.0..9.0)];
+            if dist2(&p, &at) >= GOAL_MIN_DIST * GOAL_MIN_DIST {
+                goal.copy_from_slice(&p);
+                return;
+            }
+        }
     }
     fn boxed_clone(&self) -> Box<dyn Env> {
         Box::new(self.clone())
@@ -395,6 +434,47 @@ mod tests {
             moved += (oa[8] - prev[0]).abs() + (oa[9] - prev[1]).abs();
         }
         assert!(moved > 10.0, "the drone must fly");
+    }
+
+    /// Random actions for many trials: with goals from `sample_goal`, the drone and a bolted
+    /// cone never reach theirs, so the ceiling is (3 + ½) / 5; the robot, forklift and anvil
+    /// are reachable (see `anvil_moves_only_with_the_forklift`), and a free cone is carried
+    /// like the forklift (see the cone test).
+    #[test]
+    fn competence_ceiling_is_seventy_percent() {
+        let mut env = Warehouse::new(1600, 4, [0.0, 0.0]);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut obs = vec![0.0; OBS_DIM];
+        let (mut bolted, mut trials, mut drone_hits, mut cone_hits) = (0, 0, 0, 0);
+        for seed in 0..400 {
+            let o = env.reset(seed);
+            let home = [o[8], o[9]];
+            let (mut gd, mut gc) = ([0.0f32; 2], [0.0f32; 2]);
+            env.sample_goal(4, &o, &mut rng, &mut gd);
+            env.sample_goal(3, &o, &mut rng, &mut gc);
+            assert!(dist2(&gd, &o[8..10]) >= GOAL_MIN_DIST * GOAL_MIN_DIST);
+            assert!(gd.iter().all(|g| g.abs() <= 9.0));
+            let is_bolted = env.cone_bolted();
+            let (mut hit_d, mut hit_c) = (false, false);
+            for _ in 0..1600 {
+                let a = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+                env.step_into(&a, &mut obs);
+                assert!(dist2(&obs[8..10], &home) <= HOVER * HOVER * 1.0001);
+                hit_d |= Warehouse::success(&obs, 4, gd);
+                hit_c |= Warehouse::success(&obs, 3, gc);
+            }
+            trials += 1;
+            drone_hits += hit_d as u32;
+            if is_bolted {
+                bolted += 1;
+                cone_hits += hit_c as u32;
+            }
+        }
+        assert_eq!(drone_hits, 0, "the drone reached a goal by chance");
+        assert_eq!(cone_hits, 0, "a bolted cone reached a goal by chance");
+        let free = (trials - bolted) as f32 / trials as f32;
+        let ceiling = (3.0 + free) / 5.0;
+        assert!((ceiling - 0.7).abs() < 0.02, "ceiling {ceiling}");
     }
 
     #[test]
