@@ -18,6 +18,7 @@
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod cwyc;
 pub mod fsutil;
 pub mod model;
 pub mod planning;

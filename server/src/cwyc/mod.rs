@@ -1,0 +1,91 @@
+//! CWYC, "Control What You Can" (thesis ch. 3, Alg. 1, Tables B.1–B.2): the components of the
+//! curious, task-planning agent, as pure computation (no Zenoh, no files).
+//!
+//! | module | job | thesis |
+//! | --- | --- | --- |
+//! | [`net`] | what the skills need beyond the kernel: input gradients, soft updates, flat Adam | — |
+//! | [`sac`] | one goal-conditioned SAC skill per task space | 3.2.6, Table B.1 (C) |
+//! | [`surprise`] | forward model, prediction error per task space, surprise detector | eq. 3.6–3.8 |
+//! | [`progress`] | success rates over the last attempts, learning progress, competence | eq. 3.3–3.5, 3.24 |
+//! | [`scheduler`] | the bandit that picks the final task | eq. 3.9–3.11 |
+//! | [`task_planner`] | the matrix B and the backtracked task chain | eq. 3.12–3.13 |
+//! | [`goal_proposal`] | the attention networks `G_{ℓ→k}`, their targets and sub-goals | eq. 3.14–3.18 |
+//!
+//! Every choice the thesis leaves open is a field of [`CwycConfig`] (serde, defaults = the
+//! thesis' values where it gives them).
+
+pub mod goal_proposal;
+pub mod net;
+pub mod progress;
+pub mod sac;
+pub mod scheduler;
+pub mod surprise;
+pub mod task_planner;
+
+use serde::{Deserialize, Serialize};
+
+pub use goal_proposal::{GoalNet, GoalNetConfig};
+pub use progress::{Competence, ProgressConfig};
+pub use sac::{SacConfig, SacSkill};
+pub use scheduler::{Scheduler, SchedulerConfig};
+pub use surprise::{ForwardModel, SurpriseConfig, SurpriseDetector};
+pub use task_planner::{PlannerConfig, TaskPlanner};
+
+/// All CWYC hyper-parameters (Table B.1 for Warehouse, plus the choices the thesis leaves
+/// open).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct CwycConfig {
+    /// Goal-conditioned SAC skills.
+    pub sac: SacConfig,
+    /// Forward model and surprise.
+    pub surprise: SurpriseConfig,
+    /// Success rates and learning progress.
+    pub progress: ProgressConfig,
+    /// Task scheduler.
+    pub scheduler: SchedulerConfig,
+    /// Task planner.
+    pub planner: PlannerConfig,
+    /// Goal-proposal networks.
+    pub goals: GoalNetConfig,
+}
+
+/// Per-coordinate affine scaling into roughly `[−1, 1]` from finite bounds (unit scale
+/// where a bound is infinite), shared by the networks' inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scaling {
+    /// Centre per coordinate.
+    pub center: Vec<f32>,
+    /// Half-range per coordinate (> 0).
+    pub half: Vec<f32>,
+}
+
+impl Scaling {
+    /// From bounds.
+    pub fn from_bounds(low: &[f32], high: &[f32]) -> Self {
+        let (center, half) = low
+            .iter()
+            .zip(high)
+            .map(|(&l, &h)| {
+                if l.is_finite() && h.is_finite() && h > l {
+                    ((l + h) / 2.0, (h - l) / 2.0)
+                } else {
+                    (0.0, 1.0)
+                }
+            })
+            .unzip();
+        Self { center, half }
+    }
+
+    /// Writes the scaled `x` into `out`.
+    pub fn apply(&self, x: &[f32], out: &mut [f32]) {
+        for (((o, &v), &c), &h) in out.iter_mut().zip(x).zip(&self.center).zip(&self.half) {
+            *o = (v - c) / h;
+        }
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.center.len()
+    }
+}

@@ -1,0 +1,310 @@
+//! The task planner B and the backtracked task chain (thesis 3.2.4, eq. 3.12–3.13).
+//!
+//! Rows are the task `k` to solve, columns its predecessor `ℓ ∈ {S, 0, …, K−1}` (`S`, the
+//! start of a chain, is column 0; task `ℓ` is column `ℓ + 1`; `ℓ = k` is never a column).
+//! `Q_{k,ℓ} = ⟨1 − T_{ℓ→k}/T_max⟩ + γ·h^(i − j) + q₀`: the mean over the last `window`
+//! attempts of `k` after `ℓ` (0 before any; a failed attempt counts `T_{ℓ→k} = T_max`), the
+//! surprise term of the last trial `j` in which `k` was surprising while `ℓ` ran (`h` the
+//! history weighting, as in the scheduler), and a floor `q₀` (`B` stays defined while all
+//! `Q` are 0). `B_{k,ℓ} = Q_{k,ℓ} / Σ_m Q_{k,m}` (eq. 3.12).
+//!
+//! The chain for a final task `T*` is backtracked: from `k = T*` take the predecessor with
+//! the largest `B_{k,ℓ}` among `S` and the tasks not yet in the chain (ties go to `S`, then
+//! the lower task), or with probability `sampling_eps` one drawn ∝ `B_{k,ℓ}`; stop at `S`.
+//! The chain is returned in execution order and ends with `T*`.
+
+use std::collections::VecDeque;
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Planner parameters (Table B.1 (F) plus the choices the thesis leaves open).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// γ: weight of surprise in Q.
+    pub gamma: f32,
+    /// Attempts per running average.
+    pub window: usize,
+    /// h: weight per trial of a past surprise.
+    pub surprise_history_weighting: f32,
+    /// Probability of a predecessor drawn ∝ B instead of the best one.
+    pub sampling_eps: f32,
+    /// q₀ added to every Q.
+    pub q_floor: f32,
+    /// Longest chain (tasks, including the final one); 0 means the number of tasks.
+    pub max_chain: usize,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            gamma: 1e-3,
+            window: 100,
+            surprise_history_weighting: 0.99,
+            sampling_eps: 0.05,
+            q_floor: 1e-4,
+            max_chain: 0,
+        }
+    }
+}
+
+/// The predecessor of a sub-task in a chain.
+pub const START: usize = usize::MAX;
+
+/// The planner's statistics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskPlanner {
+    cfg: PlannerConfig,
+    k: usize,
+    /// `k × (k + 1)` windows of `1 − T/T_max`.
+    values: Vec<VecDeque<f32>>,
+    last_surprise: Vec<Option<u64>>,
+    trial: u64,
+}
+
+impl TaskPlanner {
+    /// For `tasks` tasks, no statistics yet.
+    pub fn new(tasks: usize, cfg: &PlannerConfig) -> Self {
+        let cells = tasks * (tasks + 1);
+        Self {
+            cfg: cfg.clone(),
+            k: tasks,
+            values: (0..cells)
+                .map(|_| VecDeque::with_capacity(cfg.window.max(1)))
+                .collect(),
+            last_surprise: vec![None; cells],
+            trial: 0,
+        }
+    }
+
+    fn col(pred: usize) -> usize {
+        if pred == START {
+            0
+        } else {
+            pred + 1
+        }
+    }
+
+    fn cell(&self, task: usize, pred: usize) -> usize {
+        task * (self.k + 1) + Self::col(pred)
+    }
+
+    /// Records an attempt of `task` after `pred` ([`START`] for the first of a chain) that
+    /// took `runtime` steps, or `t_max` if it did not succeed.
+    pub fn record(&mut self, pred: usize, task: usize, runtime: u32, t_max: u32) {
+        let c = self.cell(task, pred);
+        let w = &mut self.values[c];
+        if w.len() == self.cfg.window.max(1) {
+            w.pop_front();
+        }
+        w.push_back(1.0 - runtime.min(t_max) as f32 / t_max.max(1) as f32);
+    }
+
+    /// Ends a trial; `surprises` lists `(running, surprised)` task pairs: a surprising event
+    /// in task space `surprised` while sub-task `running` ran.
+    pub fn end_trial(&mut self, surprises: &[(usize, usize)]) {
+        self.trial += 1;
+        for &(running, surprised) in surprises {
+            if running != surprised {
+                let c = self.cell(surprised, running);
+                self.last_surprise[c] = Some(self.trial);
+            }
+        }
+    }
+
+    /// `Q_{k,ℓ}` (eq. 3.13); 0 for `ℓ = k`.
+    pub fn q(&self, task: usize, pred: usize) -> f32 {
+        if pred == task {
+            return 0.0;
+        }
+        let c = self.cell(task, pred);
+        let w = &self.values[c];
+        let mean = if w.is_empty() {
+            0.0
+        } else {
+            w.iter().sum::<f32>() / w.len() as f32
+        };
+        let s = match self.last_surprise[c] {
+            Some(j) => self
+                .cfg
+                .surprise_history_weighting
+                .powi((self.trial - j) as i32),
+            None => 0.0,
+        };
+        mean + self.cfg.gamma * s + self.cfg.q_floor
+    }
+
+    /// `B_{k,ℓ}` (eq. 3.12).
+    pub fn b(&self, task: usize, pred: usize) -> f32 {
+        let total: f32 = std::iter::once(START)
+            .chain(0..self.k)
+            .map(|m| self.q(task, m))
+            .sum();
+        if total > 0.0 {
+            self.q(task, pred) / total
+        } else {
+            0.0
+        }
+    }
+
+    /// The whole matrix, row `k` = `[B_{k,S}, B_{k,0}, …]`, row-major `k × (k + 1)`.
+    pub fn matrix(&self) -> Vec<f32> {
+        let mut m = Vec::with_capacity(self.k * (self.k + 1));
+        for t in 0..self.k {
+            m.push(self.b(t, START));
+            m.extend((0..self.k).map(|l| self.b(t, l)));
+        }
+        m
+    }
+
+    /// The task chain for `final_task`, in execution order.
+    pub fn chain(&self, final_task: usize, rng: &mut impl Rng) -> Vec<usize> {
+        let max = if self.cfg.max_chain == 0 {
+            self.k
+        } else {
+            self.cfg.max_chain
+        };
+        let mut chain = vec![final_task];
+        let mut cur = final_task;
+        while chain.len() < max {
+            let cands: Vec<usize> = std::iter::once(START)
+                .chain((0..self.k).filter(|t| !chain.contains(t)))
+                .collect();
+            let w: Vec<f32> = cands.iter().map(|&c| self.b(cur, c)).collect();
+            let pick = if rng.random_range(0.0..1.0) < self.cfg.sampling_eps {
+                let total: f32 = w.iter().sum();
+                let mut u = rng.random_range(0.0..1.0) * total;
+                let mut idx = cands.len() - 1;
+                for (i, &x) in w.iter().enumerate() {
+                    if u < x {
+                        idx = i;
+                        break;
+                    }
+                    u -= x;
+                }
+                idx
+            } else {
+                // First maximum: S before tasks, lower tasks first.
+                let mut best = 0;
+                for i in 1..w.len() {
+                    if w[i] > w[best] {
+                        best = i;
+                    }
+                }
+                best
+            };
+            if cands[pick] == START {
+                break;
+            }
+            cur = cands[pick];
+            chain.push(cur);
+        }
+        chain.reverse();
+        chain
+    }
+
+    /// Number of tasks.
+    pub fn tasks(&self) -> usize {
+        self.k
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    fn greedy() -> PlannerConfig {
+        PlannerConfig {
+            sampling_eps: 0.0,
+            ..PlannerConfig::default()
+        }
+    }
+
+    /// Eq. 3.12–3.13 on three tasks with T_max = 100, γ = 1e-3, q₀ = 1e-4.
+    #[test]
+    fn b_by_hand() {
+        let mut p = TaskPlanner::new(3, &greedy());
+        // Task 1 after S: failed (T_max) twice → ⟨0⟩; after task 0: 40 and 60 steps →
+        // ⟨1 − 0.4, 1 − 0.6⟩ = 0.5.
+        p.record(START, 1, 100, 100);
+        p.record(START, 1, 100, 100);
+        p.record(0, 1, 40, 100);
+        p.record(0, 1, 60, 100);
+        p.end_trial(&[]);
+        let q_s = 1e-4;
+        let q_0 = 0.5 + 1e-4;
+        let q_2 = 1e-4;
+        assert!((p.q(1, START) - q_s).abs() < 1e-7);
+        assert!((p.q(1, 0) - q_0).abs() < 1e-6);
+        assert_eq!(p.q(1, 1), 0.0);
+        let total = q_s + q_0 + q_2;
+        assert!((p.b(1, 0) - q_0 / total).abs() < 1e-6);
+        assert!((p.b(1, START) - q_s / total).abs() < 1e-6);
+        // A surprise in task 2 while task 1 ran: Q_{2,1} = γ + q₀, fading by h = 0.99 per trial.
+        p.end_trial(&[(1, 2)]);
+        assert!((p.q(2, 1) - (1e-3 + 1e-4)).abs() < 1e-7);
+        p.end_trial(&[]);
+        assert!((p.q(2, 1) - (0.99e-3 + 1e-4)).abs() < 1e-7);
+        // The window keeps the last `window` attempts.
+        let mut w = TaskPlanner::new(
+            2,
+            &PlannerConfig {
+                window: 2,
+                ..greedy()
+            },
+        );
+        for t in [0, 100, 50] {
+            w.record(START, 0, t, 100);
+        }
+        assert!((w.q(0, START) - (0.0 + 0.5) / 2.0 - 1e-4).abs() < 1e-6);
+        let m = p.matrix();
+        for row in m.chunks(4) {
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+    }
+
+    /// With no statistics every chain is the final task alone; once 1 succeeds after 0 and 2
+    /// after 1 (and the direct attempts fail), the greedy chain for 2 is 0 → 1 → 2.
+    #[test]
+    fn chain_backtracks_through_prerequisites() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut p = TaskPlanner::new(4, &greedy());
+        assert_eq!(p.chain(2, &mut rng), vec![2]);
+        p.record(START, 0, 20, 100);
+        p.record(START, 1, 100, 100);
+        p.record(0, 1, 30, 100);
+        p.record(START, 2, 100, 100);
+        p.record(0, 2, 100, 100);
+        p.record(1, 2, 50, 100);
+        p.end_trial(&[]);
+        assert_eq!(p.chain(2, &mut rng), vec![0, 1, 2]);
+        assert_eq!(p.chain(1, &mut rng), vec![0, 1]);
+        assert_eq!(p.chain(0, &mut rng), vec![0]);
+        // A surprise alone (γ) is enough to try a predecessor.
+        p.end_trial(&[(0, 3)]);
+        assert_eq!(p.chain(3, &mut rng), vec![0, 3]);
+        // ε-greedy: with sampling_eps = 1 (and equal B) chains vary but stay valid.
+        let e = TaskPlanner::new(
+            4,
+            &PlannerConfig {
+                sampling_eps: 1.0,
+                ..PlannerConfig::default()
+            },
+        );
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..200 {
+            let c = e.chain(2, &mut rng);
+            assert_eq!(*c.last().unwrap(), 2);
+            let mut sorted = c.clone();
+            sorted.sort();
+            sorted.dedup();
+            assert_eq!(sorted.len(), c.len(), "a task twice in {c:?}");
+            seen.insert(c);
+        }
+        assert!(seen.len() > 2, "{seen:?}");
+    }
+}
