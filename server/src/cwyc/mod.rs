@@ -10,10 +10,12 @@
 //! | [`scheduler`] | the bandit that picks the final task | eq. 3.9–3.11 |
 //! | [`task_planner`] | the matrix B and the backtracked task chain | eq. 3.12–3.13 |
 //! | [`goal_proposal`] | the attention networks `G_{ℓ→k}`, their targets and sub-goals | eq. 3.14–3.18 |
+//! | [`agent`] | one learner running trials on an [`Env`](foresight_envs::Env) and training between them | Alg. 1 |
 //!
 //! Every choice the thesis leaves open is a field of [`CwycConfig`] (serde, defaults = the
 //! thesis' values where it gives them).
 
+pub mod agent;
 pub mod goal_proposal;
 pub mod net;
 pub mod progress;
@@ -24,6 +26,7 @@ pub mod task_planner;
 
 use serde::{Deserialize, Serialize};
 
+pub use agent::{CwycAgent, CwycError, TrialReport};
 pub use goal_proposal::{GoalNet, GoalNetConfig};
 pub use progress::{Competence, ProgressConfig};
 pub use sac::{SacConfig, SacSkill};
@@ -33,9 +36,14 @@ pub use task_planner::{PlannerConfig, TaskPlanner};
 
 /// All CWYC hyper-parameters (Table B.1 for Warehouse, plus the choices the thesis leaves
 /// open).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CwycConfig {
+    /// δ: a (sub-)goal is reached within this distance (eq. 3.19; Table B.1: 1.0).
+    pub delta: f32,
+    /// Whether surprise feeds scheduler, planner and goal networks (false: CWYC without
+    /// surprise, CWYC^{s−}).
+    pub surprise_enabled: bool,
     /// Goal-conditioned SAC skills.
     pub sac: SacConfig,
     /// Forward model and surprise.
@@ -48,6 +56,21 @@ pub struct CwycConfig {
     pub planner: PlannerConfig,
     /// Goal-proposal networks.
     pub goals: GoalNetConfig,
+}
+
+impl Default for CwycConfig {
+    fn default() -> Self {
+        Self {
+            delta: 1.0,
+            surprise_enabled: true,
+            sac: SacConfig::default(),
+            surprise: SurpriseConfig::default(),
+            progress: ProgressConfig::default(),
+            scheduler: SchedulerConfig::default(),
+            planner: PlannerConfig::default(),
+            goals: GoalNetConfig::default(),
+        }
+    }
 }
 
 /// Per-coordinate affine scaling into roughly `[−1, 1]` from finite bounds (unit scale
