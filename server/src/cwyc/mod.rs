@@ -112,3 +112,68 @@ impl Scaling {
         self.center.len()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The defaults are Table B.1's values; an empty spec gives them, a partial one
+    /// overrides only what it names, an unknown field is refused.
+    #[test]
+    fn defaults_are_table_b1_and_specs_override_by_field() {
+        let c = CwycConfig::default();
+        assert_eq!(c.delta, 1.0);
+        assert_eq!(
+            (
+                c.sac.lr,
+                c.sac.batch_size,
+                c.sac.discount,
+                c.sac.reward_scale
+            ),
+            (3e-4, 64, 0.99, 5.0)
+        );
+        assert_eq!(
+            (c.sac.tau, c.sac.target_interval, c.sac.buffer_size),
+            (5e-3, 1, 1_000_000)
+        );
+        assert_eq!(
+            (c.sac.layers, c.sac.layer_size, c.sac.train_iterations),
+            (2, 256, 200)
+        );
+        assert_eq!(
+            (
+                c.surprise.theta,
+                c.surprise.lr,
+                c.surprise.layers,
+                c.surprise.layer_size
+            ),
+            (5.0, 1e-4, 9, 100)
+        );
+        assert_eq!(
+            (c.scheduler.beta, c.scheduler.lr, c.scheduler.random_eps),
+            (0.1, 0.1, 0.05)
+        );
+        assert_eq!(
+            (c.planner.gamma, c.planner.window, c.planner.sampling_eps),
+            (1e-3, 100, 0.05)
+        );
+        assert_eq!(
+            (
+                c.goals.lr,
+                c.goals.batch_size,
+                c.goals.train_iterations,
+                c.goals.gamma_init
+            ),
+            (1e-4, 64, 100, 1.0)
+        );
+        let empty: CwycConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(empty, c);
+        let partial: CwycConfig =
+            serde_json::from_str(r#"{"progress": {"window": 20}, "scheduler": {"uniform": true}}"#)
+                .unwrap();
+        assert_eq!(partial.progress.window, 20);
+        assert!(partial.scheduler.uniform);
+        assert_eq!(partial.scheduler.beta, 0.1);
+        assert!(serde_json::from_str::<CwycConfig>(r#"{"sac": {"lr2": 1}}"#).is_err());
+    }
+}
