@@ -20,6 +20,7 @@
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod cwyc;
 pub mod episodes;
 pub mod fsutil;
 pub mod model;

@@ -1,0 +1,179 @@
+//! CWYC, "Control What You Can" (thesis ch. 3, Alg. 1, Tables B.1–B.2): the components of the
+//! curious, task-planning agent, as pure computation (no Zenoh, no files).
+//!
+//! | module | job | thesis |
+//! | --- | --- | --- |
+//! | [`net`] | what the skills need beyond the kernel: input gradients, soft updates, flat Adam | — |
+//! | [`sac`] | one goal-conditioned SAC skill per task space | 3.2.6, Table B.1 (C) |
+//! | [`surprise`] | forward model, prediction error per task space, surprise detector | eq. 3.6–3.8 |
+//! | [`progress`] | success rates over the last attempts, learning progress, competence | eq. 3.3–3.5, 3.24 |
+//! | [`scheduler`] | the bandit that picks the final task | eq. 3.9–3.11 |
+//! | [`task_planner`] | the matrix B and the backtracked task chain | eq. 3.12–3.13 |
+//! | [`goal_proposal`] | the attention networks `G_{ℓ→k}`, their targets and sub-goals | eq. 3.14–3.18 |
+//! | [`agent`] | one learner running trials on an [`Env`](foresight_envs::Env) and training between them | Alg. 1 |
+//!
+//! Every choice the thesis leaves open is a field of [`CwycConfig`] (serde, defaults = the
+//! thesis' values where it gives them).
+
+pub mod agent;
+pub mod goal_proposal;
+pub mod net;
+pub mod progress;
+pub mod sac;
+pub mod scheduler;
+pub mod surprise;
+pub mod task_planner;
+
+use serde::{Deserialize, Serialize};
+
+pub use agent::{CwycAgent, CwycError, TrialReport};
+pub use goal_proposal::{GoalNet, GoalNetConfig};
+pub use progress::{Competence, ProgressConfig};
+pub use sac::{SacConfig, SacSkill};
+pub use scheduler::{Scheduler, SchedulerConfig};
+pub use surprise::{ForwardModel, SurpriseConfig, SurpriseDetector};
+pub use task_planner::{PlannerConfig, TaskPlanner};
+
+/// All CWYC hyper-parameters (Table B.1 for Warehouse, plus the choices the thesis leaves
+/// open).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CwycConfig {
+    /// δ: a (sub-)goal is reached within this distance (eq. 3.19; Table B.1: 1.0).
+    pub delta: f32,
+    /// Whether surprise feeds scheduler, planner and goal networks (false: CWYC without
+    /// surprise, CWYC^{s−}).
+    pub surprise_enabled: bool,
+    /// Goal-conditioned SAC skills.
+    pub sac: SacConfig,
+    /// Forward model and surprise.
+    pub surprise: SurpriseConfig,
+    /// Success rates and learning progress.
+    pub progress: ProgressConfig,
+    /// Task scheduler.
+    pub scheduler: SchedulerConfig,
+    /// Task planner.
+    pub planner: PlannerConfig,
+    /// Goal-proposal networks.
+    pub goals: GoalNetConfig,
+}
+
+impl Default for CwycConfig {
+    fn default() -> Self {
+        Self {
+            delta: 1.0,
+            surprise_enabled: true,
+            sac: SacConfig::default(),
+            surprise: SurpriseConfig::default(),
+            progress: ProgressConfig::default(),
+            scheduler: SchedulerConfig::default(),
+            planner: PlannerConfig::default(),
+            goals: GoalNetConfig::default(),
+        }
+    }
+}
+
+/// Per-coordinate affine scaling into roughly `[−1, 1]` from finite bounds (unit scale
+/// where a bound is infinite), shared by the networks' inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scaling {
+    /// Centre per coordinate.
+    pub center: Vec<f32>,
+    /// Half-range per coordinate (> 0).
+    pub half: Vec<f32>,
+}
+
+impl Scaling {
+    /// From bounds.
+    pub fn from_bounds(low: &[f32], high: &[f32]) -> Self {
+        let (center, half) = low
+            .iter()
+            .zip(high)
+            .map(|(&l, &h)| {
+                if l.is_finite() && h.is_finite() && h > l {
+                    ((l + h) / 2.0, (h - l) / 2.0)
+                } else {
+                    (0.0, 1.0)
+                }
+            })
+            .unzip();
+        Self { center, half }
+    }
+
+    /// Writes the scaled `x` into `out`.
+    pub fn apply(&self, x: &[f32], out: &mut [f32]) {
+        for (((o, &v), &c), &h) in out.iter_mut().zip(x).zip(&self.center).zip(&self.half) {
+            *o = (v - c) / h;
+        }
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.center.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The defaults are Table B.1's values; an empty spec gives them, a partial one
+    /// overrides only what it names, an unknown field is refused.
+    #[test]
+    fn defaults_are_table_b1_and_specs_override_by_field() {
+        let c = CwycConfig::default();
+        assert_eq!(c.delta, 1.0);
+        assert_eq!(
+            (
+                c.sac.lr,
+                c.sac.batch_size,
+                c.sac.discount,
+                c.sac.reward_scale
+            ),
+            (3e-4, 64, 0.99, 5.0)
+        );
+        assert_eq!(
+            (c.sac.tau, c.sac.target_interval, c.sac.buffer_size),
+            (5e-3, 1, 1_000_000)
+        );
+        assert_eq!(
+            (c.sac.layers, c.sac.layer_size, c.sac.train_iterations),
+            (2, 256, 200)
+        );
+        assert_eq!(
+            (
+                c.surprise.theta,
+                c.surprise.lr,
+                c.surprise.layers,
+                c.surprise.layer_size
+            ),
+            (5.0, 1e-4, 9, 100)
+        );
+        assert_eq!(
+            (c.scheduler.beta, c.scheduler.lr, c.scheduler.random_eps),
+            (0.1, 0.1, 0.05)
+        );
+        assert_eq!(
+            (c.planner.gamma, c.planner.window, c.planner.sampling_eps),
+            (1e-3, 100, 0.05)
+        );
+        assert_eq!(
+            (
+                c.goals.lr,
+                c.goals.batch_size,
+                c.goals.train_iterations,
+                c.goals.gamma_init
+            ),
+            (1e-4, 64, 100, 1.0)
+        );
+        let empty: CwycConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(empty, c);
+        let partial: CwycConfig =
+            serde_json::from_str(r#"{"progress": {"window": 20}, "scheduler": {"uniform": true}}"#)
+                .unwrap();
+        assert_eq!(partial.progress.window, 20);
+        assert!(partial.scheduler.uniform);
+        assert_eq!(partial.scheduler.beta, 0.1);
+        assert!(serde_json::from_str::<CwycConfig>(r#"{"sac": {"lr2": 1}}"#).is_err());
+    }
+}
