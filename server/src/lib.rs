@@ -12,12 +12,16 @@
 //!   directory. Knows nothing of the agent.
 //! - [`agent`]: one hosted controller — its resolved spec, served model, planner memory
 //!   per episode, replay store, events, statistics and trainer. Knows nothing of Zenoh.
+//! - [`experiment`]: the thesis' comparisons as resumable, seeded experiments writing
+//!   reports, raw JSON and SVG plots (`foresight experiment NAME`). Uses the planning and
+//!   model layers like a user would; nothing below depends on it.
 //! - [`service`] (feature `service`): the Zenoh queryables, the compute pool, the daemon's
 //!   configuration and its lifecycle.
 
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod experiment;
 pub mod fsutil;
 pub mod model;
 pub mod planning;

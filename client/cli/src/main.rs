@@ -115,6 +115,23 @@ enum Command {
     },
     /// List the environments with their observation and action specs.
     Envs,
+    /// Reproduce a comparison of the thesis on our environments: writes `report.md`, the
+    /// raw JSON of every cell and SVG plots into `--out`, prints the table. Resumable: a
+    /// rerun with the same `--out` skips the finished cells.
+    Experiment {
+        /// Experiment name (`foresight experiment list` names them), or `all` for every
+        /// experiment and an index page.
+        name: String,
+        /// Seeds per cell (default: the experiment's, 5 at full size).
+        #[arg(long)]
+        seeds: Option<u32>,
+        /// Output directory (default `experiments/NAME`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Test size: fewer settings, seeds and steps (a few CPU-minutes each).
+        #[arg(long)]
+        quick: bool,
+    },
     /// Benchmarks (tables, or JSON lines with --json); figures are ratios against baselines
     /// measured in the same run.
     Bench {
@@ -351,6 +368,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench { which } => bench(which, cli.json).await,
+        Command::Experiment {
+            name,
+            seeds,
+            out,
+            quick,
+        } => experiment(name, *seeds, out.clone(), *quick, cli.json),
         Command::Envs => {
             for info in foresight_envs::registry() {
                 let env = (info.make)(Default::default())
@@ -549,6 +572,97 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 print!("{}", report.table());
             }
         }
+    }
+    Ok(())
+}
+
+/// Draws the experiment's cells as a progress bar.
+struct ExperimentBar(ProgressBar);
+
+impl foresight_server::experiment::Progress for ExperimentBar {
+    fn start(&self, name: &str, total: u64, reused: u64) {
+        self.0.reset();
+        self.0.set_length(total);
+        self.0.set_position(reused);
+        self.0
+            .set_message(format!("{name} ({reused} cells from an earlier run)"));
+    }
+    fn cell_done(&self, _key: &foresight_server::experiment::CellKey, _seconds: f64) {
+        self.0.inc(1);
+    }
+    fn finish(&self, _name: &str) {
+        self.0.finish_and_clear();
+    }
+}
+
+fn experiment(
+    name: &str,
+    seeds: Option<u32>,
+    out: Option<PathBuf>,
+    quick: bool,
+    json_out: bool,
+) -> anyhow::Result<()> {
+    use foresight_server::experiment::{self as exp, Options};
+    if name == "list" {
+        for e in exp::registry() {
+            println!("{:<8} {}", e.name, e.description);
+        }
+        println!("{:<8} every experiment above, and an index page", "all");
+        return Ok(());
+    }
+    let entry = (name != "all")
+        .then(|| {
+            exp::find(name).ok_or_else(|| {
+                let names: Vec<&str> = exp::registry().iter().map(|e| e.name).collect();
+                anyhow::anyhow!(
+                    "no experiment {name:?}; there are {} and all",
+                    names.join(", ")
+                )
+            })
+        })
+        .transpose()?;
+    let opts = Options {
+        seeds,
+        out: out.unwrap_or_else(|| PathBuf::from("experiments").join(name)),
+        quick,
+    };
+    let bar = if json_out {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(0).with_style(
+            ProgressStyle::with_template(
+                "{spinner} {msg} [{bar:30}] {pos}/{len} cells · {elapsed} · eta {eta}",
+            )
+            .expect("template")
+            .progress_chars("=> "),
+        )
+    };
+    let progress = ExperimentBar(bar);
+    let summaries = match entry {
+        Some(e) => vec![(e.run)(&opts, &progress)?],
+        None => exp::run_all(&opts, &progress)?,
+    };
+    for s in &summaries {
+        if json_out {
+            println!(
+                "{}",
+                json!({
+                    "experiment": s.name, "report": s.report_path, "cells_run": s.cells_run,
+                    "cells_reused": s.cells_reused, "headline": s.headline,
+                })
+            );
+        } else {
+            println!("== {} ==\n{}", s.name, s.table);
+            println!(
+                "report: {} ({} cells run, {} from an earlier run)\n",
+                s.report_path.display(),
+                s.cells_run,
+                s.cells_reused
+            );
+        }
+    }
+    if name == "all" && !json_out {
+        println!("index: {}", opts.out.join("report.md").display());
     }
     Ok(())
 }
