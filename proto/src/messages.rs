@@ -609,6 +609,23 @@ pub enum Activation {
     Identity,
 }
 
+/// Where an ensemble's aleatoric uncertainty 𝔄_h is taken (thesis 5.2.4), in variance
+/// form: the members' predicted variance on the PETSUS mean path (eq. 5.15), or the
+/// predicted variance at each sampled particle, averaged over the particles (eq. 5.13 in
+/// variance form). At the particles, 𝔄 grows where particles diverge into a noisy region
+/// that the members' mean predictions do not reach.
+///
+/// Wire: `u32` — `0` mean path, `1` particles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum AleatoricAt {
+    /// `(1/E) Σ_k Σᵏ` at the members' mean-path states.
+    #[default]
+    MeanPath,
+    /// `(1/P) Σ_j Σ^{k(j)}` at the sampled particle states.
+    Particles,
+}
+
 /// How particles travel through the ensemble during planning (thesis 5.2.3).
 ///
 /// Wire: `u32` — `0` TS1, `1` TSinf, `2` expectation.
@@ -640,6 +657,9 @@ pub enum Propagation {
 /// | `learning_rate` | `f32` | 1e-3 |
 /// | `weight_decay` | `f32` | 5e-5 |
 /// | `batch_size` | `u32` | 256 |
+/// | `aleatoric_at` | [`AleatoricAt`] | mean path |
+///
+/// [`EnsembleSpec::table_d1`] is the thesis' ThreeBridges model (Table D.1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EnsembleSpec {
@@ -667,6 +687,30 @@ pub struct EnsembleSpec {
     pub weight_decay: f32,
     /// Minibatch size.
     pub batch_size: u32,
+    /// Where the aleatoric uncertainty is taken (RAZER's 𝔄, eq. 5.13 or 5.15).
+    pub aleatoric_at: AleatoricAt,
+}
+
+impl EnsembleSpec {
+    /// The ensemble of thesis Table D.1 (ThreeBridges): 5 members of 6 × 400 SiLU, TS1,
+    /// log-variance bounds −10 and 4, learning rate 2e-3, weight decay 1e-5, batch 512
+    /// (the table's gradient-norm clip 2 is the fit's default; its 25 epochs are the
+    /// training spec's).
+    pub fn table_d1() -> Self {
+        Self {
+            members: 5,
+            hidden_layers: 6,
+            hidden_width: 400,
+            activation: Activation::Silu,
+            propagation: Propagation::Ts1,
+            min_logvar: -10.0,
+            max_logvar: 4.0,
+            learning_rate: 2e-3,
+            weight_decay: 1e-5,
+            batch_size: 512,
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for EnsembleSpec {
@@ -684,6 +728,7 @@ impl Default for EnsembleSpec {
             learning_rate: 1e-3,
             weight_decay: 5e-5,
             batch_size: 256,
+            aleatoric_at: AleatoricAt::MeanPath,
         }
     }
 }

@@ -66,6 +66,7 @@ fn full_spec() -> AgentSpec {
             learning_rate: 0.001,
             weight_decay: 0.00005,
             batch_size: 256,
+            aleatoric_at: AleatoricAt::Particles,
         }),
         planner: PlannerSpec {
             kind: PlannerKind::Icem,

@@ -107,6 +107,14 @@ class Propagation(WireEnum):
         return self.name.lower()
 
 
+class AleatoricAt(WireEnum):
+    """Where an ensemble's aleatoric uncertainty is taken: on the PETSUS mean path
+    (eq. 5.15) or at the sampled particles (eq. 5.13)."""
+
+    MEAN_PATH = 0
+    PARTICLES = 1
+
+
 class PlannerKind(WireEnum):
     """The trajectory optimizer."""
 
@@ -363,6 +371,7 @@ class EnsembleSpec(Wire):
     learning_rate: float = 1e-3
     weight_decay: float = 5e-5
     batch_size: int = 256
+    aleatoric_at: AleatoricAt = AleatoricAt.MEAN_PATH
     __wire__: ClassVar = (
         ("members", U32),
         ("hidden_layers", U32),
@@ -376,6 +385,7 @@ class EnsembleSpec(Wire):
         ("learning_rate", F32),
         ("weight_decay", F32),
         ("batch_size", U32),
+        ("aleatoric_at", Enum(AleatoricAt)),
     )
 
 
