@@ -55,6 +55,11 @@ pub struct StepUncertainty<'a> {
     /// `Σ_d ½ ln(2πe (Var_k[μᵏ_d] + ε)) + ½ ln(2πe (Var_k[Σᵏ_d] + ε))`, ε =
     /// [`ENTROPY_VAR_FLOOR`].
     pub epistemic_entropy: &'a [f32],
+    /// 𝔄_h at the sampled particles (eq. 5.13 in variance form): `(1/P) Σ_j Σ_d
+    /// Σ^{k(j)}_d(ŝ_j)`, the variance predicted by particle `j`'s member at the particle's
+    /// own state (with expectation propagation the particles are mean paths, so it equals
+    /// `aleatoric_var` when `P` is a multiple of `E`).
+    pub aleatoric_particles: &'a [f32],
     /// Mean-path states after the step, `n_seq × E × obs_dim`.
     pub mean_path: &'a [f32],
     /// Their predicted variances `Σᵏ`, `n_seq × E × target_dim` (the observation
@@ -117,7 +122,13 @@ struct TaskWorkspace {
     unc: Vec<f32>,
     ln_var: Vec<f32>,
     ent: Vec<f32>,
+    /// Per particle row: the predicted variance summed over the observation coordinates.
+    part_var: Vec<f32>,
 }
+
+/// Per-sequence uncertainty values of a step, in this order in `unc`: 𝔄 var (mean path),
+/// 𝔈 var, 𝔄 entropy, 𝔈 entropy, 𝔄 var at the particles.
+const UNC_SLOTS: usize = 5;
 
 /// Whole-horizon buffers of [`Ensemble::rollout`], which reports all sequences per step.
 #[derive(Debug, Clone, Default)]
@@ -265,7 +276,7 @@ impl Ensemble {
         grow(&mut rp.states, (hz + 1) * n * od);
         grow(&mut rp.reward, hz * n);
         if req.uncertainty {
-            grow(&mut rp.unc, hz * 4 * ns);
+            grow(&mut rp.unc, hz * UNC_SLOTS * ns);
             grow(&mut rp.mean, hz * ns * e * od);
             grow(&mut rp.mean_var, hz * ns * e * dim);
         }
@@ -293,7 +304,7 @@ impl Ensemble {
                     rw_w.range(h * n + s0 * p, m * p).copy_from_slice(r);
                 }
                 if let Some(u) = st.uncertainty {
-                    let base = h * 4 * ns + s0;
+                    let base = h * UNC_SLOTS * ns + s0;
                     unc_w.range(base, m).copy_from_slice(u.aleatoric_var);
                     unc_w.range(base + ns, m).copy_from_slice(u.epistemic_var);
                     unc_w
@@ -302,6 +313,9 @@ impl Ensemble {
                     unc_w
                         .range(base + 3 * ns, m)
                         .copy_from_slice(u.epistemic_entropy);
+                    unc_w
+                        .range(base + 4 * ns, m)
+                        .copy_from_slice(u.aleatoric_particles);
                     mean_w
                         .range((h * ns + s0) * e * od, m * e * od)
                         .copy_from_slice(u.mean_path);
@@ -315,7 +329,7 @@ impl Ensemble {
         if res.is_ok() {
             let has_reward = self.predicts_reward();
             for h in 0..hz {
-                let u = rp.unc.get(h * 4 * ns..).unwrap_or(&[]);
+                let u = rp.unc.get(h * UNC_SLOTS * ns..).unwrap_or(&[]);
                 let step = RolloutStep {
                     h,
                     seq0: 0,
@@ -330,6 +344,7 @@ impl Ensemble {
                         epistemic_var: &u[ns..2 * ns],
                         aleatoric_entropy: &u[2 * ns..3 * ns],
                         epistemic_entropy: &u[3 * ns..4 * ns],
+                        aleatoric_particles: &u[4 * ns..5 * ns],
                         mean_path: &rp.mean[h * ns * e * od..(h + 1) * ns * e * od],
                         mean_path_var: &rp.mean_var[h * ns * e * dim..(h + 1) * ns * e * dim],
                     }),
@@ -439,6 +454,7 @@ impl Ensemble {
             }
             if req.uncertainty {
                 mean_path_uncertainty(&sh, ws);
+                particle_uncertainty(&sh, ws);
             }
             let flow = on_step(&report(&sh, h, req.uncertainty, ws));
             std::mem::swap(&mut ws.cur, &mut ws.next);
@@ -487,10 +503,11 @@ impl Ensemble {
         grow(&mut ws.mean_next, ns * e * od);
         grow(&mut ws.mean_var, ns * e * dim);
         grow(&mut ws.mean_reward, ns * e);
-        grow(&mut ws.unc, 4 * ns);
+        grow(&mut ws.unc, UNC_SLOTS * ns);
         if req.uncertainty {
             grow(&mut ws.ln_var, ns * e * dim);
             grow(&mut ws.ent, 2 * ns * od);
+            grow(&mut ws.part_var, n);
         }
         for i in 0..n {
             ws.cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
@@ -532,6 +549,7 @@ impl Ensemble {
             mean_next,
             mean_var,
             mean_reward,
+            part_var,
             rows,
             counts,
             ..
@@ -553,6 +571,7 @@ impl Ensemble {
             mean_next: &mut mean_next[..ns * e * od],
             mean_var: &mut mean_var[..ns * e * dim],
             mean_reward: &mut mean_reward[..ns * e],
+            part_var: req.uncertainty.then(|| &mut part_var[..n]),
         };
         let dec = self.decoder();
         let (ind, cap) = (od + sh.ad, sh.cap);
@@ -598,6 +617,8 @@ impl Ensemble {
                 t.epistemic_var.extend_from_slice(u.epistemic_var);
                 t.aleatoric_entropy.extend_from_slice(u.aleatoric_entropy);
                 t.epistemic_entropy.extend_from_slice(u.epistemic_entropy);
+                t.aleatoric_particles
+                    .extend_from_slice(u.aleatoric_particles);
                 t.mean_path.extend_from_slice(u.mean_path);
             }
         })?;
@@ -786,6 +807,9 @@ struct StepOut<'a> {
     mean_next: &'a mut [f32],
     mean_var: &'a mut [f32],
     mean_reward: &'a mut [f32],
+    /// Particle rows' predicted variance summed over the observation coordinates (when
+    /// the uncertainties are requested).
+    part_var: Option<&'a mut [f32]>,
 }
 
 impl StepOut<'_> {
@@ -800,6 +824,9 @@ impl StepOut<'_> {
                 self.next[idx * od..(idx + 1) * od].copy_from_slice(&row[..od]);
                 if sh.has_reward {
                     self.reward[idx] = row[od];
+                }
+                if let Some(pv) = self.part_var.as_deref_mut() {
+                    pv[idx] = row[dim..dim + od].iter().sum();
                 }
             } else {
                 let m = (idx - n) * e + k;
@@ -886,6 +913,27 @@ fn mean_path_uncertainty(sh: &TaskShape, ws: &mut TaskWorkspace) {
     }
 }
 
+/// 𝔄_h at the sampled particles per sequence, into `ws.unc[4·ns..5·ns]`: the mean over
+/// particles of their predicted variance (summed over observation coordinates). With
+/// expectation propagation particle `j` is the mean path of member `j mod E`.
+fn particle_uncertainty(sh: &TaskShape, ws: &mut TaskWorkspace) {
+    let (ns, p, e, od, dim) = (sh.ns, sh.p, sh.e, sh.od, sh.dim);
+    let out = &mut ws.unc[4 * ns..5 * ns];
+    for (s, o) in out.iter_mut().enumerate() {
+        let acc: f32 = if sh.sample {
+            ws.part_var[s * p..(s + 1) * p].iter().sum()
+        } else {
+            (0..p)
+                .map(|j| {
+                    let m = s * e + j % e;
+                    ws.mean_var[m * dim..m * dim + od].iter().sum::<f32>()
+                })
+                .sum()
+        };
+        *o = acc / p as f32;
+    }
+}
+
 /// The callback's view of step `h` of the task.
 fn report<'a>(
     sh: &TaskShape,
@@ -909,6 +957,7 @@ fn report<'a>(
             epistemic_var: &unc[ns..2 * ns],
             aleatoric_entropy: &unc[2 * ns..3 * ns],
             epistemic_entropy: &unc[3 * ns..4 * ns],
+            aleatoric_particles: &unc[4 * ns..5 * ns],
             mean_path: &ws.mean_next[..ns * e * od],
             mean_path_var: &ws.mean_var[..ns * e * dim],
         }),
@@ -930,6 +979,8 @@ pub struct Trajectories {
     pub aleatoric_entropy: Vec<f32>,
     /// `[horizon, n_seq]` eq. 5.14.
     pub epistemic_entropy: Vec<f32>,
+    /// `[horizon, n_seq]` eq. 5.13 in variance form, at the sampled particles.
+    pub aleatoric_particles: Vec<f32>,
     /// `[horizon, n_seq, E, obs_dim]` mean-path states.
     pub mean_path: Vec<f32>,
 }

@@ -883,3 +883,63 @@ fn packed_weights_follow_weight_changes() {
     assert_ne!(trained.0, changed.0, "training is seen");
     assert_eq!(run(&m.clone()), trained);
 }
+
+/// 𝔄 at the sampled particles (eq. 5.13 in variance form): at step 0 every particle
+/// starts at the start state, so with `P` a multiple of `E` it equals the mean-path value
+/// (eq. 5.15); at a later step it is the mean over particles of the variance each
+/// particle's member predicts at the particle's own state (checked with TS∞, where
+/// particle `j` stays on member `j mod E`), which differs from the mean path's once the
+/// particles have spread; with expectation propagation the particles are the mean paths,
+/// so both agree at every step.
+#[test]
+fn aleatoric_at_the_sampled_particles() {
+    let m = rollout_model();
+    let (e, dim) = (m.members(), m.target_dim());
+    let start = [0.1f32, 0.4, -0.3];
+    let (ns, hz, p) = (2usize, 3usize, 8usize);
+    let actions: Vec<f32> = (0..ns * hz * 2)
+        .map(|i| ((i * 7 % 11) as f32 / 5.5) - 1.0)
+        .collect();
+    let mk = |propagation| RolloutRequest {
+        start_obs: &start,
+        actions: &actions,
+        n_seq: ns,
+        horizon: hz,
+        particles: p,
+        propagation,
+        uncertainty: true,
+        seed: 5,
+    };
+    let close = |a: f32, b: f32| (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-3);
+    let t = m.rollout_collect(&mk(Propagation::TsInf)).unwrap();
+    assert_eq!(t.aleatoric_particles.len(), hz * ns);
+    for s in 0..ns {
+        assert!(
+            close(t.aleatoric_particles[s], t.aleatoric_var[s]),
+            "step 0"
+        );
+    }
+    let mut differs = false;
+    for s in 0..ns {
+        let a1 = &actions[(s * hz + 1) * 2..(s * hz + 2) * 2];
+        let mut want = 0.0f32;
+        for j in 0..p {
+            let st = &t.states[(s * p + j) * 3..(s * p + j + 1) * 3];
+            let pr = m.predict(st, a1).unwrap();
+            let k = j % e;
+            want += pr.var[k * dim..k * dim + 3].iter().sum::<f32>();
+        }
+        want /= p as f32;
+        let got = t.aleatoric_particles[ns + s];
+        assert!(close(got, want), "step 1, sequence {s}: {got} vs {want}");
+        differs |= !close(got, t.aleatoric_var[ns + s]);
+    }
+    assert!(
+        differs,
+        "spread particles see other variances than the mean path"
+    );
+    let t = m.rollout_collect(&mk(Propagation::Expectation)).unwrap();
+    for (a, b) in t.aleatoric_particles.iter().zip(&t.aleatoric_var) {
+        assert!(close(*a, *b), "expectation: {a} vs {b}");
+    }
+}

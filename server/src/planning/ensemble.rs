@@ -1,13 +1,15 @@
 //! The learned ensemble as a rollout model: [`crate::model::Ensemble::rollout`] with TS1,
 //! TSinf or expectation propagation and, optionally, the PETSUS mean path for RAZER's
 //! per-step aleatoric / epistemic uncertainty (thesis eq. 5.15–5.16, summed over
-//! observation coordinates).
+//! observation coordinates). The spec's `aleatoric_at` takes 𝔄 at the sampled particles
+//! instead (eq. 5.13 in variance form), which sees particles diverging where the members'
+//! mean predictions do not go.
 
 use std::ops::ControlFlow;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use foresight_proto::{EnsembleSpec, Propagation};
+use foresight_proto::{AleatoricAt, EnsembleSpec, Propagation};
 
 use super::{PlanError, RolloutModel, RolloutOutput, RolloutRequest};
 use crate::model::{self, Ensemble, RolloutWorkspace, SharedOut};
@@ -20,6 +22,7 @@ pub struct EnsembleModel {
     particles: usize,
     propagation: Propagation,
     uncertainty: bool,
+    aleatoric_at: AleatoricAt,
     pool: Mutex<Vec<RolloutWorkspace>>,
 }
 
@@ -30,6 +33,7 @@ impl std::fmt::Debug for EnsembleModel {
             .field("particles", &self.particles)
             .field("propagation", &self.propagation)
             .field("uncertainty", &self.uncertainty)
+            .field("aleatoric_at", &self.aleatoric_at)
             .finish()
     }
 }
@@ -46,6 +50,7 @@ impl EnsembleModel {
             particles: spec.particles.max(1) as usize,
             propagation: spec.propagation,
             uncertainty: true,
+            aleatoric_at: spec.aleatoric_at,
             pool: Mutex::new(Vec::new()),
         }
     }
@@ -125,6 +130,7 @@ impl RolloutModel for EnsembleModel {
             epistemic,
         } = out;
         let abort_at = req.abort_at;
+        let at_particles = self.aleatoric_at == AleatoricAt::Particles;
         let (states_w, aleatoric_w, epistemic_w) = (
             SharedOut::new(states),
             SharedOut::new(aleatoric),
@@ -151,6 +157,7 @@ impl RolloutModel for EnsembleModel {
                 }
                 for s in 0..m {
                     let (a, e) = match step.uncertainty {
+                        Some(u) if at_particles => (u.aleatoric_particles[s], u.epistemic_var[s]),
                         Some(u) => (u.aleatoric_var[s], u.epistemic_var[s]),
                         None => (0.0, 0.0),
                     };

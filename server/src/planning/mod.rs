@@ -525,6 +525,39 @@ mod tests {
         assert_eq!(next.iterations as usize, p.settings().iterations);
     }
 
+    /// `aleatoric_at` picks the measure the planner sees: with the aleatoric weight 0 the
+    /// same sequence wins, and its reported 𝔄 differs between the mean path and the
+    /// particles.
+    #[test]
+    fn ensemble_aleatoric_at_the_particles_is_a_spec_option() {
+        let mut es = foresight_proto::EnsembleSpec {
+            members: 3,
+            hidden_layers: 1,
+            hidden_width: 16,
+            particles: 6,
+            ..Default::default()
+        };
+        let ens = Arc::new(crate::model::Ensemble::new(&es, 3, 1, 1).unwrap());
+        let p = Planner::new(&spec(PlannerKind::Icem, 50)).unwrap();
+        let obs = [1.0f32, 0.0, 0.0];
+        let inp = PlanInput {
+            observation: &obs,
+            goal: None,
+            deadline: None,
+            seed: 3,
+        };
+        let plan = |es: &foresight_proto::EnsembleSpec| {
+            let m = EnsembleModel::new(ens.clone(), es);
+            p.plan(&m, &inp, &mut EpisodeMemory::default()).unwrap()
+        };
+        let mean_path = plan(&es);
+        es.aleatoric_at = foresight_proto::AleatoricAt::Particles;
+        let particles = plan(&es);
+        assert_eq!(mean_path.action, particles.action);
+        assert!(particles.aleatoric > 0.0 && mean_path.aleatoric > 0.0);
+        assert_ne!(particles.aleatoric, mean_path.aleatoric);
+    }
+
     #[test]
     fn ensemble_model_reports_uncertainty() {
         let es = foresight_proto::EnsembleSpec {
