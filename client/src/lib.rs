@@ -50,7 +50,7 @@
 pub mod episode;
 pub mod runner;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -73,6 +73,7 @@ pub use episode::{Episode, EpisodeOptions, Episodes, IngestStats};
 /// prefix = "foresight"
 /// timeout_ms = 10000     # per query
 /// recovery_ms = 60000    # how long to ride through a daemon restart
+/// zenoh_config = "zenoh-client.json5"   # optional: TLS, user/password, … (JSON5)
 /// ```
 #[derive(Debug, Clone)]
 pub struct ClientConfig {
@@ -87,6 +88,10 @@ pub struct ClientConfig {
     /// How long a query keeps retrying transient failures once a daemon has answered this
     /// client (the patience window for a daemon restart). Zero disables recovery.
     pub recovery: Duration,
+    /// A Zenoh configuration file (JSON5) merged under the settings above: TLS certificates,
+    /// user/password authentication and any other Zenoh option go there, while `connect`,
+    /// `mode`, listening on nothing and multicast scouting off are Foresight's.
+    pub zenoh_config: Option<PathBuf>,
 }
 
 /// The default daemon endpoint.
@@ -100,6 +105,7 @@ impl Default for ClientConfig {
             prefix: foresight_proto::keys::DEFAULT_PREFIX.to_string(),
             timeout: Duration::from_secs(10),
             recovery: Duration::from_secs(60),
+            zenoh_config: None,
         }
     }
 }
@@ -112,6 +118,7 @@ struct ConfigFile {
     prefix: String,
     timeout_ms: u64,
     recovery_ms: u64,
+    zenoh_config: Option<PathBuf>,
 }
 
 impl Default for ConfigFile {
@@ -123,6 +130,7 @@ impl Default for ConfigFile {
             prefix: d.prefix,
             timeout_ms: d.timeout.as_millis() as u64,
             recovery_ms: d.recovery.as_millis() as u64,
+            zenoh_config: None,
         }
     }
 }
@@ -138,16 +146,50 @@ impl ClientConfig {
             prefix: f.prefix,
             timeout: Duration::from_millis(f.timeout_ms),
             recovery: Duration::from_millis(f.recovery_ms),
+            zenoh_config: f.zenoh_config,
         };
         cfg.validate()?;
         Ok(cfg)
     }
 
-    /// Reads a TOML configuration file.
+    /// Reads a TOML configuration file; a relative `zenoh_config` is taken relative to the
+    /// file's directory.
     pub fn load(path: &Path) -> Result<Self, ClientError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| ClientError::Config(format!("cannot read {}: {e}", path.display())))?;
-        Self::from_toml(&text)
+        let mut cfg = Self::from_toml(&text)?;
+        if let (Some(z), Some(dir)) = (&cfg.zenoh_config, path.parent()) {
+            if z.is_relative() {
+                cfg.zenoh_config = Some(dir.join(z));
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// The Zenoh configuration of the client's session: the `zenoh_config` file if any,
+    /// with Foresight's settings over it.
+    pub fn zenoh(&self) -> Result<zenoh::Config, ClientError> {
+        let mut zc = match &self.zenoh_config {
+            Some(p) => zenoh::Config::from_file(p).map_err(|e| {
+                ClientError::Config(format!("zenoh config file {}: {e}", p.display()))
+            })?,
+            None => zenoh::Config::default(),
+        };
+        let set = |zc: &mut zenoh::Config, k: &str, v: String| {
+            zc.insert_json5(k, &v)
+                .map_err(|e| ClientError::Config(format!("zenoh config {k} = {v}: {e}")))
+        };
+        set(&mut zc, "mode", format!("{:?}", self.mode))?;
+        set(&mut zc, "connect/endpoints", format!("{:?}", self.connect))?;
+        set(&mut zc, "listen/endpoints", "[]".to_string())?;
+        set(&mut zc, "scouting/multicast/enabled", "false".to_string())?;
+        // Reconnect within a fraction of a second once a restarted daemon listens again.
+        set(
+            &mut zc,
+            "connect/retry",
+            "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 }".to_string(),
+        )?;
+        Ok(zc)
     }
 
     /// Checks the mode, the prefix and the timeout.
@@ -176,7 +218,10 @@ impl ClientConfig {
 pub enum ClientError {
     /// Nothing answered within the timeout (or, once recovering, within the patience
     /// window).
-    #[error("no daemon answered on {key} at {endpoints} within {timeout:?}")]
+    #[error(
+        "no daemon answered on {key} at {endpoints} within {timeout:?} (none is reachable, \
+         or access control on the router does not allow this key to this identity)"
+    )]
     NoReply {
         /// The queried key.
         key: String,
@@ -287,21 +332,7 @@ impl Client {
     pub async fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
         cfg.validate()?;
         let keys = Keys::new(&cfg.prefix).map_err(|e| ClientError::Config(e.message))?;
-        let mut zc = zenoh::Config::default();
-        let set = |zc: &mut zenoh::Config, k: &str, v: String| {
-            zc.insert_json5(k, &v)
-                .map_err(|e| ClientError::Config(format!("zenoh config {k} = {v}: {e}")))
-        };
-        set(&mut zc, "mode", format!("{:?}", cfg.mode))?;
-        set(&mut zc, "connect/endpoints", format!("{:?}", cfg.connect))?;
-        set(&mut zc, "listen/endpoints", "[]".to_string())?;
-        set(&mut zc, "scouting/multicast/enabled", "false".to_string())?;
-        // Reconnect within a fraction of a second once a restarted daemon listens again.
-        set(
-            &mut zc,
-            "connect/retry",
-            "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 }".to_string(),
-        )?;
+        let zc = cfg.zenoh()?;
         let session = zenoh::open(zc)
             .await
             .map_err(|e| ClientError::Zenoh(format!("cannot open session: {e}")))?;
@@ -376,19 +407,59 @@ impl Client {
         }
     }
 
-    /// Names of the agents the daemon hosts.
+    /// Names of the agents hosted by every daemon that answers (sorted, each once), with
+    /// the retries of [`request`](Self::request).
     pub async fn list_agents(&self) -> Result<Vec<String>, ClientError> {
-        let list: AgentList = self.request(&self.keys.admin_agents(), Vec::new()).await?;
-        Ok(list.agents)
+        let key = self.keys.admin_agents();
+        let started = Instant::now();
+        let patience = self.patience();
+        let mut delay = BACKOFF_START;
+        loop {
+            match self.query_all_raw(&key, Vec::new()).await {
+                Ok(replies) => {
+                    self.mark_answered();
+                    let mut names = Vec::new();
+                    for bytes in replies {
+                        let list: AgentList =
+                            decode(&bytes).map_err(|e| ClientError::Decode(e.to_string()))?;
+                        names.extend(list.agents);
+                    }
+                    names.sort();
+                    names.dedup();
+                    return Ok(names);
+                }
+                Err(e) => {
+                    if !e.is_transient() || started.elapsed() + delay >= patience {
+                        return Err(self.give_up(e, &key, started));
+                    }
+                }
+            }
+            tokio::time::sleep(delay).await;
+            delay = (delay * 2).min(BACKOFF_MAX);
+        }
     }
 
     /// Creates an agent; returns its effective spec (dimensions, bounds and defaults filled
     /// in). If a retry after a lost reply finds the agent already created, its spec is
     /// returned.
     pub async fn create_agent(&self, spec: &AgentSpec) -> Result<AgentSpec, ClientError> {
-        let key = self.keys.admin_agents();
+        self.create_agent_at(&self.keys.admin_agents(), spec).await
+    }
+
+    /// [`create_agent`](Self::create_agent) on one daemon among several: the one started
+    /// with `instance` (`<prefix>/admin/daemons/<instance>/agents`).
+    pub async fn create_agent_on(
+        &self,
+        instance: &str,
+        spec: &AgentSpec,
+    ) -> Result<AgentSpec, ClientError> {
+        self.create_agent_at(&self.keys.admin_daemon_agents(instance), spec)
+            .await
+    }
+
+    async fn create_agent_at(&self, key: &str, spec: &AgentSpec) -> Result<AgentSpec, ClientError> {
         match self
-            .call_counted(&key, encode(spec), self.patience(), true)
+            .call_counted(key, encode(spec), self.patience(), true)
             .await
         {
             (Err(e), attempts) if attempts > 1 && e.code() == Some(ErrorCode::AgentExists) => {
@@ -424,34 +495,103 @@ impl Client {
         }
     }
 
-    /// Sends raw bytes to a key and returns the first reply: `Ok(bytes)` for a reply,
+    /// Sends raw bytes to a key and returns its answer: `Ok(bytes)` for a reply,
     /// `Err(Rejected)` for an error reply. One attempt, no retry.
+    ///
+    /// Several daemons may answer one key (each serves every key under the prefix, and
+    /// only the one hosting the agent answers with data): the first reply wins at once; an
+    /// error reply is kept until every daemon has answered or the timeout passed, and an
+    /// `unknown_agent` loses to any other error (it only means that daemon does not host
+    /// the agent).
     pub async fn query_raw(&self, key: &str, payload: Vec<u8>) -> Result<Vec<u8>, ClientError> {
+        let mut first = None;
+        self.gather(key, payload, |bytes| {
+            first = Some(bytes);
+            false
+        })
+        .await?;
+        Ok(first.expect("gather returns Ok only after a reply"))
+    }
+
+    /// Sends raw bytes to a key and returns the replies of every daemon that answered with
+    /// data within the timeout (the error of [`query_raw`](Self::query_raw) if none did).
+    pub async fn query_all_raw(
+        &self,
+        key: &str,
+        payload: Vec<u8>,
+    ) -> Result<Vec<Vec<u8>>, ClientError> {
+        let mut all = Vec::new();
+        self.gather(key, payload, |bytes| {
+            all.push(bytes);
+            true
+        })
+        .await?;
+        Ok(all)
+    }
+
+    /// One query; `on_reply` gets each data reply and says whether to keep listening.
+    /// `Ok` once at least one data reply came, else the best error seen.
+    async fn gather(
+        &self,
+        key: &str,
+        payload: Vec<u8>,
+        mut on_reply: impl FnMut(Vec<u8>) -> bool,
+    ) -> Result<(), ClientError> {
         if payload.len() > MAX_PAYLOAD_BYTES {
             return Err(ClientError::Config(format!(
                 "payload of {} bytes exceeds the {MAX_PAYLOAD_BYTES}-byte limit",
                 payload.len()
             )));
         }
-        let mut get = self.session.get(key).timeout(self.timeout);
+        // Replies as they come: consolidation would hold them until every daemon answered.
+        let mut get = self
+            .session
+            .get(key)
+            .timeout(self.timeout)
+            .consolidation(zenoh::query::ConsolidationMode::None);
         if !payload.is_empty() {
             get = get.payload(payload);
         }
         let replies = get
             .await
             .map_err(|e| ClientError::Zenoh(format!("get {key}: {e}")))?;
-        match replies.recv_async().await {
-            Ok(reply) => match reply.result() {
-                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+        let mut data = false;
+        let mut error: Option<ClientError> = None;
+        while let Ok(reply) = replies.recv_async().await {
+            match reply.result() {
+                Ok(sample) => {
+                    data = true;
+                    if !on_reply(sample.payload().to_bytes().into_owned()) {
+                        return Ok(());
+                    }
+                }
                 Err(err) => {
                     let bytes = err.payload().to_bytes();
-                    let e: ErrorReply = decode(&bytes).map_err(|e| {
-                        ClientError::Decode(format!("error reply from {key}: {}", e.message))
-                    })?;
-                    Err(ClientError::rejected(e))
+                    let e = match decode::<ErrorReply>(&bytes) {
+                        Ok(e) => ClientError::rejected(e),
+                        // Zenoh's own "Timeout" error: no daemon answered in time.
+                        Err(_) if bytes.as_ref() == b"Timeout" => continue,
+                        Err(e) => {
+                            ClientError::Decode(format!("error reply from {key}: {}", e.message))
+                        }
+                    };
+                    let better = match &error {
+                        None => true,
+                        Some(old) => {
+                            old.code() == Some(ErrorCode::UnknownAgent)
+                                && e.code() != Some(ErrorCode::UnknownAgent)
+                        }
+                    };
+                    if better {
+                        error = Some(e);
+                    }
                 }
-            },
-            Err(_) => Err(ClientError::NoReply {
+            }
+        }
+        match (data, error) {
+            (true, _) => Ok(()),
+            (false, Some(e)) => Err(e),
+            (false, None) => Err(ClientError::NoReply {
                 key: key.to_string(),
                 endpoints: self.endpoints.clone(),
                 timeout: self.timeout,

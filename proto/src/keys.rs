@@ -112,6 +112,11 @@ impl Keys {
     pub fn admin_agents(&self) -> String {
         format!("{}/admin/agents", self.prefix)
     }
+    /// `<p>/admin/daemons/<instance>/agents`: creation and listing on one daemon among
+    /// several (the daemon's `instance` name).
+    pub fn admin_daemon_agents(&self, instance: &str) -> String {
+        format!("{}/admin/daemons/{instance}/agents", self.prefix)
+    }
     /// `<p>/admin/delete`.
     pub fn admin_delete(&self) -> String {
         format!("{}/admin/delete", self.prefix)
@@ -141,6 +146,10 @@ mod tests {
         assert_eq!(k.act("arm-1"), "lab/robots/agents/arm-1/act");
         assert_eq!(k.admin_agents(), "lab/robots/admin/agents");
         assert_eq!(k.admin_delete(), "lab/robots/admin/delete");
+        assert_eq!(
+            k.admin_daemon_agents("east"),
+            "lab/robots/admin/daemons/east/agents"
+        );
         assert_eq!(k.everything(), "lab/robots/**");
         assert_eq!(k.any_agent("status"), "lab/robots/agents/*/status");
         assert_eq!(

@@ -30,6 +30,13 @@ struct Cli {
     /// One JSON object per result line instead of human output.
     #[arg(long, global = true)]
     json: bool,
+    /// Zenoh mode of the client session: `peer`, or `client` (through a router).
+    #[arg(long, global = true, default_value = "peer")]
+    mode: String,
+    /// Zenoh configuration file (JSON5: TLS certificates, user/password, …) merged under
+    /// the options above.
+    #[arg(long, global = true, env = "FORESIGHT_ZENOH_CONFIG")]
+    zenoh_config: Option<PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -103,6 +110,9 @@ enum Command {
     Create {
         /// Spec file.
         spec: PathBuf,
+        /// The daemon to create it on, where several serve the prefix (its `instance`).
+        #[arg(long)]
+        daemon: Option<String>,
     },
     /// Delete an agent; its data directory is kept aside in the daemon's
     /// `agents/.deleted/` unless --remove-data.
@@ -115,6 +125,14 @@ enum Command {
     },
     /// List the environments with their observation and action specs.
     Envs,
+    /// Run a Zenoh router (no agents) from a Zenoh configuration file (`--zenoh-config`;
+    /// e.g. `deploy/secure/router.json5`) until SIGINT/SIGTERM, for machines without
+    /// `zenohd`. `--listen` replaces the file's listen endpoints.
+    Router {
+        /// Endpoint to listen on (repeatable).
+        #[arg(long)]
+        listen: Vec<String>,
+    },
     /// Benchmarks (tables, or JSON lines with --json); figures are ratios against baselines
     /// measured in the same run.
     Bench {
@@ -177,8 +195,40 @@ fn client_config(cli: &Cli) -> ClientConfig {
         },
         prefix: cli.prefix.clone(),
         timeout: Duration::from_millis(cli.timeout_ms),
+        mode: cli.mode.clone(),
+        zenoh_config: cli.zenoh_config.clone(),
         ..ClientConfig::default()
     }
+}
+
+/// `foresight router`: a Zenoh session in router mode, configured from the file.
+async fn router(cli: &Cli, listen: &[String]) -> anyhow::Result<()> {
+    let mut zc = match &cli.zenoh_config {
+        Some(p) => zenoh::Config::from_file(p)
+            .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", p.display()))?,
+        None => zenoh::Config::default(),
+    };
+    let set = |zc: &mut zenoh::Config, k: &str, v: String| {
+        zc.insert_json5(k, &v)
+            .map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
+    };
+    set(&mut zc, "mode", "\"router\"".to_string())?;
+    if !listen.is_empty() {
+        set(&mut zc, "listen/endpoints", serde_json::to_string(listen)?)?;
+    }
+    let session = zenoh::open(zc)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot start the router: {e}"))?;
+    eprintln!("router {} running", session.zid());
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the router: {e}"))
 }
 
 /// Restores the default `SIGPIPE` action, so that `foresight … | head` ends quietly when the
@@ -306,7 +356,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             client.close().await?;
             Ok(())
         }
-        Command::Create { spec } => {
+        Command::Create { spec, daemon } => {
             let text = std::fs::read_to_string(spec)
                 .with_context(|| format!("reading {}", spec.display()))?;
             let spec: AgentSpec = if spec.extension().is_some_and(|e| e == "json") {
@@ -315,7 +365,10 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 toml::from_str(&text)?
             };
             let client = Client::connect(&client_config(&cli)).await?;
-            let created = client.create_agent(&spec).await?;
+            let created = match daemon {
+                Some(d) => client.create_agent_on(d, &spec).await?,
+                None => client.create_agent(&spec).await?,
+            };
             if cli.json {
                 println!("{}", serde_json::to_string(&created)?);
             } else {
@@ -351,6 +404,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench { which } => bench(which, cli.json).await,
+        Command::Router { listen } => router(&cli, listen).await,
         Command::Envs => {
             for info in foresight_envs::registry() {
                 let env = (info.make)(Default::default())

@@ -8,7 +8,8 @@ Commands::
     status  [--agent NAME]     print agent status (all agents without --agent)
 
 Options of every command (after the command): ``--connect EP`` (repeatable), ``--mode``,
-``--prefix``, ``--timeout`` (seconds), ``--json`` (one JSON object per result line).
+``--prefix``, ``--timeout`` (seconds), ``--zenoh-config FILE`` (TLS, user/password, ...),
+``--json`` (one JSON object per result line).
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ def _parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--connect", action="append", default=None, help="daemon endpoint (repeatable)")
     common.add_argument("--mode", default="peer", choices=["peer", "client"], help="Zenoh mode")
+    common.add_argument(
+        "--zenoh-config", default=None, help="Zenoh configuration file (JSON5: TLS, user/password, ...)"
+    )
     common.add_argument("--prefix", default="foresight", help="key prefix the daemon serves under")
     common.add_argument("--timeout", type=float, default=10.0, help="reply timeout in seconds")
     common.add_argument("--json", action="store_true", help="one JSON object per result line")
@@ -70,7 +74,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = _parser().parse_args(argv)
     endpoints = args.connect or [DEFAULT_ENDPOINT]
     try:
-        with Client.connect(endpoints, mode=args.mode, prefix=args.prefix, timeout=args.timeout) as client:
+        with Client.connect(
+            endpoints, mode=args.mode, prefix=args.prefix, timeout=args.timeout, zenoh_config=args.zenoh_config
+        ) as client:
             return _run(client, args)
     except ForesightError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -132,9 +132,13 @@ class Client:
         prefix: str = "foresight",
         timeout: float = 10.0,
         recovery: float = 60.0,
+        zenoh_config: Optional[str] = None,
     ) -> "Client":
         """Opens a Zenoh session to ``endpoints`` (``peer`` or ``client`` mode, multicast
-        scouting off, listening on nothing, quick reconnection)."""
+        scouting off, listening on nothing, quick reconnection).
+
+        ``zenoh_config`` is a Zenoh configuration file (JSON5) merged under these settings:
+        TLS certificates, user/password authentication and any other Zenoh option go there."""
         if isinstance(endpoints, str):
             endpoints = [endpoints]
         if mode not in ("peer", "client"):
@@ -142,7 +146,13 @@ class Client:
         if not endpoints:
             raise ConfigError("no endpoint to connect to")
         _keys(prefix)
-        conf = zenoh.Config()
+        if zenoh_config is not None:
+            try:
+                conf = zenoh.Config.from_file(str(zenoh_config))
+            except (zenoh.ZError, OSError) as e:
+                raise ConfigError(f"zenoh config file {zenoh_config}: {e}") from None
+        else:
+            conf = zenoh.Config()
         try:
             conf.insert_json5("mode", f'"{mode}"')
             conf.insert_json5("connect/endpoints", _json_list(endpoints))
@@ -187,21 +197,55 @@ class Client:
 
     def query_raw(self, key: str, payload: bytes = b"", timeout: Optional[float] = None) -> bytes:
         """One query, no retry: the reply's bytes, or :class:`DaemonError` for an error
-        reply, or :class:`NoReplyError`."""
+        reply, or :class:`NoReplyError`.
+
+        Several daemons may answer one key; only the one hosting the agent answers with
+        data. The first data reply wins; an error is raised only once every daemon has
+        answered (or the timeout passed), and ``unknown_agent`` loses to any other error."""
+        return self._gather(key, payload, timeout, first=True)[0]
+
+    def query_all_raw(self, key: str, payload: bytes = b"", timeout: Optional[float] = None) -> list[bytes]:
+        """The data replies of every daemon that answered within the timeout (the error of
+        :meth:`query_raw` if none did)."""
+        return self._gather(key, payload, timeout, first=False)
+
+    def _gather(self, key: str, payload: bytes, timeout: Optional[float], first: bool) -> list[bytes]:
         t = self.timeout if timeout is None else timeout
-        replies = self.session.get(key, payload=payload if payload else None, timeout=t)
+        replies = self.session.get(
+            key,
+            payload=payload if payload else None,
+            timeout=t,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        data: list[bytes] = []
+        error: Optional[ForesightError] = None
         for reply in replies:
             ok = reply.ok
             if ok is not None:
-                return bytes(ok.payload.to_bytes())
+                data.append(bytes(ok.payload.to_bytes()))
+                if first:
+                    return data
+                continue
             err = reply.err
             assert err is not None
             raw = bytes(err.payload.to_bytes())
+            e: ForesightError
             try:
-                e = codec.decode(ErrorReply, raw)
+                er = codec.decode(ErrorReply, raw)
+                e = DaemonError(er.code, er.message, key)
             except CodecError as ce:
-                raise DecodeError(f"error reply from {key} does not decode: {ce}") from None
-            raise DaemonError(e.code, e.message, key)
+                if raw == b"Timeout":
+                    continue
+                e = DecodeError(f"error reply from {key} does not decode: {ce}")
+            unknown = int(ErrorCode.UNKNOWN_AGENT)
+            if error is None or (
+                isinstance(error, DaemonError) and error.code == unknown and getattr(e, "code", None) != unknown
+            ):
+                error = e
+        if data:
+            return data
+        if error is not None:
+            raise error
         raise NoReplyError(key, ",".join(self.endpoints), t)
 
     def query(self, key: str, payload: bytes, reply_type: type[M]) -> M:
@@ -257,18 +301,24 @@ class Client:
                 time.sleep(0.05)
 
     def list_agents(self) -> list[str]:
-        """Names of the hosted agents."""
-        return list(self.request(self.admin_key, b"", AgentList).agents)
+        """Names of the agents of every daemon that answers (sorted, each once)."""
+        self.request(self.admin_key, b"", AgentList)
+        names: set[str] = set()
+        for raw in self.query_all_raw(self.admin_key):
+            names.update(codec.decode(AgentList, raw).agents)
+        return sorted(names)
 
-    def create_agent(self, spec: AgentSpec | dict[str, Any]) -> AgentSpec:
+    def create_agent(self, spec: AgentSpec | dict[str, Any], daemon: Optional[str] = None) -> AgentSpec:
         """Creates an agent from an :class:`AgentSpec` (or its dict form, as in a JSON
         spec file); returns the effective spec with defaults filled in. If a retry after a
-        lost reply finds the agent already created, its spec is returned."""
+        lost reply finds the agent already created, its spec is returned. ``daemon``: the
+        ``instance`` of the daemon to create it on, where several serve the prefix."""
         if isinstance(spec, dict):
             spec = codec.from_json(AgentSpec, spec)
+        key = self.admin_key if daemon is None else f"{self.prefix}/admin/daemons/{daemon}/agents"
         attempts = [0]
         try:
-            return self.request(self.admin_key, codec.encode(spec), AgentSpec, attempts)
+            return self.request(key, codec.encode(spec), AgentSpec, attempts)
         except DaemonError as e:
             if e.code == ErrorCode.AGENT_EXISTS and attempts[0] > 1:
                 return self.agent(spec.name).spec()

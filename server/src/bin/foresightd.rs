@@ -21,6 +21,10 @@ struct Args {
     /// Endpoint to connect to (repeatable; replaces the config's list).
     #[arg(long)]
     connect: Vec<String>,
+    /// Zenoh configuration file (JSON5: TLS, authentication, access control…) merged under
+    /// Foresight's own settings; replaces the config's `zenoh_config`.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
     /// Zenoh mode: peer, router or client.
     #[arg(long)]
     mode: Option<Mode>,
@@ -30,6 +34,10 @@ struct Args {
     /// Key-expression prefix.
     #[arg(long)]
     prefix: Option<String>,
+    /// This daemon's name among several behind one router (agents are then created
+    /// through `<prefix>/admin/daemons/<instance>/agents`).
+    #[arg(long)]
+    instance: Option<String>,
     /// Log filter, e.g. `info` or `foresight_server=debug`.
     #[arg(long)]
     log_level: Option<String>,
@@ -68,6 +76,9 @@ fn main() -> anyhow::Result<()> {
     if !args.connect.is_empty() {
         cfg.connect = args.connect.clone();
     }
+    if let Some(z) = &args.zenoh_config {
+        cfg.zenoh_config = Some(z.clone());
+    }
     if let Some(m) = args.mode {
         cfg.mode = m;
     }
@@ -76,6 +87,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(p) = &args.prefix {
         cfg.prefix = p.clone();
+    }
+    if let Some(i) = &args.instance {
+        cfg.instance = Some(i.clone());
     }
     if let Some(l) = &args.log_level {
         cfg.log_level = l.clone();

@@ -88,6 +88,11 @@ pub struct DaemonConfig {
     pub multicast_scouting: bool,
     /// Key-expression prefix.
     pub prefix: String,
+    /// This daemon's name among several behind one router (an agent name's syntax). With
+    /// it, agents are created through `<prefix>/admin/daemons/<instance>/agents` only; a
+    /// creation on the shared `<prefix>/admin/agents`, which every daemon receives, is
+    /// refused with a pointer to that key, so one request never creates an agent on each.
+    pub instance: Option<String>,
     /// Data directory (one sub-directory per agent).
     pub data_dir: PathBuf,
     /// Planning threads (0 = all cores but `training_cores`, see
@@ -123,6 +128,11 @@ pub struct DaemonConfig {
     /// What agents may cost (`[limits]`; see [`Limits`]): checked at creation, config patch
     /// and when a persisted spec is loaded.
     pub limits: Limits,
+    /// A Zenoh configuration file (JSON5) merged under the settings above: everything Zenoh
+    /// offers (TLS, mutual TLS, user/password authentication, `access_control`, interfaces)
+    /// is set there, while `mode`, `listen`, `connect` and `multicast_scouting` of this file
+    /// win. A relative path is relative to the directory of the daemon's config file.
+    pub zenoh_config: Option<PathBuf>,
     /// Agents to host (an agent's persisted spec in the data directory wins over this).
     pub agents: Vec<AgentSpec>,
 }
@@ -135,6 +145,7 @@ impl Default for DaemonConfig {
             connect: Vec::new(),
             multicast_scouting: false,
             prefix: foresight_proto::keys::DEFAULT_PREFIX.to_string(),
+            instance: None,
             data_dir: PathBuf::from("foresight-data"),
             compute_threads: 0,
             training_cores: 1,
@@ -146,6 +157,7 @@ impl Default for DaemonConfig {
             log_json: false,
             store: StoreConfig::default(),
             limits: Limits::default(),
+            zenoh_config: None,
             agents: Vec::new(),
         }
     }
@@ -157,13 +169,18 @@ impl DaemonConfig {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
-        let cfg = if ext == "json5" || ext == "json" {
+        let mut cfg: Self = if ext == "json5" || ext == "json" {
             json5::from_str(&text)
                 .map_err(|e| anyhow::anyhow!("config {} (JSON5): {e}", path.display()))?
         } else {
             toml::from_str(&text)
                 .map_err(|e| anyhow::anyhow!("config {} (TOML): {e}", path.display()))?
         };
+        if let (Some(z), Some(dir)) = (&cfg.zenoh_config, path.parent()) {
+            if z.is_relative() {
+                cfg.zenoh_config = Some(dir.join(z));
+            }
+        }
         Ok(cfg)
     }
 
@@ -179,9 +196,14 @@ impl DaemonConfig {
         cores.saturating_sub(self.training_cores).max(1)
     }
 
-    /// The Zenoh configuration: explicit endpoints, multicast scouting as configured.
-    pub fn zenoh_config(&self) -> anyhow::Result<zenoh::Config> {
-        let mut c = zenoh::Config::default();
+    /// The Zenoh configuration: the `zenoh_config` file if any, then explicit endpoints and
+    /// multicast scouting as configured here.
+    pub fn zenoh(&self) -> anyhow::Result<zenoh::Config> {
+        let mut c = match &self.zenoh_config {
+            Some(p) => zenoh::Config::from_file(p)
+                .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", p.display()))?,
+            None => zenoh::Config::default(),
+        };
         let set = |c: &mut zenoh::Config, k: &str, v: String| {
             c.insert_json5(k, &v)
                 .map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
@@ -259,11 +281,54 @@ mod tests {
         );
         assert_eq!(DaemonConfig::default().store.fsync, FsyncMode::Group);
         assert!(!ca.multicast_scouting);
-        ca.zenoh_config().unwrap();
+        ca.zenoh().unwrap();
         let bad = dir.path().join("c.toml");
         std::fs::write(&bad, "listen = 3").unwrap();
         assert!(DaemonConfig::load(&bad).is_err());
         std::fs::write(&bad, "[store]\nfsync = \"sometimes\"").unwrap();
         assert!(DaemonConfig::load(&bad).is_err());
+    }
+
+    #[test]
+    fn a_zenoh_file_is_merged_under_foresights_settings() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join("z.json5"),
+            r#"{ mode: "router", listen: { endpoints: ["tcp/0.0.0.0:1"] },
+                 transport: { link: { tls: { root_ca_certificate: "ca.pem" } } } }"#,
+        )
+        .unwrap();
+        let cfg_path = dir.path().join("d.toml");
+        std::fs::write(
+            &cfg_path,
+            "zenoh_config = \"z.json5\"\nconnect = [\"tls/h:2\"]",
+        )
+        .unwrap();
+        let cfg = DaemonConfig::load(&cfg_path).unwrap();
+        // Relative to the daemon's config file.
+        assert_eq!(cfg.zenoh_config, Some(dir.path().join("z.json5")));
+        let z = cfg.zenoh().unwrap();
+        // Zenoh's own options come from the file ...
+        assert_eq!(
+            z.get_json("transport/link/tls/root_ca_certificate")
+                .unwrap(),
+            "\"ca.pem\""
+        );
+        // ... mode, endpoints and scouting from Foresight's config.
+        assert_eq!(z.get_json("mode").unwrap(), "\"peer\"");
+        assert_eq!(
+            z.get_json("listen/endpoints").unwrap(),
+            format!("[\"{DEFAULT_LISTEN}\"]")
+        );
+        assert_eq!(z.get_json("connect/endpoints").unwrap(), "[\"tls/h:2\"]");
+        let missing = DaemonConfig {
+            zenoh_config: Some(dir.path().join("absent.json5")),
+            ..DaemonConfig::default()
+        };
+        assert!(missing
+            .zenoh()
+            .unwrap_err()
+            .to_string()
+            .contains("absent.json5"));
     }
 }

@@ -53,6 +53,8 @@ pub struct Daemon {
 
 struct Inner {
     keys: Keys,
+    /// This daemon's name among several (`DaemonConfig::instance`).
+    instance: Option<String>,
     agents: RwLock<BTreeMap<String, Arc<Agent>>>,
     data_dir: PathBuf,
     compute: rayon::ThreadPool,
@@ -358,8 +360,24 @@ impl Inner {
                 ErrorCode::Unavailable,
                 "the daemon is shutting down",
             ))
-        } else if key == self.keys.admin_agents() {
+        } else if self
+            .instance
+            .as_ref()
+            .is_some_and(|i| key == self.keys.admin_daemon_agents(i))
+        {
             self.handle_admin(&payload)
+        } else if key == self.keys.admin_agents() {
+            match &self.instance {
+                Some(i) if !payload.is_empty() => Err(ProtoError::new(
+                    ErrorCode::InvalidSpec,
+                    format!(
+                        "several daemons serve {key}, so agents are created on one of them: \
+                         this is daemon {i:?}, create through {}",
+                        self.keys.admin_daemon_agents(i)
+                    ),
+                )),
+                _ => self.handle_admin(&payload),
+            }
         } else if key == self.keys.admin_delete() {
             self.handle_delete(&payload)
         } else {
@@ -421,6 +439,9 @@ impl Daemon {
     /// then those of the config not persisted yet) and declares the queryables.
     pub async fn start(cfg: DaemonConfig) -> anyhow::Result<Self> {
         let keys = Keys::new(&cfg.prefix)?;
+        if let Some(i) = &cfg.instance {
+            check_agent_name(i).map_err(|e| anyhow::anyhow!("instance {i:?}: {}", e.message))?;
+        }
         let threads = cfg.planning_threads();
         let compute = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
@@ -431,11 +452,12 @@ impl Daemon {
             .thread_name(|i| format!("foresight-io-{i}"))
             .build()?;
         std::fs::create_dir_all(cfg.data_dir.join("agents"))?;
-        let session = zenoh::open(cfg.zenoh_config()?)
+        let session = zenoh::open(cfg.zenoh()?)
             .await
             .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))?;
         let inner = Arc::new(Inner {
             keys: keys.clone(),
+            instance: cfg.instance.clone(),
             agents: RwLock::new(BTreeMap::new()),
             data_dir: cfg.data_dir.clone(),
             compute,

@@ -5,7 +5,8 @@
 //! [`foresight_cli`]), a [`free_port`], a daemon child process ([`Daemon`]: start,
 //! restart on the same port and data, SIGTERM, SIGKILL), a [`Client`](foresight_client::Client)
 //! connected to it, a raw Zenoh [`Peer`] with its [`Events`], and deterministic
-//! [`transition`]s.
+//! [`transition`]s, and a secure network from `deploy/secure` ([`SecureFiles`], child
+//! processes killed on drop: [`Proc`]).
 //!
 //! The binaries are not built by the tests that use them: build them first
 //! (`cargo build --release --bins`, as `tests/run.sh` does) or name them with the
@@ -17,12 +18,18 @@
 mod bins;
 mod daemon;
 mod fixtures;
+mod netns;
 mod peer;
+mod relay;
+mod secure;
 
 pub use bins::{binary, foresight_cli, foresightd};
 pub use daemon::Daemon;
 pub use fixtures::{batch, pendulum_config, temp_dir, transition};
+pub use netns::{Host, Topology};
 pub use peer::{Events, Peer};
+pub use relay::{enter_netns, Relay};
+pub use secure::{Proc, SecureFiles};
 
 /// A free TCP port on 127.0.0.1 (free when asked: a test binds it soon after).
 pub fn free_port() -> u16 {
