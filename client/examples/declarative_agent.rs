@@ -73,6 +73,7 @@ async fn main() -> Result<(), ClientError> {
             ..TrainingSpec::default()
         },
         seed: 1,
+        policy: None,
     };
     match client.create_agent(&spec).await {
         Ok(created) => println!(

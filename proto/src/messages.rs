@@ -23,11 +23,20 @@ fn proto_version() -> u16 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum ActMode {
-    /// Run the model-predictive planner.
+    /// Run the model-predictive planner (warm-started by the agent's policy when its
+    /// [`PolicySpec::variant`] uses warm starts). A request whose `deadline_us` the planner
+    /// cannot meet (or that the daemon would refuse as `unavailable` because its compute pool
+    /// is full) is answered by the policy, if the agent has one, with
+    /// [`Controller::PolicyReflex`].
     Plan,
-    /// Query the extracted neural-network policy (falls back to planning if none exists).
+    /// Answer from the agent's current policy alone (no planning, microseconds). An agent
+    /// without a `policy` section answers with the error `no_policy`.
     Policy,
-    /// Let the daemon choose (planner unless a policy is configured to serve).
+    /// Follow the agent's schedule: without a policy, plan; with one (APEX, thesis
+    /// Alg. 3), `planner_episodes` planner episodes, then one episode acted by the policy
+    /// whose states the trainer relabels with the planner's actions (DAgger variants), and
+    /// so on. The reply's `controller` says which acted. The first policy episode comes
+    /// once a trained policy is served.
     #[default]
     Auto,
 }
@@ -92,14 +101,17 @@ impl ActRequest {
 
 /// Which controller produced an action.
 ///
-/// Wire: `u32` — `0` planner, `1` policy.
+/// Wire: `u32` — `0` planner, `1` policy, `2` policy reflex.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Controller {
     /// The model-predictive planner.
     Planner,
-    /// The extracted neural-network policy.
+    /// The extracted neural-network policy (asked for by `mode`, or the schedule of `auto`).
     Policy,
+    /// The policy, answering a planning request that could not be planned in time (its
+    /// deadline would pass, or the compute pool was full).
+    PolicyReflex,
 }
 
 /// Answer to an [`ActRequest`].
@@ -117,6 +129,10 @@ pub enum Controller {
 /// | `predicted_cost` | `f32` | cost of the chosen plan under the model |
 /// | `aleatoric` | `f32` | Σ_h √𝔄_h of the chosen plan (0 without a probabilistic model) |
 /// | `epistemic` | `f32` | Σ_h √𝔈_h of the chosen plan (0 without an ensemble) |
+/// | `policy_version` | `u64` | version of the agent's policy snapshot served now (0 = untrained or no policy); the one that acted when `controller` is a policy |
+///
+/// A policy answer has `iterations = 0`, `predicted_cost = aleatoric = epistemic = 0` and
+/// `planning_us` the policy's inference time.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActReply {
     /// Protocol version.
@@ -141,6 +157,8 @@ pub struct ActReply {
     pub aleatoric: f32,
     /// Epistemic uncertainty of the chosen plan.
     pub epistemic: f32,
+    /// Version of the agent's policy (0 = untrained or none).
+    pub policy_version: u64,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -250,6 +268,9 @@ pub struct IngestAck {
 /// | `mean_iterations` | `f32` |
 /// | `live_episodes` | `u32` |
 /// | `uptime_s` | `u64` |
+/// | `policy_version` | `u64` | policy served now (0 = untrained or no policy) |
+/// | `policy_labels` | `u64` | state–action labels the policy learns from (planner actions and DAgger relabels), durably stored |
+/// | `policy_acts` | `u64` | `act` queries answered by the policy (including reflexes) |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentStatus {
     /// Protocol version.
@@ -284,13 +305,19 @@ pub struct AgentStatus {
     pub live_episodes: u32,
     /// Seconds since the agent was loaded.
     pub uptime_s: u64,
+    /// Version of the policy served now (0 = untrained or no policy).
+    pub policy_version: u64,
+    /// Durably stored policy labels.
+    pub policy_labels: u64,
+    /// `act` queries answered by the policy.
+    pub policy_acts: u64,
 }
 
 /// What an [`Event`] reports.
 ///
 /// Wire: `u32` — `0` model updated, `1` checkpoint written, `2` training failed,
 /// `3` store recovered, `4` store quarantined, `5` agent created, `6` config changed,
-/// `7` agent refused, `8` agent deleted.
+/// `7` agent refused, `8` agent deleted, `9` policy updated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EventKind {
@@ -313,6 +340,8 @@ pub enum EventKind {
     AgentRefused,
     /// The agent was deleted.
     AgentDeleted,
+    /// A new policy snapshot is served (the message names its version).
+    PolicyUpdated,
 }
 
 /// Published on `<prefix>/agents/<agent>/events`.
@@ -412,11 +441,13 @@ pub enum ErrorCode {
     /// 13 — the spec or request is over one of the daemon's resource limits (the message
     /// names the limit, the computed cost and the spec fields that drive it).
     OverLimit = 13,
+    /// 14 — a `policy` request to an agent that has no policy.
+    NoPolicy = 14,
 }
 
 impl ErrorCode {
     /// All codes, in numeric order.
-    pub const ALL: [ErrorCode; 13] = [
+    pub const ALL: [ErrorCode; 14] = [
         ErrorCode::Decode,
         ErrorCode::VersionMismatch,
         ErrorCode::WrongLength,
@@ -430,6 +461,7 @@ impl ErrorCode {
         ErrorCode::Unavailable,
         ErrorCode::Internal,
         ErrorCode::OverLimit,
+        ErrorCode::NoPolicy,
     ];
 
     /// The numeric wire value.
@@ -458,6 +490,7 @@ impl ErrorCode {
             ErrorCode::Unavailable => "unavailable",
             ErrorCode::Internal => "internal",
             ErrorCode::OverLimit => "over_limit",
+            ErrorCode::NoPolicy => "no_policy",
         }
     }
 }
@@ -517,6 +550,7 @@ impl ErrorReply {
 /// | `cost` | [`CostSpec`] | |
 /// | `training` | [`TrainingSpec`] | |
 /// | `seed` | `u64` | all of the agent's randomness derives from it |
+/// | `policy` | `Option<PolicySpec>` | an extracted neural-network policy (APEX); none by default |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AgentSpec {
@@ -555,6 +589,9 @@ pub struct AgentSpec {
     /// Seed of all randomness of the agent.
     #[serde(default)]
     pub seed: u64,
+    /// The agent's extracted policy, if any.
+    #[serde(default)]
+    pub policy: Option<PolicySpec>,
 }
 
 impl AgentSpec {
@@ -573,6 +610,7 @@ impl AgentSpec {
             cost: CostSpec::default(),
             training: TrainingSpec::default(),
             seed: 0,
+            policy: None,
         }
     }
 }
@@ -987,6 +1025,120 @@ impl Default for TrainingSpec {
             threads: 1,
             max_transitions: 1_000_000,
         }
+    }
+}
+
+/// How a policy is extracted from the planner (thesis 4.2.2, Alg. 3): which of the
+/// thesis' methods, selected from configuration alone.
+///
+/// Wire: `u32` — `0` bc, `1` bc_dagger, `2` gps_fixed, `3` apex.
+///
+/// | variant | labels | planner cost | warm start |
+/// | --- | --- | --- | --- |
+/// | `bc` | planner actions (eq. 4.3) | J | no |
+/// | `bc_dagger` | + policy episodes relabelled by the planner | J | no |
+/// | `gps_fixed` | as `bc_dagger` | J + λ·KL, λ = `fixed_lambda` | yes |
+/// | `apex` | as `bc_dagger` | J + λ·KL, λ adaptive (eq. 4.5–4.7, c = `guidance_scale`) | yes |
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ApexVariant {
+    /// Behaviour cloning on the planner's actions.
+    Bc,
+    /// BC plus DAgger relabelling of the policy's own states.
+    BcDagger,
+    /// BC-DAgger with the GPS cost at a fixed weight and warm starts.
+    GpsFixed,
+    /// BC-DAgger with the GPS cost at the adaptive weight and warm starts (APEX).
+    #[default]
+    Apex,
+}
+
+/// A diagonal-Gaussian MLP policy `π_θ(a | s [, goal])` and how it is trained (thesis
+/// Tables C.4–C.5).
+///
+/// | field | type | default | meaning |
+/// | --- | --- | --- | --- |
+/// | `variant` | [`ApexVariant`] | apex | |
+/// | `hidden_layers` | `u32` | 3 | |
+/// | `hidden_width` | `u32` | 128 | |
+/// | `activation` | [`Activation`] | ReLU | |
+/// | `goal_dim` | `u32` | 0 | goal values appended to the policy's input (the query's goal); 0 = observation only |
+/// | `learning_rate` | `f32` | 5e-4 | Adam |
+/// | `batch_size` | `u32` | 1024 | |
+/// | `l1` | `f32` | 1e-6 | L1 penalty on the weights |
+/// | `l2` | `f32` | 1e-5 | L2 penalty on the weights |
+/// | `iterations` | `u32` | 1000 | gradient steps per training call |
+/// | `train_every_labels` | `u32` | 200 | train after this many new labels |
+/// | `max_labels` | `u32` | 200 000 | the newest labels trained on (Table C.5: "latest rollouts") |
+/// | `planner_episodes` | `u32` | 5 | planner episodes per APEX iteration before a policy episode (`auto` mode; Table C.4's n) |
+/// | `guidance_scale` | `f32` | 0.025 | c of eq. 4.6 (`apex`) |
+/// | `fixed_lambda` | `f32` | 1.0 | λ of the GPS cost (`gps_fixed`) |
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicySpec {
+    /// Which extraction method.
+    pub variant: ApexVariant,
+    /// Hidden layers.
+    pub hidden_layers: u32,
+    /// Units per hidden layer.
+    pub hidden_width: u32,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// Goal values appended to the input (0 = none).
+    pub goal_dim: u32,
+    /// Adam learning rate.
+    pub learning_rate: f32,
+    /// Minibatch size.
+    pub batch_size: u32,
+    /// L1 weight penalty.
+    pub l1: f32,
+    /// L2 weight penalty.
+    pub l2: f32,
+    /// Gradient steps per training call.
+    pub iterations: u32,
+    /// New labels that trigger a training call.
+    pub train_every_labels: u32,
+    /// Newest labels trained on.
+    pub max_labels: u32,
+    /// Planner episodes before each policy episode in `auto` mode.
+    pub planner_episodes: u32,
+    /// Scaling constant c of the adaptive GPS weight.
+    pub guidance_scale: f32,
+    /// Fixed GPS weight (`gps_fixed`).
+    pub fixed_lambda: f32,
+}
+
+impl Default for PolicySpec {
+    fn default() -> Self {
+        Self {
+            variant: ApexVariant::Apex,
+            hidden_layers: 3,
+            hidden_width: 128,
+            activation: Activation::Relu,
+            goal_dim: 0,
+            learning_rate: 5e-4,
+            batch_size: 1024,
+            l1: 1e-6,
+            l2: 1e-5,
+            iterations: 1000,
+            train_every_labels: 200,
+            max_labels: 200_000,
+            planner_episodes: 5,
+            guidance_scale: 0.025,
+            fixed_lambda: 1.0,
+        }
+    }
+}
+
+impl ApexVariant {
+    /// Whether policy episodes are relabelled by the planner (DAgger).
+    pub fn relabels(self) -> bool {
+        !matches!(self, ApexVariant::Bc)
+    }
+
+    /// Whether the planner is guided by the policy (GPS cost and warm start).
+    pub fn guides(self) -> bool {
+        matches!(self, ApexVariant::GpsFixed | ApexVariant::Apex)
     }
 }
 

@@ -103,6 +103,7 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
     check_agent_name(&s.name)?;
     dimensions_and_bounds(s)?;
     planner(&s.planner)?;
+    policy(s)?;
     model(s)?;
     cost(s)?;
     training(&s.training)
@@ -331,6 +332,55 @@ fn cost_term(w: &str, t: &CostTerm, od: usize) -> Result<(), ProtoError> {
         }
         CostTerm::Action { weight } => finite(&[*weight]),
     }
+}
+
+/// `policy.*`: the network's size and training settings, and what APEX needs of the agent
+/// (a model to plan on, iCEM for the warm start and the GPS cost).
+fn policy(s: &AgentSpec) -> Result<(), ProtoError> {
+    let Some(p) = &s.policy else {
+        return Ok(());
+    };
+    if matches!(s.model, ModelSpec::GroundTruth) && s.env.is_none() {
+        return Err(spec_err(
+            "policy: APEX learns from the planner, which needs a model: give an env (ground-truth model) or model = { ensemble = {} }"
+                .into(),
+        ));
+    }
+    if p.variant.guides() && s.planner.kind != PlannerKind::Icem {
+        return Err(spec_err(format!(
+            "policy.variant {:?} warm-starts the planner and adds the GPS cost, which needs planner.kind = icem (it is {:?})",
+            p.variant, s.planner.kind
+        )));
+    }
+    if p.hidden_layers == 0 || p.hidden_layers > 8 || p.hidden_width == 0 || p.hidden_width > 1024 {
+        return Err(spec_err(format!(
+            "policy has {} hidden layers of {} units; allowed 1..=8 layers of 1..=1024",
+            p.hidden_layers, p.hidden_width
+        )));
+    }
+    if p.goal_dim as usize > MAX_DIM {
+        return Err(spec_err(format!(
+            "policy.goal_dim is {}, the limit is {MAX_DIM}",
+            p.goal_dim
+        )));
+    }
+    if p.batch_size == 0 || p.batch_size > 65_536 || p.iterations > 1_000_000 {
+        return Err(spec_err(format!(
+            "policy.batch_size is {} (1..=65536) and policy.iterations {} (≤ 1000000)",
+            p.batch_size, p.iterations
+        )));
+    }
+    if p.planner_episodes == 0 || p.max_labels == 0 || p.train_every_labels == 0 {
+        return Err(spec_err(
+            "policy.planner_episodes, policy.max_labels and policy.train_every_labels must be at least 1"
+                .into(),
+        ));
+    }
+    in_range("policy.learning_rate", p.learning_rate, 1e-8, 1.0)?;
+    in_range("policy.l1", p.l1, 0.0, 1.0)?;
+    in_range("policy.l2", p.l2, 0.0, 1.0)?;
+    in_range("policy.guidance_scale", p.guidance_scale, 0.0, 1e6)?;
+    in_range("policy.fixed_lambda", p.fixed_lambda, 0.0, 1e6)
 }
 
 /// `training.*`.

@@ -113,6 +113,11 @@ fn full_spec() -> AgentSpec {
         },
         training: TrainingSpec::default(),
         seed: 42,
+        policy: Some(PolicySpec {
+            variant: ApexVariant::GpsFixed,
+            goal_dim: 2,
+            ..PolicySpec::default()
+        }),
     }
 }
 
@@ -143,6 +148,24 @@ fn vectors() -> Vec<Vector> {
                 predicted_cost: 12.5,
                 aleatoric: 0.25,
                 epistemic: 0.0,
+                policy_version: 0,
+            },
+        ),
+        vector(
+            "ActReply_policy_reflex",
+            &ActReply {
+                version: PROTOCOL_VERSION,
+                episode: 7,
+                step: 4,
+                action: vec![0.5],
+                controller: Controller::PolicyReflex,
+                model_version: 4,
+                planning_us: 12,
+                iterations: 0,
+                predicted_cost: 0.0,
+                aleatoric: 0.0,
+                epistemic: 0.0,
+                policy_version: 9,
             },
         ),
         vector(
@@ -177,6 +200,9 @@ fn vectors() -> Vec<Vector> {
                 mean_iterations: 3.0,
                 live_episodes: 1,
                 uptime_s: 60,
+                policy_version: 3,
+                policy_labels: 1200,
+                policy_acts: 50,
             },
         ),
         vector("AgentSpec_ground_truth", &{
@@ -221,6 +247,18 @@ fn vectors() -> Vec<Vector> {
                 kind: EventKind::ModelUpdated,
                 model_version: 3,
                 message: "val 0.5".into(),
+            },
+        ),
+        vector(
+            "Event_policy_updated",
+            &Event {
+                version: PROTOCOL_VERSION,
+                agent: "pendulum".into(),
+                seq: 6,
+                unix_ms: 1_700_000_000_001,
+                kind: EventKind::PolicyUpdated,
+                model_version: 3,
+                message: "policy v2".into(),
             },
         ),
         vector(

@@ -376,6 +376,7 @@ impl Agent {
             predicted_cost: out.predicted_cost,
             aleatoric: out.aleatoric,
             epistemic: out.epistemic,
+            policy_version: 0,
         };
         self.record_act(received, out.iterations);
         Ok(reply)
@@ -495,6 +496,9 @@ impl Agent {
             },
             live_episodes: live,
             uptime_s: self.started.elapsed().as_secs(),
+            policy_version: 0,
+            policy_labels: 0,
+            policy_acts: 0,
         }
     }
 

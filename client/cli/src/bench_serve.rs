@@ -342,6 +342,7 @@ async fn run_in(
         predicted_cost: 0.0,
         aleatoric: 0.0,
         epistemic: 0.0,
+        policy_version: 0,
     })
     .len();
     let echo_key = "foresight-bench/echo";

@@ -54,10 +54,19 @@ class ErrorCode(WireEnum):
     UNAVAILABLE = 11
     INTERNAL = 12
     OVER_LIMIT = 13
+    NO_POLICY = 14
 
 
 class ActMode(WireEnum):
-    """Which controller answers an ``act`` query."""
+    """Which controller answers an ``act`` query.
+
+    ``PLAN`` plans (warm-started by the agent's policy for the ``gps_fixed`` and ``apex``
+    variants); a plan the daemon cannot finish before ``deadline_us`` (or cannot start
+    because its compute pool is full) is answered by the policy, if the agent has one,
+    with ``Controller.POLICY_REFLEX``. ``POLICY`` answers from the policy alone (error
+    ``NO_POLICY`` without one). ``AUTO`` follows the agent's APEX schedule: planner
+    episodes, then one policy episode whose states the trainer relabels.
+    """
 
     PLAN = 0
     POLICY = 1
@@ -69,6 +78,7 @@ class Controller(WireEnum):
 
     PLANNER = 0
     POLICY = 1
+    POLICY_REFLEX = 2
 
 
 class EventKind(WireEnum):
@@ -83,6 +93,7 @@ class EventKind(WireEnum):
     CONFIG_CHANGED = 6
     AGENT_REFUSED = 7
     AGENT_DELETED = 8
+    POLICY_UPDATED = 9
 
 
 class Activation(WireEnum):
@@ -156,7 +167,11 @@ class ActRequest(Wire):
 
 @dataclass
 class ActReply(Wire):
-    """Answer to an :class:`ActRequest`."""
+    """Answer to an :class:`ActRequest`.
+
+    ``controller`` says who acted; ``policy_version`` is the agent's policy snapshot (0 =
+    untrained or no policy). A policy answer has ``iterations = 0`` and zero costs.
+    """
 
     episode: int
     step: int
@@ -168,6 +183,7 @@ class ActReply(Wire):
     predicted_cost: float
     aleatoric: float
     epistemic: float
+    policy_version: int = 0
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
         ("version", U16),
@@ -181,6 +197,7 @@ class ActReply(Wire):
         ("predicted_cost", F32),
         ("aleatoric", F32),
         ("epistemic", F32),
+        ("policy_version", U64),
     )
 
 
@@ -262,6 +279,9 @@ class AgentStatus(Wire):
     mean_iterations: float
     live_episodes: int
     uptime_s: int
+    policy_version: int = 0
+    policy_labels: int = 0
+    policy_acts: int = 0
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
         ("version", U16),
@@ -280,6 +300,9 @@ class AgentStatus(Wire):
         ("mean_iterations", F32),
         ("live_episodes", U32),
         ("uptime_s", U64),
+        ("policy_version", U64),
+        ("policy_labels", U64),
+        ("policy_acts", U64),
     )
 
 
@@ -572,6 +595,53 @@ class TrainingSpec(Wire):
     )
 
 
+class ApexVariant(WireEnum):
+    """How a policy is extracted from the planner (thesis 4.2.2)."""
+
+    BC = 0
+    BC_DAGGER = 1
+    GPS_FIXED = 2
+    APEX = 3
+
+
+@dataclass
+class PolicySpec(Wire):
+    """A diagonal-Gaussian MLP policy and its training (thesis Tables C.4–C.5)."""
+
+    variant: ApexVariant = ApexVariant.APEX
+    hidden_layers: int = 3
+    hidden_width: int = 128
+    activation: Activation = Activation.RELU
+    goal_dim: int = 0
+    learning_rate: float = 5e-4
+    batch_size: int = 1024
+    l1: float = 1e-6
+    l2: float = 1e-5
+    iterations: int = 1000
+    train_every_labels: int = 200
+    max_labels: int = 200_000
+    planner_episodes: int = 5
+    guidance_scale: float = 0.025
+    fixed_lambda: float = 1.0
+    __wire__: ClassVar = (
+        ("variant", Enum(ApexVariant)),
+        ("hidden_layers", U32),
+        ("hidden_width", U32),
+        ("activation", Enum(Activation)),
+        ("goal_dim", U32),
+        ("learning_rate", F32),
+        ("batch_size", U32),
+        ("l1", F32),
+        ("l2", F32),
+        ("iterations", U32),
+        ("train_every_labels", U32),
+        ("max_labels", U32),
+        ("planner_episodes", U32),
+        ("guidance_scale", F32),
+        ("fixed_lambda", F32),
+    )
+
+
 @dataclass
 class AgentSpec(Wire):
     """Everything that defines a hosted agent (``admin/agents`` payload to create one).
@@ -592,6 +662,7 @@ class AgentSpec(Wire):
     cost: CostSpec = field(default_factory=CostSpec)
     training: TrainingSpec = field(default_factory=TrainingSpec)
     seed: int = 0
+    policy: Optional[PolicySpec] = None
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
         ("version", U16),
@@ -606,6 +677,7 @@ class AgentSpec(Wire):
         ("cost", Struct(CostSpec)),
         ("training", Struct(TrainingSpec)),
         ("seed", U64),
+        ("policy", Opt(Struct(PolicySpec))),
     )
 
 
