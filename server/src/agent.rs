@@ -19,19 +19,25 @@ use std::time::{Duration, Instant};
 
 use arc_swap::ArcSwap;
 use foresight_proto::{
-    validate, ActReply, ActRequest, AgentSpec, AgentStatus, ConfigPatch, Controller, ErrorCode,
-    Event, EventKind, IngestAck, ModelSpec, ProtoError, TransitionBatch, PROTOCOL_VERSION,
+    validate, ActMode, ActReply, ActRequest, AgentSpec, AgentStatus, ConfigPatch, Controller,
+    ErrorCode, Event, EventKind, IngestAck, ModelSpec, ProtoError, TransitionBatch,
+    PROTOCOL_VERSION,
 };
 use hdrhistogram::Histogram;
 
+use crate::apex::{Apex, Inbox};
 use crate::fsutil::write_atomic;
 use crate::model::Ensemble;
 use crate::planning::{
-    EnsembleModel, EpisodeMemory, GroundTruthModel, PlanInput, Planner, RolloutModel,
+    EnsembleModel, EpisodeMemory, GroundTruthModel, Guide, PlanInput, PlanOutput, Planner,
+    RolloutModel,
 };
+use crate::policy::GaussianPolicy;
+use crate::store::labels::LabelLog;
 use crate::store::{AppendOutcome, Recovery, ReplayStore, SharedStore, StoreConfig};
+use crate::trainer::policy_fit::{self, PolicyFit, Teacher};
 use crate::trainer::{
-    model_fit, Events, JobEnv, ModelFit, Slot, SpecHandle, Trainer, TrainerOptions,
+    model_fit, Events, JobEnv, LearningJob, ModelFit, Slot, SpecHandle, Trainer, TrainerOptions,
 };
 
 pub use crate::trainer::EventSink;
@@ -179,11 +185,13 @@ struct Stats {
 /// threads once [`Agent::start_training`] is called.
 pub struct Agent {
     spec: SpecHandle,
-    planner: ArcSwap<Planner>,
+    planner: Arc<ArcSwap<Planner>>,
     served: Arc<Served>,
     /// The learned ensemble the model fit publishes into (ensemble agents).
     ensemble: Option<Arc<Slot<Ensemble>>>,
     trainer: Option<Trainer>,
+    /// The policy side (agents with a `policy` section).
+    apex: Option<Arc<Apex>>,
     episodes: Mutex<HashMap<u64, LiveEpisode>>,
     store: Arc<SharedStore>,
     stats: Mutex<Stats>,
@@ -261,24 +269,37 @@ impl Agent {
             let served = served.clone();
             move || served.version()
         });
-        let trainer = ensemble.as_ref().map(|slot| {
+        let planner = Arc::new(ArcSwap::from_pointee(planner));
+        let mut jobs: Vec<Box<dyn LearningJob>> = Vec::new();
+        if let Some(slot) = &ensemble {
+            jobs.push(Box::new(ModelFit::new(slot.clone(), dir, stored)));
+        }
+        let apex = match &spec.policy {
+            None => None,
+            Some(_) => {
+                let (apex, job, problems) =
+                    open_apex(&spec, dir, &spec_handle, &served, &planner).map_err(storage)?;
+                startup.extend(problems);
+                jobs.push(job);
+                Some(apex)
+            }
+        };
+        let trainer = (!jobs.is_empty()).then(|| {
             let env = JobEnv {
                 agent: spec.name.clone(),
                 spec: spec_handle.clone(),
                 transitions: store.clone(),
                 events: events.clone(),
             };
-            Trainer::new(
-                env,
-                vec![Box::new(ModelFit::new(slot.clone(), dir, stored))],
-            )
+            Trainer::new(env, jobs)
         });
         let agent = Self {
             spec: spec_handle,
-            planner: ArcSwap::from_pointee(planner),
+            planner,
             served,
             ensemble,
             trainer,
+            apex,
             episodes: Mutex::new(HashMap::new()),
             store,
             stats: Mutex::new(Stats {
@@ -298,7 +319,8 @@ impl Agent {
         Ok((agent, recovery))
     }
 
-    /// Starts the training worker (ensemble agents only; a no-op otherwise).
+    /// Starts the training worker (ensemble agents and agents with a policy; a no-op
+    /// otherwise).
     pub fn start_training(&self, opts: TrainerOptions) {
         if let Some(t) = &self.trainer {
             t.start(self.spec.load().training.threads as usize, opts);
@@ -341,6 +363,9 @@ impl Agent {
     pub fn act(&self, req: &ActRequest, received: Instant) -> Result<ActReply, ProtoError> {
         let spec = self.spec.load_full();
         validate::act_request(req, spec.obs_dim as usize)?;
+        if let Some(reply) = self.act_by_policy(&spec, req, received)? {
+            return Ok(reply);
+        }
         let model = self.served.model.load_full();
         let planner = self.planner.load_full();
         let mut live = self.take_episode(req.episode, req.step);
@@ -352,9 +377,24 @@ impl Agent {
                 .map(|us| received + Duration::from_micros(us)),
             seed: step_seed(spec.seed, req.episode, req.step),
         };
+        // Policy reflex: a deadline the planner cannot meet is answered by the policy.
+        if let (Some(apex), Some(p), Some(deadline)) = (&self.apex, &spec.policy, input.deadline) {
+            if !planner.can_meet(deadline, &live.memory) {
+                self.put_episode(req, live);
+                let reply = apex.answer(p, req, Controller::PolicyReflex, model.version())?;
+                self.record_act(received, 0);
+                return Ok(reply);
+            }
+        }
         let started = Instant::now();
-        let out = planner
-            .plan(model.as_ref().as_ref(), &input, &mut live.memory)
+        let out = self
+            .plan_step(
+                &spec,
+                &planner,
+                model.as_ref().as_ref(),
+                &input,
+                &mut live.memory,
+            )
             .map_err(|e| ProtoError::new(ErrorCode::Internal, e.to_string()));
         let planning_us = started.elapsed().as_micros() as u64;
         live.last_step = req.step;
@@ -364,6 +404,18 @@ impl Agent {
             .expect("episodes lock")
             .insert(req.episode, live);
         let out = out?;
+        if let (Some(apex), Some(p)) = (&self.apex, &spec.policy) {
+            if out.iterations == 0 && input.deadline.is_some() {
+                // Not one iteration fitted the deadline: the policy's action, not a guess.
+                let reply = apex.answer(p, req, Controller::PolicyReflex, model.version())?;
+                self.record_act(received, 0);
+                return Ok(reply);
+            }
+            apex.label(req, apex.input(p, req)?, Some(out.action.clone()));
+            if let Some(t) = &self.trainer {
+                t.poke();
+            }
+        }
         let reply = ActReply {
             version: PROTOCOL_VERSION,
             episode: req.episode,
@@ -376,10 +428,110 @@ impl Agent {
             predicted_cost: out.predicted_cost,
             aleatoric: out.aleatoric,
             epistemic: out.epistemic,
-            policy_version: 0,
+            policy_version: self.apex.as_ref().map_or(0, |a| a.version()),
         };
         self.record_act(received, out.iterations);
         Ok(reply)
+    }
+
+    /// The policy's answer when the mode (or, for `auto`, the APEX schedule) asks for it;
+    /// `None` when the planner answers. States of scheduled policy episodes are queued for
+    /// relabelling (DAgger variants).
+    fn act_by_policy(
+        &self,
+        spec: &AgentSpec,
+        req: &ActRequest,
+        received: Instant,
+    ) -> Result<Option<ActReply>, ProtoError> {
+        let (apex, p) = match (&self.apex, &spec.policy) {
+            (Some(a), Some(p)) => (a, p),
+            _ if req.mode == ActMode::Policy => {
+                return Err(ProtoError::new(
+                    ErrorCode::NoPolicy,
+                    format!(
+                    "agent {} has no policy; give its spec a policy section or ask with mode plan",
+                    spec.name
+                ),
+                ))
+            }
+            _ => return Ok(None),
+        };
+        let controller = match req.mode {
+            ActMode::Policy => Controller::Policy,
+            ActMode::Plan => return Ok(None),
+            ActMode::Auto => apex.scheduled(spec, req),
+        };
+        if controller == Controller::Planner {
+            return Ok(None);
+        }
+        let reply = apex.answer(p, req, Controller::Policy, self.model_version())?;
+        if req.mode == ActMode::Auto && p.variant.relabels() {
+            apex.label(req, apex.input(p, req)?, None);
+            if let Some(t) = &self.trainer {
+                t.poke();
+            }
+        }
+        self.record_act(received, 0);
+        Ok(Some(reply))
+    }
+
+    /// Answers a planning request the daemon cannot plan now (its compute pool is full) from
+    /// the policy, marked as the reflex; `None` for an agent without a policy.
+    pub fn reflex(
+        &self,
+        req: &ActRequest,
+        received: Instant,
+    ) -> Option<Result<ActReply, ProtoError>> {
+        let spec = self.spec.load_full();
+        let (apex, p) = (self.apex.as_ref()?, spec.policy.as_ref()?);
+        if let Err(e) = validate::act_request(req, spec.obs_dim as usize) {
+            return Some(Err(e));
+        }
+        let controller = if req.mode == ActMode::Policy {
+            Controller::Policy
+        } else {
+            Controller::PolicyReflex
+        };
+        let r = apex.answer(p, req, controller, self.model_version());
+        if r.is_ok() {
+            self.record_act(received, 0);
+        }
+        Some(r)
+    }
+
+    /// One planning step, guided by the policy for the `gps_fixed` and `apex` variants.
+    fn plan_step(
+        &self,
+        spec: &AgentSpec,
+        planner: &Planner,
+        model: &dyn RolloutModel,
+        input: &PlanInput<'_>,
+        memory: &mut EpisodeMemory,
+    ) -> Result<PlanOutput, crate::planning::PlanError> {
+        let guide = match (&self.apex, &spec.policy) {
+            (Some(a), Some(p)) => a.guide(p),
+            _ => None,
+        };
+        match &guide {
+            Some((policy, kl)) => planner.plan_guided(
+                model,
+                input,
+                memory,
+                Some(&Guide {
+                    prior: policy.as_ref(),
+                    kl: Some(kl.clone()),
+                }),
+            ),
+            None => planner.plan(model, input, memory),
+        }
+    }
+
+    fn put_episode(&self, req: &ActRequest, mut live: LiveEpisode) {
+        live.last_used = Instant::now();
+        self.episodes
+            .lock()
+            .expect("episodes lock")
+            .insert(req.episode, live);
     }
 
     fn record_act(&self, received: Instant, iterations: u32) {
@@ -496,9 +648,9 @@ impl Agent {
             },
             live_episodes: live,
             uptime_s: self.started.elapsed().as_secs(),
-            policy_version: 0,
-            policy_labels: 0,
-            policy_acts: 0,
+            policy_version: self.apex.as_ref().map_or(0, |a| a.version()),
+            policy_labels: self.apex.as_ref().map_or(0, |a| a.labels()),
+            policy_acts: self.apex.as_ref().map_or(0, |a| a.policy_acts()),
         }
     }
 
@@ -564,6 +716,95 @@ impl Agent {
         }
         problems
     }
+}
+
+/// An agent's policy side, its learning job and the problems found opening them.
+type OpenedApex = (Arc<Apex>, Box<dyn LearningJob>, Vec<(EventKind, String)>);
+
+/// Opens an agent's policy side: the last good policy checkpoint (or an untrained policy),
+/// the label log, and the APEX job whose teacher is the agent's planner (guided by the
+/// policy for the guiding variants). Returns the problems found, as events.
+fn open_apex(
+    spec: &AgentSpec,
+    dir: &Path,
+    spec_handle: &SpecHandle,
+    served: &Arc<Served>,
+    planner: &Arc<ArcSwap<Planner>>,
+) -> std::io::Result<OpenedApex> {
+    let invalid = |e: crate::policy::PolicyError| std::io::Error::other(e.to_string());
+    let (loaded, problems) = policy_fit::policy_checkpoints(dir).load(|p| p.matches(spec));
+    let mut events: Vec<(EventKind, String)> = problems
+        .into_iter()
+        .map(|m| (EventKind::StoreQuarantined, m))
+        .collect();
+    let policy = match loaded {
+        Some(p) => p,
+        None => GaussianPolicy::new(spec).map_err(invalid)?,
+    };
+    let version = policy.version();
+    let slot = Arc::new(Slot::new(Arc::new(policy), version));
+    let p = spec.policy.as_ref().expect("policy section");
+    let width = (spec.obs_dim + p.goal_dim + spec.act_dim) as usize;
+    let labels = LabelLog::open(&dir.join(policy_fit::LABELS_FILE), width)?;
+    if labels.truncated > 0 {
+        events.push((
+            EventKind::StoreRecovered,
+            format!(
+                "policy label log repaired: cut a torn tail of {} bytes; kept {} labels",
+                labels.truncated,
+                labels.len()
+            ),
+        ));
+    }
+    let inbox = Arc::new(Inbox::default());
+    let durable = Arc::new(std::sync::atomic::AtomicU64::new(labels.len() as u64));
+    let apex = Arc::new(Apex::new(slot.clone(), inbox.clone(), durable.clone()));
+    let teacher: Teacher = {
+        let (served, planner, spec_h, apex) = (
+            served.clone(),
+            planner.clone(),
+            spec_handle.clone(),
+            Arc::downgrade(&apex),
+        );
+        Arc::new(move |obs, goal, memory, seed| {
+            let spec = spec_h.load_full();
+            let model = served.model.load_full();
+            let planner = planner.load_full();
+            let input = PlanInput {
+                observation: obs,
+                goal,
+                deadline: None,
+                seed,
+            };
+            let guide = match (apex.upgrade(), &spec.policy) {
+                (Some(a), Some(p)) => a.guide(p),
+                _ => None,
+            };
+            let out = match &guide {
+                Some((policy, kl)) => planner.plan_guided(
+                    model.as_ref().as_ref(),
+                    &input,
+                    memory,
+                    Some(&Guide {
+                        prior: policy.as_ref(),
+                        kl: Some(kl.clone()),
+                    }),
+                ),
+                None => planner.plan(model.as_ref().as_ref(), &input, memory),
+            };
+            out.map(|o| o.action).map_err(|e| e.to_string())
+        })
+    };
+    let job = PolicyFit::new(
+        slot,
+        dir,
+        labels,
+        inbox,
+        durable,
+        teacher,
+        spec.obs_dim as usize,
+    );
+    Ok((apex, Box::new(job), events))
 }
 
 fn storage_error(e: std::io::Error) -> ProtoError {

@@ -2,14 +2,16 @@
 //!
 //! The daemon's library. Layers, from the bottom:
 //!
-//! - [`model`], [`planning`]: the mathematics (ensembles, propagation, optimizers, costs).
-//!   No I/O, no async, no Zenoh.
+//! - [`model`], [`planning`], [`policy`]: the mathematics (ensembles, propagation,
+//!   optimizers, costs, extracted policies). No Zenoh; files only in the checkpoint formats.
 //! - [`fsutil`]: the one atomic, durable file write and the wall-clock helper.
 //! - [`store`]: the durable replay log. Knows nothing of the mathematics.
 //! - [`trainer`]: the worker that runs an agent's learning jobs (the dynamics-model fit
 //!   first). A job sees a narrow handle — the replay store, a read handle on the spec, an
 //!   event sink, its thread pool — and publishes into its own slot and checkpoint
 //!   directory. Knows nothing of the agent.
+//! - [`apex`]: an agent's policy side — its served policy, the labels it learns from, the
+//!   APEX schedule of `auto` mode and the reflex. Knows nothing of Zenoh.
 //! - [`agent`]: one hosted controller — its resolved spec, served model, planner memory
 //!   per episode, replay store, events, statistics and trainer. Knows nothing of Zenoh.
 //! - [`service`] (feature `service`): the Zenoh queryables, the compute pool, the daemon's
@@ -18,9 +20,11 @@
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod apex;
 pub mod fsutil;
 pub mod model;
 pub mod planning;
+pub mod policy;
 pub mod resources;
 pub mod store;
 pub mod trainer;

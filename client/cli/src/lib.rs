@@ -7,4 +7,5 @@
 
 #![warn(missing_docs)]
 
+pub mod bench_policy;
 pub mod bench_serve;

@@ -154,6 +154,22 @@ enum BenchCommand {
         #[arg(long, default_value_t = 0)]
         compute_threads: usize,
     },
+    /// Policy inference rows/s against the single-thread sgemm peak, and `act` in `policy`
+    /// mode against `plan` mode through an embedded daemon.
+    Policy {
+        /// Minimum measuring time per kernel row, seconds.
+        #[arg(long, default_value_t = 1.0)]
+        min_seconds: f64,
+        /// Timed `act` queries per mode.
+        #[arg(long, default_value_t = 300)]
+        queries: u32,
+        /// Policy hidden layers (Table C.5: 3).
+        #[arg(long, default_value_t = 3)]
+        hidden_layers: u32,
+        /// Policy hidden width (Table C.5: 128).
+        #[arg(long, default_value_t = 128)]
+        hidden_width: u32,
+    },
     /// iCEM planning steps on the learned ensemble at HalfCheetah sizes.
     Plan {
         /// Minimum measuring time per row, seconds.
@@ -411,6 +427,63 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                     );
                 } else {
                     println!("{r}");
+                }
+            }
+        }
+        BenchCommand::Policy {
+            min_seconds,
+            queries,
+            hidden_layers,
+            hidden_width,
+        } => {
+            use foresight_server::policy::bench::{run, Options};
+            let rows = run(&Options {
+                min_seconds: *min_seconds,
+                hidden_layers: *hidden_layers,
+                hidden_width: *hidden_width,
+                ..Options::default()
+            })?;
+            let acts =
+                foresight_cli::bench_policy::act_rows(*queries, *hidden_layers, *hidden_width)
+                    .await?;
+            if json_out {
+                for r in &rows {
+                    println!("{}", serde_json::to_string(r)?);
+                }
+                for r in &acts {
+                    println!("{}", serde_json::to_string(r)?);
+                }
+            } else {
+                println!(
+                    "{:<48} {:>9} {:>7} {:>12} {:>10} {:>10}",
+                    "measurement", "GFLOP/s", "%sgemm", "rows/s", "best ms", "median ms"
+                );
+                for r in &rows {
+                    let opt = |v: Option<f64>, f: &dyn Fn(f64) -> String| {
+                        v.map(f).unwrap_or_else(|| "-".into())
+                    };
+                    println!(
+                        "{:<48} {:>9} {:>7} {:>12} {:>10.4} {:>10.4}",
+                        r.name,
+                        opt(r.gflops, &|g| format!("{g:.1}")),
+                        opt(r.ratio_to_peak, &|x| format!("{:.1}%", 100.0 * x)),
+                        opt(r.evals_per_s, &|e| format!("{e:.3e}")),
+                        r.best_ms,
+                        r.median_ms
+                    );
+                }
+                println!(
+                    "\nact through the daemon (pendulum, ground truth, iCEM budget 300, H 30; {queries} queries per mode)"
+                );
+                println!(
+                    "{:<8} {:>12} {:>12} {:>14} {:>14}",
+                    "mode", "rtt p50 µs", "rtt p99 µs", "server p50 µs", "server p99 µs"
+                );
+                for r in &acts {
+                    println!(
+                        "{:<8} {:>12} {:>12} {:>14} {:>14}",
+                        r.mode, r.rtt_p50_us, r.rtt_p99_us, r.server_p50_us, r.server_p99_us
+                    );
                 }
             }
         }

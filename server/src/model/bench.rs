@@ -106,7 +106,7 @@ pub struct Report {
     pub rows: Vec<BenchRow>,
 }
 
-fn time<F: FnMut()>(min_seconds: f64, mut f: F) -> (f64, f64, usize) {
+pub(crate) fn time<F: FnMut()>(min_seconds: f64, mut f: F) -> (f64, f64, usize) {
     f(); // warm-up
     let mut t = Vec::new();
     let start = Instant::now();
@@ -123,7 +123,7 @@ fn time<F: FnMut()>(min_seconds: f64, mut f: F) -> (f64, f64, usize) {
 }
 
 /// Times `f` and `g` in alternation; returns (best, median, repetitions) of each.
-fn time_interleaved(
+pub(crate) fn time_interleaved(
     min_seconds: f64,
     f: &mut dyn FnMut(),
     g: &mut dyn FnMut(),
@@ -150,7 +150,7 @@ fn time_interleaved(
     (stats(tf), stats(tg))
 }
 
-fn row(
+pub(crate) fn row(
     name: String,
     flops: Option<f64>,
     evals: Option<f64>,

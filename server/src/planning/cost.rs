@@ -53,6 +53,52 @@ pub trait AuxiliaryCost: Send + Sync {
     /// Cost of one candidate: `obs` the start observation, `actions` its `H × act_dim`
     /// sequence, `states` its `P × (H + 1) × obs_dim` particle trajectories.
     fn cost(&self, obs: &[f32], actions: &[f32], states: &[f32], particles: usize) -> f32;
+    /// Cost of one candidate with everything the optimizer knows of it ([`AuxInput`]);
+    /// by default [`AuxiliaryCost::cost`].
+    fn cost_of(&self, c: &AuxInput<'_>) -> f32 {
+        self.cost(c.obs, c.actions, c.states, c.particles)
+    }
+    /// A fixed weight λ instead of the adaptive one (the GPS baseline); `None` by default.
+    fn fixed_weight(&self) -> Option<f32> {
+        None
+    }
+}
+
+/// One candidate as an [`AuxiliaryCost`] sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct AuxInput<'a> {
+    /// The start observation.
+    pub obs: &'a [f32],
+    /// The query's goal values, if any.
+    pub goal: Option<&'a [f32]>,
+    /// The candidate's `H × act_dim` actions.
+    pub actions: &'a [f32],
+    /// Its `P × (H + 1) × obs_dim` particle trajectories.
+    pub states: &'a [f32],
+    /// Particles `P`.
+    pub particles: usize,
+    /// The sampling distribution's std of this iteration, `H × act_dim` (σ_a of eq. 4.4).
+    pub std: &'a [f32],
+}
+
+/// A source of actions for the warm start of thesis Table C.4 (APEX's policy): the mean
+/// action for each of `rows` observations.
+pub trait ActionPrior: Send + Sync {
+    /// Writes the mean actions (`rows × act_dim`, inside the bounds) for `obs`
+    /// (`rows × obs_dim`) and the query's goal.
+    fn mean_actions(&self, obs: &[f32], rows: usize, goal: Option<&[f32]>, out: &mut [f32]);
+}
+
+/// How a policy guides one planning step (APEX, thesis 4.2.2.2): `prior` warm-starts the
+/// sampling mean with its actions rolled through the model, adds that sequence to the first
+/// population and fills the last action of each shifted elite; `kl` is the GPS cost added
+/// to the auxiliary costs for this step.
+#[derive(Clone)]
+pub struct Guide<'a> {
+    /// The warm-start policy.
+    pub prior: &'a dyn ActionPrior,
+    /// The GPS cost, if the variant uses it.
+    pub kl: Option<std::sync::Arc<dyn AuxiliaryCost>>,
 }
 
 /// ε of eq. 4.6.

@@ -52,7 +52,10 @@ use std::time::Instant;
 
 use foresight_proto::AgentSpec;
 
-pub use cost::{AuxiliaryCost, BoxConstraint, CandidateCost, CostFunction, SafetyMode};
+pub use cost::{
+    ActionPrior, AuxInput, AuxiliaryCost, BoxConstraint, CandidateCost, CostFunction, Guide,
+    SafetyMode,
+};
 pub use ensemble::EnsembleModel;
 pub use ground_truth::GroundTruthModel;
 pub use noise::ColoredNoise;
@@ -285,6 +288,32 @@ impl Planner {
         input: &PlanInput<'_>,
         memory: &mut EpisodeMemory,
     ) -> Result<PlanOutput, PlanError> {
+        self.plan_guided(model, input, memory, None)
+    }
+
+    /// Whether a step with this memory can complete one iteration before `deadline`: the
+    /// smallest first iteration (`2K` candidates) at the measured time per candidate
+    /// (the episode's, else the planner-wide one). Unmeasured counts as possible.
+    pub fn can_meet(&self, deadline: Instant, memory: &EpisodeMemory) -> bool {
+        let rate = if memory.secs_per_candidate > 0.0 {
+            memory.secs_per_candidate
+        } else {
+            f64::from_bits(self.secs_per_candidate.load(Ordering::Relaxed))
+        };
+        let left = deadline
+            .saturating_duration_since(Instant::now())
+            .as_secs_f64();
+        left > 0.0 && rate * (2 * self.settings.elites) as f64 <= left
+    }
+
+    /// Plans one step guided by a policy (warm start and GPS cost, see [`Guide`]).
+    pub fn plan_guided(
+        &self,
+        model: &dyn RolloutModel,
+        input: &PlanInput<'_>,
+        memory: &mut EpisodeMemory,
+        guide: Option<&Guide<'_>>,
+    ) -> Result<PlanOutput, PlanError> {
         let s = &self.settings;
         if model.obs_dim() != s.obs_dim || model.act_dim() != s.act_dim {
             return Err(PlanError::Model(format!(
@@ -318,7 +347,16 @@ impl Planner {
             memory.secs_per_candidate =
                 f64::from_bits(self.secs_per_candidate.load(Ordering::Relaxed));
         }
-        let out = optimizer::optimize(self, &self.aux, model, input, memory)?;
+        let with_kl: Vec<Arc<dyn AuxiliaryCost>>;
+        let aux: &[Arc<dyn AuxiliaryCost>] = match guide.and_then(|g| g.kl.clone()) {
+            Some(kl) => {
+                with_kl = self.aux.iter().cloned().chain([kl]).collect();
+                &with_kl
+            }
+            None => &self.aux,
+        };
+        let prior = guide.map(|g| g.prior);
+        let out = optimizer::optimize(self, aux, model, input, memory, prior)?;
         if memory.secs_per_candidate > 0.0 {
             self.secs_per_candidate
                 .store(memory.secs_per_candidate.to_bits(), Ordering::Relaxed);

@@ -225,6 +225,26 @@ impl Inner {
         Ok(encode(&agent.act(&req, received)?))
     }
 
+    /// The policy's answer to an act query that the full compute pool cannot take, for an
+    /// agent with a policy (`None` otherwise).
+    fn reflex(
+        &self,
+        agent: &str,
+        query: &zenoh::query::Query,
+        received: Instant,
+    ) -> Option<Result<Vec<u8>, ProtoError>> {
+        let agent = self.agent(agent).ok()?;
+        let payload = query
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
+        let req: foresight_proto::ActRequest = match decode(&payload) {
+            Ok(r) => r,
+            Err(e) => return Some(Err(e)),
+        };
+        agent.reflex(&req, received).map(|r| r.map(|x| encode(&x)))
+    }
+
     /// Stores a batch; `done` gets the encoded acknowledgement once it is on disk.
     fn handle_ingest(
         &self,
@@ -501,6 +521,15 @@ impl Daemon {
                     let n = inner.inflight_acts.fetch_add(1, Ordering::AcqRel);
                     if n >= inner.max_inflight_acts {
                         inner.inflight_acts.fetch_sub(1, Ordering::AcqRel);
+                        // Policy reflex: an agent with a policy answers from it (microseconds,
+                        // on this thread) instead of refusing.
+                        if let Some(r) = act_of
+                            .as_deref()
+                            .and_then(|a| inner.reflex(a, &query, received))
+                        {
+                            send_reply(&query, query.key_expr().as_str(), r);
+                            return;
+                        }
                         let e = ProtoError::new(
                             ErrorCode::Unavailable,
                             format!("{n} act queries are in flight; retry later"),

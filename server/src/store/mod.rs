@@ -24,6 +24,8 @@
 //! - Retention: when more than `max_transitions` are stored, whole oldest episodes are
 //!   dropped from memory and the log is compacted (rewritten atomically).
 
+pub mod labels;
+
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Read, Seek, SeekFrom, Write};

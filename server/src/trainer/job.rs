@@ -141,6 +141,9 @@ pub enum TrainError {
     /// Writing a checkpoint failed.
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
+    /// The planner failed while relabelling a policy episode's states.
+    #[error("relabelling: {0}")]
+    Relabel(String),
     /// The job panicked.
     #[error("the training job panicked: {0}")]
     Panicked(String),

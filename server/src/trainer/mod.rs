@@ -14,7 +14,8 @@
 //! is swapped into its [`Slot`] (`ArcSwap`: readers keep the snapshot they started with
 //! and never wait for training); the slot's owner (the agent) is told through the slot's
 //! publish hook. Job kinds, one file each: [`model_fit`] (the dynamics-model fit of an
-//! ensemble agent).
+//! ensemble agent) and [`policy_fit`] (APEX: DAgger relabelling, durable labels, BC fit of
+//! the policy).
 //!
 //! The worker sleeps until new transitions arrive ([`Trainer::notify_new`]), the config
 //! changes ([`Trainer::poke`]) or a job's time trigger comes, then asks each job whether
@@ -31,6 +32,9 @@
 //! ```text
 //! model/ckpt-0000000007/{model.safetensors, model.json}   (model crate's format)
 //! model/CURRENT                                           ("ckpt-0000000007\n")
+//! policy/ckpt-0000000003/{policy.safetensors, policy.json} (agents with a policy)
+//! policy/CURRENT
+//! labels/labels.log                                        (the policy's labels)
 //! ```
 //!
 //! See [`crate::model::checkpoint`] for the format and the directory policy (retention,
@@ -44,6 +48,7 @@ use foresight_proto::EventKind;
 mod events;
 pub mod job;
 pub mod model_fit;
+pub mod policy_fit;
 mod slot;
 
 pub use crate::model::checkpoint::{checkpoint_name, CURRENT_FILE};
@@ -376,6 +381,9 @@ fn run_job(shared: &Shared, ctx: &JobContext, job: &mut dyn LearningJob) {
     let mut st = shared.stats.lock().expect("train stats");
     st.training = false;
     match outcome {
+        Ok(done) if done.loss.is_none() && done.published.is_none() => {
+            // Bookkeeping only (e.g. labels stored, no fit yet): not a training.
+        }
         Ok(done) => {
             st.trainings_done += 1;
             st.last_loss = done.loss;

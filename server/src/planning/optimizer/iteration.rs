@@ -8,7 +8,9 @@ use std::time::Instant;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::super::cost::{AuxiliaryCost, CandidateCost, CostFunction, AUX_EPSILON};
+use super::super::cost::{
+    ActionPrior, AuxInput, AuxiliaryCost, CandidateCost, CostFunction, AUX_EPSILON,
+};
 use super::super::{PlanError, PlanInput, PlanOutput, RolloutModel, RolloutOutput, RolloutRequest};
 use super::variant::{normal, Executes};
 use super::workspace::{Carry, Elites, Gaussian, Population, Predictions, Workspace};
@@ -38,7 +40,8 @@ pub(super) struct Step<'a> {
 
 /// Alg. 2 lines 15–16: appends the best `⌊ζK⌋` elites of the previous step, shifted by
 /// one time step, with a fresh last action drawn from `N(μ_{H−1}, σ²)` (clipped), at
-/// candidate `at`. Returns how many were added.
+/// candidate `at`; with a policy (APEX's policy-informed shift, 4.2.2.2) the last action is
+/// instead the policy's at the elite's predicted last state. Returns how many were added.
 pub(super) fn add_shifted_elites(
     s: &Settings,
     carry: Option<&Carry>,
@@ -46,6 +49,7 @@ pub(super) fn add_shifted_elites(
     dist: &Gaussian,
     pop: &mut Population,
     at: usize,
+    prior: Option<(&dyn ActionPrior, Option<&[f32]>)>,
 ) -> usize {
     let Some(c) = carry else {
         return 0;
@@ -59,6 +63,14 @@ pub(super) fn add_shifted_elites(
         for j in 0..a {
             let q = seq - a + j;
             dst[q] = (dist.mean[q] + dist.std[q] * normal(rng)).clamp(s.low[j], s.high[j]);
+        }
+        if let Some((p, goal)) = prior {
+            let d = s.obs_dim;
+            let last = &c.last_states[e * d..(e + 1) * d];
+            p.mean_actions(last, 1, goal, &mut dst[seq - a..]);
+            for j in 0..a {
+                dst[seq - a + j] = dst[seq - a + j].clamp(s.low[j], s.high[j]);
+            }
         }
     }
     take
@@ -90,6 +102,8 @@ pub(super) fn add_kept_elites(
         let (src, dst) = (e * seq, (at + e) * seq);
         pop.samples[dst..dst + seq].copy_from_slice(&elites.samples[src..src + seq]);
         pop.costs[at + e] = elites.costs[e];
+        let d = s.obs_dim;
+        pop.last[(at + e) * d..(at + e + 1) * d].copy_from_slice(&elites.last[e * d..(e + 1) * d]);
         for j in 0..n_aux {
             pop.aux[(at + e) * n_aux + j] = elites.aux[e * n_aux + j];
         }
@@ -105,12 +119,79 @@ pub(super) fn evaluate(
     pop: &mut Population,
     pred: &mut Predictions,
     m: usize,
+    std: &[f32],
 ) -> Result<bool, PlanError> {
     if !roll_out(step, &pop.samples, pred, m)? {
         return Ok(false);
     }
-    cost_candidates(step, pop, pred, m);
+    cost_candidates(step, pop, pred, m, std);
+    last_states(step, pop, pred, m);
     Ok(true)
+}
+
+/// The particle mean of each simulated candidate's last predicted state.
+fn last_states(step: &Step<'_>, pop: &mut Population, pred: &Predictions, m: usize) {
+    let (h, d, p) = (step.s.horizon, step.s.obs_dim, step.particles);
+    let traj = p * (h + 1) * d;
+    for c in 0..m {
+        let dst = &mut pop.last[c * d..(c + 1) * d];
+        dst.iter_mut().for_each(|x| *x = 0.0);
+        for q in 0..p {
+            let st = &pred.states[c * traj + q * (h + 1) * d + h * d..][..d];
+            for (x, &v) in dst.iter_mut().zip(st) {
+                *x += v / p as f32;
+            }
+        }
+    }
+}
+
+/// Rolls the policy through the model from the query's observation (particle means, one
+/// step at a time): `out` (`H × A`) gets its action sequence, the warm start of Table C.4.
+pub(super) fn policy_sequence(
+    step: &Step<'_>,
+    prior: &dyn ActionPrior,
+    out: &mut [f32],
+) -> Result<(), PlanError> {
+    let (h, a, d, p) = (
+        step.s.horizon,
+        step.s.act_dim,
+        step.s.obs_dim,
+        step.particles,
+    );
+    let goal = step.input.goal;
+    let mut state = step.input.observation.to_vec();
+    let mut states = vec![0.0f32; p * 2 * d];
+    let mut rewards = vec![0.0f32; p];
+    let (mut alea, mut epi) = ([0.0f32], [0.0f32]);
+    for t in 0..h {
+        let act = &mut out[t * a..(t + 1) * a];
+        prior.mean_actions(&state, 1, goal, act);
+        for (j, x) in act.iter_mut().enumerate() {
+            *x = x.clamp(step.s.low[j], step.s.high[j]);
+        }
+        if t + 1 == h {
+            break;
+        }
+        let req = RolloutRequest {
+            obs: &state,
+            actions: act,
+            candidates: 1,
+            horizon: 1,
+            seed: step.rollout_seed ^ (t as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            abort_at: None,
+        };
+        let mut o = RolloutOutput {
+            states: &mut states,
+            rewards: step.rewards.then_some(&mut rewards[..]),
+            aleatoric: &mut alea,
+            epistemic: &mut epi,
+        };
+        step.model.rollout(&req, &mut o)?;
+        for (c, x) in state.iter_mut().enumerate() {
+            *x = (0..p).map(|q| states[q * 2 * d + d + c]).sum::<f32>() / p as f32;
+        }
+    }
+    Ok(())
 }
 
 fn roll_out(
@@ -143,7 +224,13 @@ fn roll_out(
 }
 
 /// Main cost J and the auxiliary costs of the first `m` candidates, in parallel.
-fn cost_candidates(step: &Step<'_>, pop: &mut Population, pred: &mut Predictions, m: usize) {
+fn cost_candidates(
+    step: &Step<'_>,
+    pop: &mut Population,
+    pred: &mut Predictions,
+    m: usize,
+    std: &[f32],
+) {
     let (h, p) = (step.s.horizon, step.particles);
     let seq = h * step.s.act_dim;
     let traj = p * (h + 1) * step.s.obs_dim;
@@ -190,7 +277,14 @@ fn cost_candidates(step: &Step<'_>, pop: &mut Population, pred: &mut Predictions
                 sc,
             );
             for (j, hook) in aux.iter().enumerate() {
-                ax[j] = hook.cost(obs, acts, st, p);
+                ax[j] = hook.cost_of(&AuxInput {
+                    obs,
+                    goal,
+                    actions: acts,
+                    states: st,
+                    particles: p,
+                    std: &std[..seq],
+                });
             }
         });
 }
@@ -210,6 +304,7 @@ pub(super) fn rank(
         aux: aux_costs,
         combined,
         order,
+        lambdas,
         ..
     } = pop;
     let order = &mut order[..total];
@@ -222,26 +317,38 @@ pub(super) fn rank(
         combined[c] = costs[c].total;
     }
     if !aux.is_empty() {
-        add_weighted_auxiliary(aux, costs, aux_costs, &order[..k], &mut combined[..total]);
+        add_weighted_auxiliary(
+            aux,
+            costs,
+            aux_costs,
+            &order[..k],
+            &mut combined[..total],
+            lambdas,
+        );
         order.sort_unstable_by(|&x, &y| combined[x].total_cmp(&combined[y]).then(x.cmp(&y)));
     }
     k
 }
 
 /// Adds `λ_j C_j^aux` to `combined` (one value per candidate), `λ_j = c_j R(J) / (R(C_j^aux)
-/// + ε)` with the ranges `R` over the candidates `best_by_j` (the `K` best by J).
+/// + ε)` with the ranges `R` over the candidates `best_by_j` (the `K` best by J), or the
+/// term's fixed weight; the weights go to `lambdas`.
 fn add_weighted_auxiliary(
     aux: &[Arc<dyn AuxiliaryCost>],
     costs: &[CandidateCost],
     aux_costs: &[f32],
     best_by_j: &[usize],
     combined: &mut [f32],
+    lambdas: &mut [f32],
 ) {
     let n_aux = aux.len();
     let (jmin, jmax) = range(best_by_j.iter().map(|&c| costs[c].total));
     for (j, hook) in aux.iter().enumerate() {
         let (amin, amax) = range(best_by_j.iter().map(|&c| aux_costs[c * n_aux + j]));
-        let lambda = hook.scale() * (jmax - jmin) / ((amax - amin) + AUX_EPSILON);
+        let lambda = hook
+            .fixed_weight()
+            .unwrap_or_else(|| hook.scale() * (jmax - jmin) / ((amax - amin) + AUX_EPSILON));
+        lambdas[j] = lambda;
         for (c, x) in combined.iter_mut().enumerate() {
             *x += lambda * aux_costs[c * n_aux + j];
         }
@@ -256,7 +363,14 @@ fn range(it: impl Iterator<Item = f32>) -> (f32, f32) {
 
 impl Elites {
     /// Alg. 2 line 22: the `k` best candidates of the ranked population, best first.
-    pub(super) fn select(&mut self, pop: &Population, k: usize, seq: usize, n_aux: usize) {
+    pub(super) fn select(
+        &mut self,
+        pop: &Population,
+        k: usize,
+        seq: usize,
+        n_aux: usize,
+        d: usize,
+    ) {
         for (e, &c) in pop.order[..k].iter().enumerate() {
             self.samples[e * seq..(e + 1) * seq]
                 .copy_from_slice(&pop.samples[c * seq..(c + 1) * seq]);
@@ -264,6 +378,7 @@ impl Elites {
             for j in 0..n_aux {
                 self.aux[e * n_aux + j] = pop.aux[c * n_aux + j];
             }
+            self.last[e * d..(e + 1) * d].copy_from_slice(&pop.last[c * d..(c + 1) * d]);
         }
         self.n = k;
     }
@@ -288,13 +403,32 @@ impl Best {
     }
 
     /// Takes the best of a ranked population if it beats the best so far. With auxiliary
-    /// costs this compares ranking costs of different iterations, whose weights λ differ.
-    pub(super) fn track(&mut self, pop: &Population, seq: usize, best: &mut [f32]) {
+    /// costs both are compared under this iteration's weights λ (the best so far is
+    /// re-weighted with them from its stored J and auxiliary costs), since λ is recomputed
+    /// every iteration; `best_aux` holds the best's auxiliary costs.
+    pub(super) fn track(
+        &mut self,
+        pop: &Population,
+        seq: usize,
+        n_aux: usize,
+        best: &mut [f32],
+        best_aux: &mut [f32],
+    ) {
         let b = pop.order[0];
-        if pop.combined[b] < self.combined || self.cost.is_none() {
-            self.combined = pop.combined[b];
-            self.cost = Some(pop.costs[b]);
-            best[..seq].copy_from_slice(&pop.samples[b * seq..(b + 1) * seq]);
+        let so_far = self.cost.map(|c| {
+            c.total
+                + (0..n_aux)
+                    .map(|j| pop.lambdas[j] * best_aux[j])
+                    .sum::<f32>()
+        });
+        match so_far {
+            Some(v) if pop.combined[b] >= v => self.combined = v,
+            _ => {
+                self.combined = pop.combined[b];
+                self.cost = Some(pop.costs[b]);
+                best[..seq].copy_from_slice(&pop.samples[b * seq..(b + 1) * seq]);
+                best_aux[..n_aux].copy_from_slice(&pop.aux[b * n_aux..(b + 1) * n_aux]);
+            }
         }
     }
 
@@ -326,5 +460,50 @@ impl Best {
             aleatoric: bc.aleatoric,
             epistemic: bc.epistemic,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The best-so-far is compared under the current iteration's λ: a candidate that won
+    /// under a small λ with a large auxiliary cost loses to one that is better under the
+    /// new λ, though its old combined cost was lower.
+    #[test]
+    fn best_so_far_is_compared_under_one_lambda() {
+        let seq = 1;
+        let cand = |total: f32| CandidateCost {
+            total,
+            ..Default::default()
+        };
+        let mut pop = Population {
+            samples: vec![0.1, 0.2],
+            costs: vec![cand(1.0), cand(2.0)],
+            aux: vec![10.0, 0.0],
+            combined: vec![0.0; 2],
+            order: vec![0, 1],
+            last: vec![],
+            lambdas: vec![0.01],
+            weights: vec![],
+        };
+        let (mut best_seq, mut best_aux) = (vec![0.0], vec![0.0]);
+        let mut best = Best::new();
+        // Iteration 1, λ = 0.01: candidate 0 (J 1 + 0.1) is best.
+        pop.combined = vec![1.0 + 0.01 * 10.0, 2.0];
+        pop.order = vec![0, 1];
+        best.track(&pop, seq, 1, &mut best_seq, &mut best_aux);
+        assert_eq!(best_seq, [0.1]);
+        // Iteration 2, λ = 1: candidate 1 (J 2 + 0) beats candidate 0 re-weighted (1 + 10),
+        // though candidate 0's old combined cost 1.1 is lower than 2.
+        pop.lambdas = vec![1.0];
+        pop.samples = vec![0.3, 0.2];
+        pop.costs = vec![cand(5.0), cand(2.0)];
+        pop.aux = vec![0.0, 0.0];
+        pop.combined = vec![5.0, 2.0];
+        pop.order = vec![1, 0];
+        best.track(&pop, seq, 1, &mut best_seq, &mut best_aux);
+        assert_eq!(best_seq, [0.2]);
+        assert_eq!(best.combined, 2.0);
     }
 }

@@ -56,7 +56,7 @@ use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::budget;
-use super::cost::AuxiliaryCost;
+use super::cost::{ActionPrior, AuxiliaryCost};
 use super::{EpisodeMemory, PlanError, PlanInput, PlanOutput, Planner, RolloutModel};
 use iteration::{Best, Step};
 use pacing::Pacer;
@@ -187,7 +187,8 @@ impl Settings {
             .map(|i| self.population_at(i))
             .max()
             .unwrap_or(1);
-        max_pop + 2 * self.keep + 1
+        // + the mean and the policy's sequence (warm start).
+        max_pop + 2 * self.keep + 2
     }
 }
 
@@ -199,6 +200,7 @@ pub(crate) fn optimize(
     model: &dyn RolloutModel,
     input: &PlanInput<'_>,
     memory: &mut EpisodeMemory,
+    prior: Option<&dyn ActionPrior>,
 ) -> Result<PlanOutput, PlanError> {
     let s = &planner.settings;
     let variant = Variant::of(s.kind);
@@ -232,8 +234,13 @@ pub(crate) fn optimize(
         abort_at: pacer.target(),
     };
 
-    // Lines 6–10: μ_t constant or shifted from step t − 1, σ_t = σ_init.
+    // Lines 6–10: μ_t constant or shifted from step t − 1, σ_t = σ_init; with a policy
+    // (warm start, Table C.4) μ_t is the policy's actions rolled through the model.
     ws.dist.start(s, variant.start, carry.as_ref());
+    if let Some(p) = prior {
+        iteration::policy_sequence(&step, p, &mut ws.prior_seq)?;
+        ws.dist.mean[..seq].copy_from_slice(&ws.prior_seq[..seq]);
+    }
     let mut best = Best::new();
     let mut iterations = 0u32;
     ws.elites.n = 0;
@@ -262,7 +269,14 @@ pub(crate) fn optimize(
                 &ws.dist,
                 &mut ws.pop,
                 m,
+                prior.map(|p| (p, input.goal)),
             );
+            // Table C.4 "Add Policy Sample": the policy's sequence joins the population.
+            if prior.is_some() {
+                let dst = &mut ws.pop.samples[m * seq..(m + 1) * seq];
+                dst.copy_from_slice(&ws.prior_seq[..seq]);
+                m += 1;
+            }
         }
         // Lines 19–20: the mean, on the last iteration.
         if last && variant.adds_mean {
@@ -271,7 +285,7 @@ pub(crate) fn optimize(
         }
         // Line 21: costs of the simulated candidates. A rollout cut by the deadline drops
         // the iteration: the best of the completed ones is returned.
-        if !iteration::evaluate(&step, &mut ws.pop, &mut ws.pred, m)? {
+        if !iteration::evaluate(&step, &mut ws.pop, &mut ws.pred, m, &ws.dist.std)? {
             break;
         }
         // Lines 17–18: the elite-set of iteration i − 1, with its known costs.
@@ -282,8 +296,8 @@ pub(crate) fn optimize(
         };
         // Line 22: rank (with the auxiliary costs) and select the elite-set.
         let k = iteration::rank(&mut ws.pop, total, s.elites, aux);
-        best.track(&ws.pop, seq, &mut ws.best);
-        ws.elites.select(&ws.pop, k, seq, n_aux);
+        best.track(&ws.pop, seq, n_aux, &mut ws.best, &mut ws.best_aux);
+        ws.elites.select(&ws.pop, k, seq, n_aux, s.obs_dim);
         // Line 23: refit μ_t, σ_t.
         let elites = &ws.elites.samples;
         variant

@@ -15,6 +15,9 @@ pub(crate) struct Carry {
     pub(super) mean: Vec<f32>,
     /// The final elites (sorted, best first), not yet shifted: `n_elites × H × A`.
     pub(super) elites: Vec<f32>,
+    /// Each elite's predicted last state (particle mean), `n_elites × obs_dim`: where the
+    /// shifted sequence's new last action acts.
+    pub(super) last_states: Vec<f32>,
     pub(super) n_elites: usize,
 }
 
@@ -36,6 +39,7 @@ impl Carry {
             act_dim: a,
             mean: vec![0.0; seq],
             elites: vec![0.0; s.elites * seq],
+            last_states: vec![0.0; s.elites * s.obs_dim],
             n_elites: 0,
         });
         let mean = &ws.dist.mean;
@@ -50,6 +54,8 @@ impl Carry {
         if iterations > 0 {
             let ne = ws.elites.n;
             c.elites[..ne * seq].copy_from_slice(&ws.elites.samples[..ne * seq]);
+            let d = s.obs_dim;
+            c.last_states[..ne * d].copy_from_slice(&ws.elites.last[..ne * d]);
             c.n_elites = ne;
         } else {
             for e in 0..c.n_elites {
@@ -107,6 +113,10 @@ pub(crate) struct Population {
     pub(super) combined: Vec<f32>,
     /// Candidate indices, best first after ranking.
     pub(super) order: Vec<usize>,
+    /// Predicted last state (particle mean) per candidate, `capacity × obs_dim`.
+    pub(super) last: Vec<f32>,
+    /// The weights λ_j of the last ranking, one per auxiliary cost.
+    pub(super) lambdas: Vec<f32>,
     /// MPPI weights.
     pub(super) weights: Vec<f64>,
 }
@@ -129,6 +139,8 @@ pub(crate) struct Elites {
     pub(super) costs: Vec<CandidateCost>,
     /// `K × n_aux`.
     pub(super) aux: Vec<f32>,
+    /// `K × obs_dim` predicted last states.
+    pub(super) last: Vec<f32>,
     /// Elites held (≤ K).
     pub(super) n: usize,
 }
@@ -142,6 +154,10 @@ pub(crate) struct Workspace {
     pub(super) dist: Gaussian,
     /// The best sequence evaluated in the step.
     pub(super) best: Vec<f32>,
+    /// Its auxiliary costs (`n_aux`).
+    pub(super) best_aux: Vec<f32>,
+    /// The policy's sequence of the warm start, `H × A`.
+    pub(super) prior_seq: Vec<f32>,
     pub(super) noise: NoiseScratch,
 }
 
@@ -170,6 +186,10 @@ impl Workspace {
         grow(&mut pop.aux, cap * n_aux.max(1));
         grow(&mut pop.combined, cap);
         grow(&mut pop.order, cap);
+        grow(&mut pop.last, cap * d);
+        grow(&mut pop.lambdas, n_aux);
+        grow(&mut self.best_aux, n_aux);
+        grow(&mut self.prior_seq, seq);
         let pred = &mut self.pred;
         grow(&mut pred.states, cap * particles * (h + 1) * d);
         if rewards {
@@ -182,6 +202,7 @@ impl Workspace {
         grow(&mut el.samples, s.elites * seq);
         grow(&mut el.costs, s.elites);
         grow(&mut el.aux, s.elites * n_aux.max(1));
+        grow(&mut el.last, s.elites * d);
         grow(&mut self.dist.mean, seq);
         grow(&mut self.dist.std, seq);
         grow(&mut self.best, seq);
