@@ -73,7 +73,7 @@ impl SpecCost {
         };
         let capacity = largest
             .saturating_add(keep.saturating_mul(2))
-            .saturating_add(1) as f64;
+            .saturating_add(2) as f64; // the mean and a policy's sequence
 
         let (particles, row_flops, rollout_row_bytes, model_bytes, mean_path) = match &spec.model {
             ModelSpec::GroundTruth => (
@@ -118,7 +118,8 @@ impl SpecCost {
             + 3.0 * capacity * horizon                          // uncertainties, scratch
             + 11.0 * capacity                                   // costs, order, weights
             + (elites as f64 + 3.0) * seq                       // elites, mean, std, best
-            + 6.0 * elites as f64; // elites' costs
+            + 6.0 * elites as f64                               // elites' costs
+            + (capacity + elites as f64) * obs; // last predicted states (policy prior)
         let rollout_bytes = capacity * (particles + mean_path) * rollout_row_bytes;
         // The colored-noise scratch (two complex buffers of H, possibly the FFT's own) and
         // the vectors' rounding: what dominates a tiny spec.

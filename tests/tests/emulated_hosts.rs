@@ -262,6 +262,7 @@ fn access_control_holds_across_hosts() {
                 predicted_cost: 0.0,
                 aleatoric: 0.0,
                 epistemic: 0.0,
+                policy_version: 0,
             });
             let _qb = c
                 .session()

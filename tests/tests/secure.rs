@@ -343,6 +343,7 @@ fn a_rogue_with_a_login_cannot_answer_publish_or_listen() {
                 predicted_cost: 0.0,
                 aleatoric: 0.0,
                 epistemic: 0.0,
+                policy_version: 0,
             });
             let queryable = s
                 .declare_queryable("foresight/**")

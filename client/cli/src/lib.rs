@@ -8,4 +8,5 @@
 #![warn(missing_docs)]
 
 pub mod bench_adversarial;
+pub mod bench_policy;
 pub mod bench_serve;

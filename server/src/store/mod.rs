@@ -30,6 +30,8 @@
 //!   for as many dropped transitions again after (keys of dropped transitions are
 //!   remembered in a bounded ring; across a restart only retained keys are).
 
+pub mod labels;
+
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Read, Seek, SeekFrom, Write};
