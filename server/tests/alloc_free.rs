@@ -1,15 +1,16 @@
 //! The planner's inner loop does not allocate: once a rollout workspace has grown to a
 //! request, an ensemble rollout (TS1 and TS∞ with the PETSUS mean path, on two rayon
-//! threads) on the packed AVX-512 kernel makes no heap allocation at all, and a whole iCEM
+//! threads) on the packed kernel (AVX-512 or AVX2) makes no heap allocation at all, and a whole iCEM
 //! planning step on the learned ensemble, in a running episode, allocates at most 4 times
 //! (measured: 2), at budget 100 as at 1000.
 //!
-//! The sgemm fallback (CPUs without AVX-512, layers wider than 512) is the exception this
+//! The sgemm fallback (the generic path, layers wider than 512) is the exception this
 //! test pins down: `matrixmultiply` allocates its packing buffer once per product (one
 //! per layer, member, task and step), and nothing else in the rollout does.
 //!
 //! A counting global allocator sees every thread's allocations, so this binary holds a
-//! single test (no other test may run concurrently in the process).
+//! single test (no other test may run concurrently in the process). It re-runs itself
+//! with `FORESIGHT_ISA` forced to every lower path the CPU has.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::ops::ControlFlow;
@@ -58,11 +59,11 @@ fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
     pool.install(|| {
         let (od, ad, h) = (18usize, 6usize, 30usize);
         // The path the kernel dispatches to (a forced FORESIGHT_ISA included).
-        let avx512 =
-            foresight_server::model::kernel::isa() == foresight_server::model::kernel::Isa::Avx512;
-        // 200 wide: the packed AVX-512 kernel where the CPU has it; 520 wide: sgemm.
+        use foresight_server::model::kernel::{isa, Isa};
+        let packed_path = isa() >= Isa::Avx2;
+        // 200 wide: the packed kernel where the path has one; 520 wide: sgemm.
         for width in [200u32, 520] {
-            let packed = avx512 && width <= 512;
+            let packed = packed_path && width <= 512;
             let spec = EnsembleSpec {
                 members: 5,
                 hidden_layers: 2,
@@ -71,6 +72,12 @@ fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
                 ..Default::default()
             };
             let ens = Ensemble::new(&spec, od, ad, 3).unwrap();
+            assert_eq!(
+                ens.packed().is_some(),
+                packed,
+                "width {width} on {isa:?}",
+                isa = isa()
+            );
             let mut ws = RolloutWorkspace::default();
             let obs = vec![0.1f32; od];
             for (prop, n_seq) in [(Propagation::Ts1, 43), (Propagation::TsInf, 37)] {
@@ -150,7 +157,7 @@ fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
             per_step.push(n / 5);
         }
         println!("allocations per planning step at budgets 100, 1000: {per_step:?}");
-        if avx512 {
+        if packed_path {
             // Measured: 2 per step at either budget.
             assert!(
                 per_step.iter().all(|&n| n <= 4),
@@ -158,4 +165,26 @@ fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
             );
         }
     });
+    // Every lower path this CPU has: the binary re-runs this test with the path forced
+    // (after the measurements, so the re-run's own allocations are not counted).
+    use foresight_server::model::kernel::{dispatch::ISA_ENV, isa, Isa};
+    if std::env::var_os(ISA_ENV).is_none() {
+        for lower in [Isa::Avx2, Isa::Generic].into_iter().filter(|&l| l < isa()) {
+            let out = std::process::Command::new(std::env::current_exe().unwrap())
+                .env(ISA_ENV, lower.name())
+                .args([
+                    "--exact",
+                    "rollouts_do_not_allocate_and_a_planning_step_barely_does",
+                    "--nocapture",
+                ])
+                .output()
+                .unwrap();
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(
+                out.status.success() && stdout.contains("1 passed"),
+                "on {lower:?}:\n{stdout}\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    }
 }

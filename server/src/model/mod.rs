@@ -89,9 +89,9 @@
 //!
 //! Predictions and rollouts use the members' weights packed once per model snapshot
 //! ([`kernel::Members::packed`], dropped whenever the weights may change) for an AVX-512
-//! kernel ([`kernel::PackedNets`]) that runs rows through all layers in blocks held
+//! or AVX2 kernel ([`kernel::PackedNets`]) that runs rows through all layers in blocks held
 //! feature-major on the stack, with the activation and the output decoding applied in
-//! registers: small row batches then cost no weight repacking. Without AVX-512F + FMA,
+//! registers: small row batches then cost no weight repacking. On the generic path,
 //! for layers wider than 512, and in training, each layer is one `matrixmultiply::sgemm`
 //! call followed by a fused bias + activation pass. The vectorised loops run in an
 //! AVX-512, AVX2 or baseline build chosen once per process ([`kernel::isa`];
@@ -107,7 +107,7 @@
 //! inside each). Results never depend on the split or the thread count; rollout noise is
 //! counter-based for that reason ([`kernel::counter_normal`]). The hot path does not
 //! allocate except matrixmultiply's own packing buffer inside each sgemm call (training,
-//! non-AVX-512).
+//! generic path).
 //!
 //! # Benchmark
 //!

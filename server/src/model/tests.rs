@@ -883,3 +883,36 @@ fn packed_weights_follow_weight_changes() {
     assert_ne!(trained.0, changed.0, "training is seen");
     assert_eq!(run(&m.clone()), trained);
 }
+
+/// The thread-count and split independence of predictions and rollouts, and the packing's
+/// dispatch, hold on every lower path this CPU has too: the test binary re-runs those
+/// tests with `FORESIGHT_ISA` forced to each (AVX2 and generic on an AVX-512 machine,
+/// generic on an AVX2 one). The packed kernels' equivalence is checked in-process for
+/// every kernel the CPU has (`packed_forward_matches_sgemm_and_f64_on_every_kernel`).
+#[test]
+fn determinism_holds_on_every_lower_path() {
+    use super::kernel::dispatch::ISA_ENV;
+    use super::kernel::{isa, Isa};
+    if std::env::var_os(ISA_ENV).is_some() {
+        return; // a forced run (possibly this test's own re-run) covers one path only
+    }
+    let tests = [
+        "model::tests::results_do_not_depend_on_thread_count",
+        "model::tests::rollout_tasks_do_not_depend_on_thread_count",
+        "model::kernel::packed::tests::packing_follows_the_dispatched_path",
+    ];
+    for lower in [Isa::Avx2, Isa::Generic].into_iter().filter(|&l| l < isa()) {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .env(ISA_ENV, lower.name())
+            .arg("--exact")
+            .args(tests)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && stdout.contains(&format!("{} passed", tests.len())),
+            "on {lower:?}:\n{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}

@@ -5,8 +5,8 @@
 //! target. [`isa`] picks one per process, the first time it is asked, so that every call
 //! of every dispatched function on one machine takes the same path (results are
 //! reproducible run to run). `simd_dispatch!` generates the `#[target_feature]` builds of a body and the `match` on [`isa`] that
-//! calls the right one; code with hand-written intrinsics (the packed kernel) matches on
-//! [`isa`] itself.
+//! calls the right one; code with hand-written intrinsics (the packed kernel) records the
+//! [`isa`] it was packed for and matches on that.
 //!
 //! `FORESIGHT_ISA=avx2` or `FORESIGHT_ISA=generic` in the environment, read once at
 //! detection, forces a lower path (to compare paths or reproduce another machine's
@@ -23,9 +23,9 @@ pub const ISA_ENV: &str = "FORESIGHT_ISA";
 pub enum Isa {
     /// The compilation target's baseline (no run-time features; no fused multiply-add).
     Generic,
-    /// AVX2 and FMA.
+    /// AVX2 and FMA: also the packed inference kernel's AVX2 build.
     Avx2,
-    /// AVX-512F and FMA: also the packed inference kernel
+    /// AVX-512F and FMA: also the packed inference kernel's AVX-512 build
     /// ([`PackedNets`](crate::model::kernel::PackedNets)).
     Avx512,
 }
@@ -52,6 +52,16 @@ impl Isa {
             Isa::Generic => "generic",
             Isa::Avx2 => "avx2",
             Isa::Avx512 => "avx512",
+        }
+    }
+
+    /// How predictions and rollouts run on this path, for benchmark tables: the packed
+    /// kernel's build, or sgemm on the generic path.
+    pub fn inference_path(self) -> &'static str {
+        match self {
+            Isa::Generic => "generic (sgemm)",
+            Isa::Avx2 => "avx2 (packed kernel)",
+            Isa::Avx512 => "avx512 (packed kernel)",
         }
     }
 

@@ -13,7 +13,7 @@
 //! | [`mlp`] | one member: [`Mlp`], forward (inference, training) and backward pass |
 //! | [`adamw`] | the optimiser, [`AdamW`] |
 //! | [`head`] | the Gaussian output head: [`Decode`] and the NLL loss |
-//! | [`packed`] | [`PackedNets`], the packed AVX-512 inference kernel, and [`Members`] |
+//! | [`packed`] | [`PackedNets`], the packed AVX-512 and AVX2 inference kernels, and [`Members`] |
 //! | [`batch`] | all members over their rows in parallel: [`run_batched`], [`run_members`] |
 //!
 //! Each module uses only modules above it in the table. The kernel imports nothing from

@@ -1,27 +1,30 @@
 //! The inference kernel: the members' weights packed once per model snapshot for a
-//! hand-written AVX-512 forward pass ([`PackedNets`]), and the member list that keeps the
-//! packing in step with the weights ([`Members`]).
+//! hand-written AVX-512 or AVX2 forward pass ([`PackedNets`]), and the member list that
+//! keeps the packing in step with the weights ([`Members`]).
 //!
 //! sgemm repacks its right-hand matrix on every call, which dominates for the small row
 //! batches of planning; packing once per snapshot removes that. Rows go through all
 //! layers in blocks of 32 held feature-major on the stack, so that one layer's output
 //! is the next one's input without transposition, and the hidden activation (and, in the
 //! last layer, the output decoding) is applied in registers before the store. The
-//! instruction-set-specific part is the forward pass of one block (`avx512.rs`); a kernel
-//! for another [`Isa`] is another such file, dispatched in `PackedNets::forward` and
-//! enabled in [`PackedNets::pack`].
+//! instruction-set-specific part is the forward pass of one block (`avx512.rs`,
+//! `avx2.rs`, sharing the packing and block layout); a kernel for another [`Isa`] is
+//! another such file, dispatched in `PackedNets::forward` and enabled in
+//! [`PackedNets::pack`]. The generic path has no packed kernel (sgemm).
 
 use super::dispatch::{isa, Isa};
 use super::head::Decode;
 use super::mlp::Mlp;
 
 #[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
 mod avx512;
 
 /// Output columns of one weight block of [`PackedNets`] (one broadcast each per `k` step
 /// of the micro-kernel).
 const NB: usize = 12;
-/// Rows of one block of [`PackedNets::forward`]: two vectors of 16 rows.
+/// Rows of one block of [`PackedNets::forward`]: two AVX-512 or four AVX2 vectors.
 const RB: usize = 32;
 /// Widest layer (input or output) the packed kernel takes; its two per-block activation
 /// buffers (`RB × MAX_WIDTH` each, 64 KiB) live on the stack. Wider networks use sgemm.
@@ -31,8 +34,8 @@ const MAX_WIDTH: usize = 512;
 /// output columns, each `in × NB` contiguous (`w[kk·NB + c]`, zero-padded), and the bias
 /// padded to whole blocks. Built once per model snapshot ([`Members::packed`]) instead of
 /// sgemm repacking the weights on every call, which is what makes small row batches cheap.
-/// Empty (not [`PackedNets::is_ready`]) unless the CPU has AVX-512F and FMA and no layer
-/// is wider than 512.
+/// Empty (not [`PackedNets::is_ready`]) on the generic path (no AVX2 + FMA, or forced by
+/// `FORESIGHT_ISA=generic`) or when a layer is wider than 512.
 #[derive(Debug, Clone, Default)]
 pub struct PackedNets {
     data: Vec<f32>,
@@ -40,27 +43,47 @@ pub struct PackedNets {
     offsets: Vec<(usize, usize)>,
     layers: usize,
     ready: bool,
+    /// The kernel [`PackedNets::forward`] runs (never above [`Isa::detect`]).
+    isa: Option<Isa>,
 }
 
 impl PackedNets {
-    /// `members` packed (see [`PackedNets::pack`]).
+    /// `members` packed (see [`PackedNets::pack`]) for the process's path, [`isa`].
     pub fn new(members: &[Mlp]) -> Self {
-        let mut p = Self::default();
+        Self::for_isa(members, isa())
+    }
+
+    /// `members` packed for the kernel of `want`, capped at what the CPU has
+    /// ([`Isa::detect`]): lets tests and benchmarks run every packed kernel the machine
+    /// supports in one process, whatever [`isa`] chose. Not ready on the generic path.
+    pub fn for_isa(members: &[Mlp], want: Isa) -> Self {
+        let mut p = Self {
+            isa: Some(want.min(Isa::detect())),
+            ..Self::default()
+        };
         p.pack(members);
         p
     }
 
-    /// Whether the packing is usable: the CPU has AVX-512F and FMA, the members have
+    /// The kernel this packing runs: `Some(Avx512)` or `Some(Avx2)` when
+    /// [`PackedNets::is_ready`], else `None`.
+    pub fn kernel(&self) -> Option<Isa> {
+        self.isa.filter(|_| self.ready)
+    }
+
+    /// Whether the packing is usable: [`isa`] is AVX-512 or AVX2, the members have
     /// equally many layers and none is wider than 512.
     pub fn is_ready(&self) -> bool {
         self.ready
     }
 
-    /// Repacks `members` (allocates only when growing). Leaves the packing unused on CPUs
-    /// without AVX-512F and FMA.
+    /// Repacks `members` (allocates only when growing) for the kernel chosen at
+    /// construction ([`isa`] for [`PackedNets::new`] and `Default`). Leaves the packing
+    /// unused on the generic path. Both packed kernels read the same layout.
     pub fn pack(&mut self, members: &[Mlp]) {
         self.ready = false;
-        if !cfg!(target_arch = "x86_64") || isa() != Isa::Avx512 {
+        let target = *self.isa.get_or_insert_with(isa);
+        if !cfg!(target_arch = "x86_64") || target < Isa::Avx2 {
             return;
         }
         let layers = members[0].layers.len();
@@ -131,13 +154,17 @@ impl PackedNets {
             2 * d.dim == dout && d.target_std.len() >= d.dim && d.target_mean.len() >= d.dim
         }));
         assert!(self.ready, "PackedNets::forward on an unusable packing");
-        match isa() {
+        match self.isa {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `pack` made the packing ready only on AVX-512F + FMA (and `isa` is
-            // constant) and checked every width against the buffers; the asserts above
-            // bound the row-major accesses.
-            Isa::Avx512 => unsafe { self.forward_avx512(net, k, rows, x, out, dec) },
-            _ => unreachable!("the packing is only made ready for the AVX-512 kernel"),
+            // SAFETY: `pack` made the packing ready only for AVX-512 or AVX2, never above
+            // what `Isa::detect` found on this CPU, and checked
+            // every width against the buffers; the asserts above bound the row-major
+            // accesses.
+            Some(Isa::Avx512) => unsafe { self.forward_avx512(net, k, rows, x, out, dec) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            Some(Isa::Avx2) => unsafe { self.forward_avx2(net, k, rows, x, out, dec) },
+            _ => unreachable!("the packing is never made ready on the generic path"),
         }
     }
 }
@@ -162,7 +189,7 @@ impl Members {
     }
 
     /// The packed weights for the inference kernel, built on the first call after the
-    /// last change of the weights; `None` on CPUs without AVX-512F + FMA (use sgemm).
+    /// last change of the weights; `None` on the generic path (use sgemm).
     pub fn packed(&self) -> Option<&PackedNets> {
         let p = self.packed.get_or_init(|| PackedNets::new(&self.nets));
         p.is_ready().then_some(p)
@@ -214,13 +241,52 @@ mod tests {
     use super::*;
     use crate::model::kernel::{run_batched, BatchWorkspace};
 
-    /// The packed kernel agrees with sgemm + bias + activation for every shape class
-    /// (one or two row vectors, partial row blocks and column blocks, several blocks per
-    /// call, inputs wider than the packed kernel takes, which fall back to sgemm), and its
-    /// rows do not depend on how many rows a call has.
+    /// The packed kernels this CPU can run, whatever path the process chose.
+    fn kernels() -> Vec<Isa> {
+        [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .filter(|&i| i <= Isa::detect())
+            .collect()
+    }
+
+    /// Row-major forward pass of `m` in f64 (the exact activations).
+    fn reference(m: &Mlp, rows: usize, x: &[f32]) -> Vec<f64> {
+        let mut h: Vec<f64> = x[..rows * m.in_dim()].iter().map(|&v| v as f64).collect();
+        for (i, l) in m.layers.iter().enumerate() {
+            let (k, n) = (l.in_dim, l.out_dim);
+            let mut y = vec![0.0f64; rows * n];
+            for r in 0..rows {
+                for c in 0..n {
+                    let mut s = l.bias[c] as f64;
+                    for kk in 0..k {
+                        s += h[r * k + kk] * l.weight[kk * n + c] as f64;
+                    }
+                    y[r * n + c] = if i + 1 == m.layers.len() {
+                        s
+                    } else {
+                        match l.activation {
+                            Activation::Silu => s / (1.0 + (-s).exp()),
+                            Activation::Tanh => s.tanh(),
+                            Activation::Relu => s.max(0.0),
+                            Activation::Identity => s,
+                        }
+                    };
+                }
+            }
+            h = y;
+        }
+        h
+    }
+
+    /// Every packed kernel the CPU has agrees with sgemm + bias + activation and with an
+    /// f64 reference for every shape class (one to four row vectors, partial row blocks
+    /// and column blocks, several blocks per call, inputs wider than the packed kernel
+    /// takes, which fall back to sgemm), and its rows do not depend on how many rows a
+    /// call has (the same bits for row 0 alone and in any batch).
     #[test]
-    fn packed_forward_matches_sgemm_forward() {
+    fn packed_forward_matches_sgemm_and_f64_on_every_kernel() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let kernels = kernels();
         for (sizes, act) in [
             (vec![24usize, 200, 200, 36], Activation::Silu),
             (vec![3, 5, 17], Activation::Silu),
@@ -242,55 +308,81 @@ mod tests {
                 })
                 .collect();
             let (din, dout) = (sizes[0], *sizes.last().unwrap());
-            for rows in [1usize, 5, 8, 9, 12, 13, 16, 17, 24, 25, 40, 56, 70] {
+            let fits = sizes.iter().all(|&w| w <= MAX_WIDTH);
+            for rows in [1usize, 5, 8, 9, 12, 13, 16, 17, 24, 25, 31, 33, 40, 56, 70] {
                 let x: Vec<f32> = (0..rows * din)
                     .map(|_| rng.random_range(-1.0..1.0))
                     .collect();
-                let counts = vec![rows; 3];
-                let run = |packed: bool| {
+                let run = |pk: Option<&PackedNets>, n: usize, xs: &[f32]| {
                     let mut ws = BatchWorkspace::default();
-                    ws.reserve(&members, rows);
-                    let pk = PackedNets::new(&members);
+                    ws.reserve(&members, n);
                     run_batched(
                         &members,
-                        packed.then_some(&pk),
-                        &counts,
+                        pk,
+                        &[n; 3],
                         &mut ws,
                         None,
-                        |_, r0, inp| inp.copy_from_slice(&x[r0 * din..r0 * din + inp.len()]),
+                        |_, r0, inp| inp.copy_from_slice(&xs[r0 * din..r0 * din + inp.len()]),
                         |_, _, _| {},
                     );
                     (0..3)
-                        .flat_map(|k| ws.output(&members, k)[..rows * dout].to_vec())
+                        .flat_map(|k| ws.output(&members, k)[..n * dout].to_vec())
                         .collect::<Vec<f32>>()
                 };
-                let (p, u) = (run(true), run(false));
-                for (a, b) in p.iter().zip(&u) {
+                let want: Vec<f64> = members
+                    .iter()
+                    .flat_map(|m| reference(m, rows, &x))
+                    .collect();
+                let u = run(None, rows, &x);
+                let scale = want.iter().fold(1.0f64, |a, b| a.max(b.abs()));
+                for (a, b) in u.iter().zip(&want) {
                     assert!(
-                        (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
-                        "{sizes:?} rows {rows}: {a} vs {b}"
+                        (*a as f64 - b).abs() <= 2e-5 * scale,
+                        "sgemm {sizes:?} rows {rows}: {a} vs {b}"
                     );
                 }
-                // Row 0 alone gives the same bits as row 0 of the batch.
-                if rows > 1 {
-                    let mut ws = BatchWorkspace::default();
-                    ws.reserve(&members, 1);
-                    let pk = PackedNets::new(&members);
-                    run_batched(
-                        &members,
-                        Some(&pk),
-                        &[1, 1, 1],
-                        &mut ws,
-                        None,
-                        |_, _, inp| inp.copy_from_slice(&x[..din]),
-                        |_, _, _| {},
-                    );
-                    assert_eq!(
-                        ws.output(&members, 1)[..dout],
-                        p[rows * dout..rows * dout + dout]
-                    );
+                for &kernel in &kernels {
+                    let pk = PackedNets::for_isa(&members, kernel);
+                    assert_eq!(pk.kernel(), fits.then_some(kernel));
+                    let p = run(Some(&pk), rows, &x);
+                    for ((a, b), w) in p.iter().zip(&u).zip(&want) {
+                        assert!(
+                            (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                            "{kernel:?} {sizes:?} rows {rows}: {a} vs sgemm {b}"
+                        );
+                        assert!(
+                            (*a as f64 - w).abs() <= 2e-5 * scale,
+                            "{kernel:?} {sizes:?} rows {rows}: {a} vs f64 {w}"
+                        );
+                    }
+                    // Row 0 alone gives the same bits as row 0 of the batch.
+                    if rows > 1 {
+                        let one = run(Some(&pk), 1, &x);
+                        for k in 0..3 {
+                            assert_eq!(
+                                one[k * dout..(k + 1) * dout],
+                                p[k * rows * dout..k * rows * dout + dout],
+                                "{kernel:?} {sizes:?} rows {rows} member {k}"
+                            );
+                        }
+                    }
                 }
             }
         }
+    }
+
+    /// The packing follows the process's path: ready for the kernel of [`isa`] (when it
+    /// is AVX2 or AVX-512), never for the generic path.
+    #[test]
+    fn packing_follows_the_dispatched_path() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let members = vec![Mlp::new(&[4, 16, 2], Activation::Silu, &mut rng)];
+        let want = (isa() >= Isa::Avx2).then_some(isa());
+        assert_eq!(PackedNets::new(&members).kernel(), want);
+        assert_eq!(
+            Members::new(members.clone()).packed().is_some(),
+            want.is_some()
+        );
+        assert_eq!(PackedNets::for_isa(&members, Isa::Generic).kernel(), None);
     }
 }
