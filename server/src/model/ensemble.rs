@@ -4,7 +4,6 @@ use foresight_proto::EnsembleSpec;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 pub use super::kernel::Decode;
@@ -349,7 +348,7 @@ impl Ensemble {
     }
 
     /// The members' weights packed for the inference kernel (built on first use after the
-    /// last change of the weights), or `None` where the CPU lacks AVX-512F + FMA.
+    /// last change of the weights), or `None` on the generic path (no AVX2 + FMA, or forced).
     pub fn packed(&self) -> Option<&PackedNets> {
         self.members.packed()
     }
@@ -651,32 +650,68 @@ impl Ensemble {
             order.shuffle(rng);
             s.loss = 0.0;
         });
-        for b in 0..n_batches {
-            self.members
-                .par_iter_mut()
-                .zip(states.par_iter_mut())
-                .with_max_len(1)
-                .for_each(|(mlp, st)| {
-                    let r0 = b * bs;
-                    let rows = (st.order.len() - r0).min(bs);
-                    for j in 0..rows {
-                        let r = st.order[r0 + j];
-                        st.xb[j * ind..(j + 1) * ind].copy_from_slice(&x[r * ind..(r + 1) * ind]);
-                        st.yb[j * dim..(j + 1) * dim].copy_from_slice(&y[r * dim..(r + 1) * dim]);
+        // Members are independent, so there is no barrier per minibatch: each worker
+        // repeatedly takes a free member with the fewest minibatches done, runs its next
+        // one and releases it. With E members on T threads a barrier per minibatch would
+        // idle threads whenever T does not divide E (5 on 2: one sixth of the time); here
+        // all members finish within about one minibatch of each other. A member's
+        // minibatches still run in order, one thread at a time, so the result does not
+        // depend on the schedule or the thread count.
+        let slots: Vec<std::sync::Mutex<(&mut Mlp, &mut MemberTrainer)>> = self
+            .members
+            .iter_mut()
+            .zip(states.iter_mut())
+            .map(std::sync::Mutex::new)
+            .collect();
+        let done: Vec<std::sync::atomic::AtomicUsize> = (0..slots.len())
+            .map(|_| std::sync::atomic::AtomicUsize::new(0))
+            .collect();
+        let worker = || {
+            use std::sync::atomic::Ordering::Relaxed;
+            let mut order: Vec<usize> = (0..slots.len()).collect();
+            loop {
+                order.sort_by_key(|&k| (done[k].load(Relaxed), k));
+                let Some((k, mut slot)) = order.iter().find_map(|&k| {
+                    if done[k].load(Relaxed) >= n_batches {
+                        return None;
                     }
-                    mlp.forward_train(rows, &st.xb, &mut st.cache);
-                    st.loss += nll_grad(&st.cache.out, &st.yb, rows, dim, lo, hi, &mut st.dout)
-                        * rows as f64;
-                    mlp.backward(&mut st.cache, &mut st.dout, &mut st.grads);
-                    if clip > 0.0 {
-                        let norm = st.grads.norm();
-                        if norm > clip {
-                            st.grads.scale(clip / norm);
-                        }
+                    let g = slots[k].try_lock().ok()?;
+                    (done[k].load(Relaxed) < n_batches).then_some((k, g))
+                }) else {
+                    // Every unfinished member is running on another worker.
+                    return;
+                };
+                let (mlp, st) = &mut *slot;
+                let r0 = done[k].load(Relaxed) * bs;
+                let rows = (st.order.len() - r0).min(bs);
+                for j in 0..rows {
+                    let r = st.order[r0 + j];
+                    st.xb[j * ind..(j + 1) * ind].copy_from_slice(&x[r * ind..(r + 1) * ind]);
+                    st.yb[j * dim..(j + 1) * dim].copy_from_slice(&y[r * dim..(r + 1) * dim]);
+                }
+                mlp.forward_train(rows, &st.xb, &mut st.cache);
+                st.loss +=
+                    nll_grad(&st.cache.out, &st.yb, rows, dim, lo, hi, &mut st.dout) * rows as f64;
+                mlp.backward(&mut st.cache, &mut st.dout, &mut st.grads);
+                if clip > 0.0 {
+                    let norm = st.grads.norm();
+                    if norm > clip {
+                        st.grads.scale(clip / norm);
                     }
-                    st.opt.step(mlp, &st.grads);
-                });
-        }
+                }
+                st.opt.step(mlp, &st.grads);
+                // Under the lock: whoever takes the member next sees the new count.
+                done[k].fetch_add(1, Relaxed);
+            }
+        };
+        let workers = rayon::current_num_threads().min(slots.len()).max(1);
+        rayon::scope(|sc| {
+            for _ in 1..workers {
+                sc.spawn(|_| worker());
+            }
+            worker();
+        });
+        drop(slots);
         states.iter().map(|s| s.loss).sum::<f64>()
     }
 

@@ -1,5 +1,6 @@
 //! AdamW, the optimiser of the members' weights.
 
+use super::dispatch::simd_dispatch;
 use super::mlp::{Mlp, MlpBuffers};
 
 /// AdamW (decoupled weight decay on the weight matrices, not on biases).
@@ -45,28 +46,34 @@ impl AdamW {
         let c2s = 1.0 / c2.sqrt();
         let (eps, decay) = (self.eps, self.lr * self.weight_decay);
         for (i, l) in mlp.layers.iter_mut().enumerate() {
-            for (((w, &gw), m), v) in l
-                .weight
-                .iter_mut()
-                .zip(&g.weight[i])
-                .zip(self.m.weight[i].iter_mut())
-                .zip(self.v.weight[i].iter_mut())
-            {
-                *m = b1 * *m + (1.0 - b1) * gw;
-                *v = b2 * *v + (1.0 - b2) * gw * gw;
-                *w -= step * *m / (v.sqrt() * c2s + eps) + decay * *w;
-            }
-            for (((w, &gw), m), v) in l
-                .bias
-                .iter_mut()
-                .zip(&g.bias[i])
-                .zip(self.m.bias[i].iter_mut())
-                .zip(self.v.bias[i].iter_mut())
-            {
-                *m = b1 * *m + (1.0 - b1) * gw;
-                *v = b2 * *v + (1.0 - b2) * gw * gw;
-                *w -= step * *m / (v.sqrt() * c2s + eps);
-            }
+            update(
+                &mut l.weight,
+                &g.weight[i],
+                &mut self.m.weight[i],
+                &mut self.v.weight[i],
+                [b1, b2, step, c2s, eps, decay],
+            );
+            update(
+                &mut l.bias,
+                &g.bias[i],
+                &mut self.m.bias[i],
+                &mut self.v.bias[i],
+                [b1, b2, step, c2s, eps, 0.0],
+            );
+        }
+    }
+}
+
+simd_dispatch! {
+    /// One AdamW update of the parameters `w` with gradients `g` and moments `m`, `v`;
+    /// `c = [β₁, β₂, lr / (1 − β₁ᵗ), 1 / √(1 − β₂ᵗ), ε, lr · decay]`. Vectorised (sqrt
+    /// and division are exact, nothing is fused), so every build gives the same bits.
+    fn update(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: [f32; 6]) {
+        let [b1, b2, step, c2s, eps, decay] = c;
+        for (((w, &gw), m), v) in w.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = b1 * *m + (1.0 - b1) * gw;
+            *v = b2 * *v + (1.0 - b2) * gw * gw;
+            *w -= step * *m / (v.sqrt() * c2s + eps) + decay * *w;
         }
     }
 }
