@@ -165,6 +165,10 @@ enum BenchCommand {
         /// Particles per candidate to measure, comma-separated.
         #[arg(long, value_delimiter = ',', default_values_t = [5u32, 20])]
         particles: Vec<u32>,
+        /// Plan without the PETSUS mean path (P instead of P + E network rows per
+        /// candidate and step), as a plain PETS planner does.
+        #[arg(long)]
+        pets: bool,
     },
 }
 
@@ -426,8 +430,8 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 }
             } else {
                 println!(
-                    "threads {} · sgemm peak (1500x200x200, all threads) {:.1} GFLOP/s",
-                    report.threads, report.peak_gflops
+                    "threads {} · path {} · sgemm peak (1500x200x200, all threads) {:.1} GFLOP/s",
+                    report.threads, report.path, report.peak_gflops
                 );
                 println!(
                     "{:<48} {:>9} {:>7} {:>12} {:>10} {:>10}",
@@ -533,12 +537,14 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
             min_seconds,
             budgets,
             particles,
+            pets,
         } => {
             use foresight_server::planning::bench::{run, Options};
             let report = run(&Options {
                 min_seconds: *min_seconds,
                 budgets: budgets.clone(),
                 particles: particles.clone(),
+                pets: *pets,
                 ..Options::default()
             })?;
             if json_out {

@@ -98,6 +98,9 @@ pub struct BenchRow {
 pub struct Report {
     /// Rayon threads used.
     pub threads: usize,
+    /// The kernel path of the forward, predict and rollout rows
+    /// ([`super::kernel::Isa::inference_path`]; training always runs on sgemm).
+    pub path: String,
     /// Measured sgemm peak (all threads), GFLOP/s.
     pub peak_gflops: f64,
     /// The options measured.
@@ -351,6 +354,7 @@ pub fn run(opts: &BenchOptions) -> Report {
     std::hint::black_box(sink);
     Report {
         threads,
+        path: super::kernel::isa().inference_path().to_string(),
         peak_gflops: peak,
         options: opts.clone(),
         rows,

@@ -8,15 +8,21 @@
 //! The ensemble is freshly initialised (untrained weights cost the same to evaluate); the
 //! cost is a declarative HalfCheetah-like cost (−velocity coordinate plus an action
 //! penalty), so no simulator is needed. The PETSUS mean path is on (as for RAZER): each
-//! candidate costs `P + E` network rows per step. FLOPs count the network matrix products
-//! only (2 × multiply–adds per row).
+//! candidate costs `P + E` network rows per step; with [`Options::pets`] it is off, as in a
+//! plain PETS planner (`P` rows per candidate and step), for equal-work comparisons with
+//! other planners. FLOPs count the network matrix products only (2 × multiply–adds per
+//! row). The report names the kernel path ([`crate::model::kernel::Isa::inference_path`])
+//! and the peak it measured; the peak is matrixmultiply's sgemm, which picks its own
+//! instruction set (a forced `FORESIGHT_ISA` lowers the ensemble's path, not the peak).
 //!
 //! Run it with `foresight bench plan` (or, from the repository, `cargo test --release -p
 //! foresight-server planning::bench -- --ignored --nocapture`). The table gives, per budget
 //! and particle count, the median and best milliseconds per planning step, the network rows
-//! per second, the achieved GFLOP/s and their ratio to the run's sgemm peak. Timings move
-//! with other load on the host (the median of a row moves, the best sgemm repetition does
-//! not), so compare rows of one run and repeat.
+//! (one member, one input) per second, the achieved GFLOP/s and their ratio to the run's sgemm peak, at the
+//! median step and at the best one. Timings move with other load on the host (the median
+//! of a row moves, the best sgemm repetition much less; the best step against the best
+//! peak compares the least disturbed repetition of each), so compare rows of one run and
+//! repeat.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -53,6 +59,8 @@ pub struct Options {
     pub particles: Vec<u32>,
     /// Minimum measured time per row, seconds (at least 3 planning steps are timed).
     pub min_seconds: f64,
+    /// Plan without the PETSUS mean path (what a plain PETS planner computes).
+    pub pets: bool,
 }
 
 impl Default for Options {
@@ -67,6 +75,7 @@ impl Default for Options {
             budgets: vec![100, 300, 1000],
             particles: vec![5, 20],
             min_seconds: 1.0,
+            pets: false,
         }
     }
 }
@@ -92,6 +101,9 @@ pub struct Row {
     pub gflops: f64,
     /// `gflops / peak_gflops`.
     pub ratio_to_peak: f64,
+    /// The best step's GFLOP/s over `peak_gflops`: the least disturbed repetition of each,
+    /// which on a loaded host compares like with like better than the median.
+    pub best_ratio_to_peak: f64,
 }
 
 /// Result of [`run`].
@@ -99,6 +111,8 @@ pub struct Row {
 pub struct Report {
     /// Rayon threads.
     pub threads: usize,
+    /// The kernel path the ensemble ran ([`crate::model::kernel::Isa::inference_path`]).
+    pub path: String,
     /// sgemm peak (1500×200×200 split over all threads), GFLOP/s.
     pub peak_gflops: f64,
     /// The options measured.
@@ -111,29 +125,39 @@ impl Report {
     /// A plain-text table.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "threads {}, sgemm peak {:.1} GFLOP/s\n{:>7} {:>9} {:>5} {:>6} {:>10} {:>14} {:>9} {:>7}\n",
+            "threads {}, path {}, {}, sgemm peak {:.1} GFLOP/s\n{:>7} {:>9} {:>5} {:>6} {:>10} {:>10} {:>14} {:>9} {:>7} {:>7}\n",
             self.threads,
+            self.path,
+            if self.options.pets {
+                "PETS (no mean path)"
+            } else {
+                "PETSUS mean path"
+            },
             self.peak_gflops,
             "budget",
             "particles",
             "iters",
             "trajs",
             "ms/step",
-            "evals/s",
+            "best ms",
+            "rows/s",
             "GFLOP/s",
-            "%peak"
+            "%peak",
+            "best %"
         );
         for r in &self.rows {
             s += &format!(
-                "{:>7} {:>9} {:>5} {:>6} {:>10.2} {:>14.3e} {:>9.1} {:>6.1}%\n",
+                "{:>7} {:>9} {:>5} {:>6} {:>10.2} {:>10.2} {:>14.3e} {:>9.1} {:>6.1}% {:>6.1}%\n",
                 r.budget,
                 r.particles,
                 r.iterations,
                 r.trajectories,
                 r.ms_per_step,
+                r.best_ms_per_step,
                 r.model_evals_per_s,
                 r.gflops,
-                100.0 * r.ratio_to_peak
+                100.0 * r.ratio_to_peak,
+                100.0 * r.best_ratio_to_peak
             );
         }
         s
@@ -259,7 +283,7 @@ fn run_in_pool(opts: &Options) -> Result<Report, PlanError> {
         let ens = Ensemble::new(&espec, opts.obs_dim, opts.act_dim, 7)
             .map_err(|e| PlanError::Model(e.to_string()))?;
         let macs = ens.macs_per_row() as f64;
-        let model = EnsembleModel::new(Arc::new(ens), &espec);
+        let model = EnsembleModel::new(Arc::new(ens), &espec).with_uncertainty(!opts.pets);
         for &budget in &opts.budgets {
             let spec = agent_spec(opts.obs_dim, opts.act_dim, budget, opts.horizon);
             let planner = Planner::new(&spec)?;
@@ -304,15 +328,18 @@ fn run_in_pool(opts: &Options) -> Result<Report, PlanError> {
                 model_evals_per_s: evals / med,
                 gflops,
                 ratio_to_peak: 0.0,
+                best_ratio_to_peak: 0.0,
             });
         }
     }
     let peak = peak.gflops();
     for r in &mut rows {
         r.ratio_to_peak = r.gflops / peak;
+        r.best_ratio_to_peak = r.gflops * r.ms_per_step / r.best_ms_per_step / peak;
     }
     Ok(Report {
         threads: rayon::current_num_threads(),
+        path: crate::model::kernel::isa().inference_path().to_string(),
         peak_gflops: peak,
         options: opts.clone(),
         rows,
@@ -325,7 +352,7 @@ mod tests {
 
     #[test]
     fn small_bench_runs() {
-        let r = run(&Options {
+        let opts = Options {
             obs_dim: 4,
             act_dim: 2,
             members: 2,
@@ -335,11 +362,21 @@ mod tests {
             budgets: vec![50],
             particles: vec![2],
             min_seconds: 0.0,
-        })
-        .unwrap();
+            pets: false,
+        };
+        let r = run(&opts).unwrap();
         assert_eq!(r.rows.len(), 1);
         assert!(r.rows[0].ms_per_step > 0.0 && r.rows[0].gflops > 0.0);
-        assert!(r.table().contains("budget"));
+        assert!(r.table().contains("budget") && r.table().contains(&r.path));
+        // Without the mean path a step evaluates P rows per candidate instead of P + E.
+        let pets = run(&Options { pets: true, ..opts }).unwrap();
+        let per_s = |r: &Report| r.rows[0].model_evals_per_s * r.rows[0].ms_per_step;
+        let ratio = per_s(&pets) / per_s(&r);
+        assert!(
+            (ratio - 2.0 / 4.0).abs() < 1e-9,
+            "rows per step ratio {ratio}"
+        );
+        assert!(pets.table().contains("PETS (no mean path)"));
     }
 
     /// The full benchmark: `cargo test --release -p foresight-server planning::bench --
