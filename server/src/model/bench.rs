@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::kernel::{gemm, run_batched, BatchWorkspace};
+use super::kernel::{gemm, run_batched, run_members, BatchWorkspace, PackedNets};
 use super::{
     Ensemble, MemberPredictions, RolloutRequest, RolloutWorkspace, TrainConfig, Transitions,
 };
@@ -263,6 +263,51 @@ pub fn run(opts: &BenchOptions) -> Report {
         t_fwd,
     ));
 
+    // 2b. Planning-sized calls: 40 rows per member per call (a budget-100 rollout task's
+    //     share), repeated to the FLOPs of one peak repetition, on this path and on sgemm
+    //     in alternation, so the packed kernel and sgemm meet the same machine.
+    let small = 40usize.min(r);
+    let small_calls = (r / small).max(1);
+    let small_counts = vec![small; e];
+    let mut small_ws = BatchWorkspace::default();
+    small_ws.reserve(model.networks(), small);
+    let mut small_sgemm_ws = small_ws.clone();
+    let small_flops = 2.0 * macs * (small * e * small_calls) as f64;
+    let run_small = |pk: Option<&PackedNets>, ws: &mut BatchWorkspace| {
+        for _ in 0..small_calls {
+            run_members(
+                model.networks(),
+                pk,
+                &small_counts,
+                ws,
+                None,
+                |_, r0, inp| inp.copy_from_slice(&x[r0 * ind..r0 * ind + inp.len()]),
+                |_, _, _| {},
+            )
+        }
+    };
+    let (t_packed, t_sgemm) = time_interleaved(
+        opts.min_seconds,
+        &mut || run_small(packed, &mut small_ws),
+        &mut || run_small(None, &mut small_sgemm_ws),
+    );
+    let t_one_small = time(opts.min_seconds, || {
+        for _ in 0..(calls * 2).div_ceil(threads.max(1)) {
+            gemm(m / 2, k, n, &a, &b, 0.0, &mut c1)
+        }
+    });
+    let one_peak =
+        flops * ((calls * 2).div_ceil(threads.max(1))) as f64 / 2.0 / t_one_small.0 / 1e9;
+    for (label, t) in [("this path", t_packed), ("sgemm", t_sgemm)] {
+        rows.push(row(
+            format!("forward {small} rows/member/call, 1 thread, {label}"),
+            Some(small_flops),
+            Some((small * e * small_calls) as f64),
+            Some(one_peak),
+            t,
+        ));
+    }
+
     // 3. One-step prediction (normalisation and decoding included).
     let obs: Vec<f32> = (0..r * od).map(|_| rng.random_range(-1.0..1.0)).collect();
     let act: Vec<f32> = (0..r * ad).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -377,7 +422,7 @@ mod tests {
             ..Default::default()
         };
         let r = run(&opts);
-        assert_eq!(r.rows.len(), 6);
+        assert_eq!(r.rows.len(), 8);
         assert!(r.peak_gflops > 0.0);
         assert!(r.rows.iter().all(|x| x.best_ms > 0.0));
         serde_json::to_string(&r).unwrap();
