@@ -86,6 +86,10 @@ struct EpisodeInfo {
     last_used: Instant,
 }
 
+/// Episodes whose controller the `auto` schedule remembers (the least recently used beyond
+/// it is forgotten).
+const SCHEDULED_EPISODES: usize = 16_384;
+
 /// An agent's policy side (see the module docs).
 pub struct Apex {
     slot: Arc<Slot<GaussianPolicy>>,
@@ -192,6 +196,13 @@ impl Apex {
         let now = Instant::now();
         let mut map = self.episodes.lock().expect("apex episodes");
         map.retain(|_, e| now.duration_since(e.last_used) <= idle);
+        // Invented episode ids must not grow the schedule without bound: beyond the cap the
+        // least recently used entry goes (its episode is then scheduled afresh).
+        if map.len() >= SCHEDULED_EPISODES && !map.contains_key(&req.episode) {
+            if let Some(&old) = map.iter().min_by_key(|(_, e)| e.last_used).map(|(k, _)| k) {
+                map.remove(&old);
+            }
+        }
         let trained = self.version() > 0;
         let e = map.entry(req.episode).or_insert_with(|| {
             let k = self.started_episodes.fetch_add(1, Ordering::Relaxed);

@@ -13,7 +13,15 @@
 //! | [`agent`] | one learner running trials on an [`Env`](foresight_envs::Env) and training between them | Alg. 1 |
 //!
 //! Every choice the thesis leaves open is a field of [`CwycConfig`] (serde, defaults = the
-//! thesis' values where it gives them).
+//! thesis' values where it gives them):
+//! success rate over the last `Z` = 10 attempts, divided by `Z` as in eq. 3.4; progress
+//! `ρ = (sr(i) − sr(i−Z))/Z`. The scheduler normalises `|ρ|` over tasks (else β·surprise
+//! always wins) and adds `q₀` = 0.01 to Q when drawing; past surprises fade by 0.99 per trial
+//! (scheduler and planner). B has an explicit start column, empty windows count 0, `q₀` =
+//! 1e-4; the chain is backtracked greedily on B (ties to the start). Surprise moments are
+//! exact for 10⁴ derivatives, then exponential; none before 100. Networks see inputs scaled
+//! to [−1, 1] by the bounds; the skills' reward is eq. 3.2 over the half-range² (Q stays
+//! small). Sub-goals: exact least squares with ridge 1e-3 towards the current observation.
 
 pub mod agent;
 pub mod goal_proposal;
