@@ -40,7 +40,11 @@
 //! retries for at most one [`ClientConfig::timeout`], so that a missing daemon is reported
 //! quickly; once a daemon has answered, it retries for up to [`ClientConfig::recovery`],
 //! which rides through a daemon restart: the Zenoh session reconnects by itself, and the
-//! query is answered by the restarted daemon. Retries are safe: `act` is a pure query,
+//! query is answered by the restarted daemon. Where several daemons serve the prefix, the
+//! others answer `unknown_agent` while the one hosting an agent is away: once a daemon has
+//! served an agent to this client, an [`AgentHandle`]'s `unknown_agent` is retried within
+//! the same window too, and after it the error says the agent's daemon is away (a deleted
+//! agent is reported after that window as well). Retries are safe: `act` is a pure query,
 //! `ingest` is de-duplicated by the daemon on `(episode, step)`, a configuration patch is
 //! idempotent, and a repeated agent creation that finds the agent already there returns
 //! its spec.
@@ -50,9 +54,10 @@
 pub mod episode;
 pub mod runner;
 
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use foresight_proto::{
@@ -324,6 +329,9 @@ pub struct Client {
     endpoints: String,
     /// A daemon has answered this client at least once.
     answered: Arc<AtomicBool>,
+    /// Agents a daemon has served this client: `unknown_agent` for one of them means its
+    /// daemon is away (another daemon answered), so it is retried like no reply.
+    served: Arc<Mutex<HashSet<String>>>,
 }
 
 impl Client {
@@ -343,6 +351,7 @@ impl Client {
             recovery: cfg.recovery,
             endpoints: cfg.connect.join(","),
             answered: Arc::new(AtomicBool::new(false)),
+            served: Arc::default(),
         })
     }
 
@@ -459,7 +468,7 @@ impl Client {
 
     async fn create_agent_at(&self, key: &str, spec: &AgentSpec) -> Result<AgentSpec, ClientError> {
         match self
-            .call_counted(key, encode(spec), self.patience(), true)
+            .call_counted(key, encode(spec), self.patience(), true, None)
             .await
         {
             (Err(e), attempts) if attempts > 1 && e.code() == Some(ErrorCode::AgentExists) => {
@@ -484,7 +493,7 @@ impl Client {
             remove_data,
         };
         match self
-            .call_counted::<AgentList>(&key, encode(&msg), self.patience(), true)
+            .call_counted::<AgentList>(&key, encode(&msg), self.patience(), true, None)
             .await
         {
             (Ok(list), _) => Ok(list.agents),
@@ -611,6 +620,32 @@ impl Client {
         self.call(key, payload, self.patience(), true).await
     }
 
+    /// [`request`](Self::request) on a key of agent `agent`: once a daemon has served the
+    /// agent, its `unknown_agent` is retried too (the daemon hosting it is away while
+    /// another answers), and reported after the recovery window as such.
+    async fn agent_request<M: Message>(
+        &self,
+        agent: &str,
+        key: &str,
+        payload: Vec<u8>,
+    ) -> Result<M, ClientError> {
+        self.call_counted(key, payload, self.patience(), true, Some(agent))
+            .await
+            .0
+    }
+
+    fn was_served(&self, agent: &str) -> bool {
+        self.served.lock().is_ok_and(|s| s.contains(agent))
+    }
+
+    fn mark_served(&self, agent: &str) {
+        if let Ok(mut s) = self.served.lock() {
+            if !s.contains(agent) {
+                s.insert(agent.to_string());
+            }
+        }
+    }
+
     /// How long a query retries now: one timeout before any daemon answered, the recovery
     /// window after.
     fn patience(&self) -> Duration {
@@ -643,17 +678,21 @@ impl Client {
         patience: Duration,
         mark: bool,
     ) -> Result<M, ClientError> {
-        self.call_counted(key, payload, patience, mark).await.0
+        self.call_counted(key, payload, patience, mark, None)
+            .await
+            .0
     }
 
     /// [`Client::call`], also returning the attempts made (an admin request whose first
-    /// attempt's reply was lost may find its own effect on the retry).
+    /// attempt's reply was lost may find its own effect on the retry). With `agent`, the
+    /// key is that agent's (see [`agent_request`](Self::agent_request)).
     async fn call_counted<M: Message>(
         &self,
         key: &str,
         payload: Vec<u8>,
         patience: Duration,
         mark: bool,
+        agent: Option<&str>,
     ) -> (Result<M, ClientError>, u32) {
         let started = Instant::now();
         let mut delay = BACKOFF_START;
@@ -665,13 +704,39 @@ impl Client {
                     if mark {
                         self.mark_answered();
                     }
+                    if let Some(a) = agent {
+                        self.mark_served(a);
+                    }
                     return (Ok(m), attempts);
                 }
                 Err(e) => {
                     if mark && matches!(e, ClientError::Rejected { .. }) {
                         self.mark_answered();
                     }
-                    if !e.is_transient() || started.elapsed() + delay >= patience {
+                    let away = agent.filter(|a| {
+                        e.code() == Some(ErrorCode::UnknownAgent) && self.was_served(a)
+                    });
+                    let retry = e.is_transient() || away.is_some();
+                    if !retry || started.elapsed() + delay >= patience {
+                        let e = match (away, e) {
+                            (
+                                Some(a),
+                                ClientError::Rejected {
+                                    code,
+                                    name,
+                                    message,
+                                },
+                            ) => ClientError::Rejected {
+                                code,
+                                name,
+                                message: format!(
+                                    "{message} (agent {a} was served before: the daemon \
+                                         hosting it has been away for {:.1} s)",
+                                    started.elapsed().as_secs_f64()
+                                ),
+                            },
+                            (_, e) => e,
+                        };
                         return (Err(self.give_up(e, key, started)), attempts);
                     }
                     tracing::debug!(key, error = %e, "retrying in {delay:?}");
@@ -735,7 +800,9 @@ impl AgentHandle {
     /// Sends a full [`ActRequest`].
     pub async fn act_with(&self, req: &ActRequest) -> Result<ActReply, ClientError> {
         let key = self.client.keys.act(&self.name);
-        self.client.request(&key, encode(req)).await
+        self.client
+            .agent_request(&self.name, &key, encode(req))
+            .await
     }
 
     /// Stores transitions durably and returns the daemon's acknowledgement, summed over
@@ -764,7 +831,7 @@ impl AgentHandle {
     pub async fn ingest_batch(&self, batch: &[Transition]) -> Result<IngestAck, ClientError> {
         let key = self.client.keys.ingest(&self.name);
         let payload = encode(&TransitionBatch::new(batch.to_vec()));
-        let ack: IngestAck = self.client.request(&key, payload).await?;
+        let ack: IngestAck = self.client.agent_request(&self.name, &key, payload).await?;
         if (ack.accepted as usize + ack.duplicates as usize) != batch.len() {
             return Err(ClientError::Decode(format!(
                 "ingest ack accounts for {} accepted + {} duplicates of a batch of {}",
@@ -793,7 +860,9 @@ impl AgentHandle {
     /// The agent's status.
     pub async fn status(&self) -> Result<AgentStatus, ClientError> {
         let key = self.client.keys.status(&self.name);
-        self.client.request(&key, Vec::new()).await
+        self.client
+            .agent_request(&self.name, &key, Vec::new())
+            .await
     }
 
     /// Waits until the daemon has finished a training job beyond `trainings_done` (an
@@ -837,13 +906,17 @@ impl AgentHandle {
     /// The agent's effective spec.
     pub async fn spec(&self) -> Result<AgentSpec, ClientError> {
         let key = self.client.keys.config(&self.name);
-        self.client.request(&key, Vec::new()).await
+        self.client
+            .agent_request(&self.name, &key, Vec::new())
+            .await
     }
 
     /// Applies a configuration patch; returns the new effective spec.
     pub async fn configure(&self, patch: &ConfigPatch) -> Result<AgentSpec, ClientError> {
         let key = self.client.keys.config(&self.name);
-        self.client.request(&key, encode(patch)).await
+        self.client
+            .agent_request(&self.name, &key, encode(patch))
+            .await
     }
 
     /// Starts numbering episodes of this agent and streaming their transitions (see

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use foresight_client::{ActOptions, Client, ClientConfig, ClientError, EpisodeOptions};
 use foresight_proto::{ActMode, AgentSpec, ConfigPatch, ErrorCode, Goal, PlannerKind, Transition};
-use foresight_testkit::{free_port, Daemon};
+use foresight_testkit::{connect_client, free_port, Daemon};
 
 const CONFIG: &str = "[[agents]]\nname = \"pend\"\nenv = \"pendulum\"\n\
     planner = { kind = \"random_shooting\", budget = 64, horizon = 10 }\n";
@@ -26,17 +26,12 @@ fn transition(episode: u64, step: u32) -> Transition {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn library_against_the_real_daemon() {
     let (mut daemon, dir) = Daemon::start_in_temp_dir("api", CONFIG);
-    let client = Client::connect(&ClientConfig {
+    let client = connect_client(&ClientConfig {
         connect: vec![daemon.endpoint.clone()],
         timeout: Duration::from_secs(5),
         ..ClientConfig::default()
     })
-    .await
-    .unwrap();
-    client
-        .wait_for_daemon(Duration::from_secs(20))
-        .await
-        .unwrap();
+    .await;
     let agent = client.agent("pend");
 
     // act, plain and with options.

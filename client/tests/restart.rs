@@ -1,6 +1,8 @@
 //! The client rides through a daemon restart: the real `foresightd` binary is SIGKILLed
 //! mid-episode and started again on the same port and data directory; the episode goes on,
 //! and the daemon's replay log holds exactly the episode's steps, none twice, none lost.
+//! The same holds where a second daemon answers `unknown_agent` while the agent's own one
+//! is away.
 //!
 //! Needs the daemon binary: `cargo build --release -p foresight-server --bin foresightd`.
 //! It is found through `$FORESIGHTD`, else next to this test's profile directory
@@ -11,8 +13,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use foresight_client::{Client, ClientConfig, EpisodeOptions};
-use foresight_proto::Transition;
-use foresight_testkit::Daemon;
+use foresight_proto::{ErrorCode, Transition};
+use foresight_testkit::{connect_client, Daemon};
 
 /// Reads every record of the replay log as written (duplicates included), from the
 /// documented format: `u32` length, `u32` CRC, then a transition in the wire encoding.
@@ -58,6 +60,17 @@ fn read_log(path: &Path) -> Vec<Transition> {
     out
 }
 
+/// A client of `connect` whose queries retry for 30 s once a daemon has answered.
+async fn riding_client(connect: Vec<String>) -> Client {
+    connect_client(&ClientConfig {
+        connect,
+        timeout: Duration::from_secs(2),
+        recovery: Duration::from_secs(30),
+        ..ClientConfig::default()
+    })
+    .await
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn episode_survives_daemon_restart_without_duplicates_or_losses() {
     let (daemon, dir) = Daemon::start_in_temp_dir(
@@ -68,18 +81,7 @@ async fn episode_survives_daemon_restart_without_duplicates_or_losses() {
     let endpoint = daemon.endpoint.clone();
     let daemon = Arc::new(Mutex::new(daemon));
 
-    let client = Client::connect(&ClientConfig {
-        connect: vec![endpoint.clone()],
-        timeout: Duration::from_secs(2),
-        recovery: Duration::from_secs(30),
-        ..ClientConfig::default()
-    })
-    .await
-    .unwrap();
-    client
-        .wait_for_daemon(Duration::from_secs(20))
-        .await
-        .expect("daemon up");
+    let client = riding_client(vec![endpoint.clone()]).await;
     let agent = client.agent("pend");
     let episodes = agent.episodes(EpisodeOptions {
         batch: 16,
@@ -158,4 +160,78 @@ async fn episode_survives_daemon_restart_without_duplicates_or_losses() {
     log.sort_by_key(|t| (t.episode, t.step));
     assert_eq!(log, recorded);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_rides_through_its_daemon_leaving_while_another_daemon_answers() {
+    let agent_cfg = |name: &str| {
+        format!(
+            "[[agents]]\nname = \"{name}\"\nenv = \"pendulum\"\n\
+             planner = {{ kind = \"random_shooting\", budget = 32, horizon = 8 }}\n"
+        )
+    };
+    let (home, dir) = Daemon::start_in_temp_dir("away-home", &agent_cfg("pend"));
+    let (other, other_dir) = Daemon::start_in_temp_dir("away-other", &agent_cfg("else"));
+    let client = riding_client(vec![home.endpoint.clone(), other.endpoint.clone()]).await;
+    let home = Arc::new(Mutex::new(home));
+    let agent = client.agent("pend");
+    let mut env = foresight_envs::make("pendulum").unwrap();
+    let mut obs = env.reset(3);
+    let mut next = vec![0.0f32; env.obs_dim()];
+    let (episode, steps, leave_at) = (5u64, 90u32, 30u32);
+    let mut comeback = None;
+    for step in 0..steps {
+        if step == leave_at {
+            home.lock().unwrap().kill();
+            // While it is away only the other daemon answers: without recovery, a clear
+            // error naming the agent's absent daemon.
+            let e = client
+                .with_recovery(Duration::ZERO)
+                .with_timeout(Duration::from_millis(300))
+                .agent("pend")
+                .act(episode + 1, 0, obs.clone())
+                .await
+                .expect_err("nobody serves pend now");
+            assert_eq!(e.code(), Some(ErrorCode::UnknownAgent), "{e}");
+            assert!(e.to_string().contains("away"), "{e}");
+            let h = home.clone();
+            comeback = Some(std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(1500));
+                h.lock().unwrap().spawn();
+            }));
+        }
+        // With recovery, the query in flight waits for the daemon to come back.
+        let reply = agent
+            .act(episode, step, obs.clone())
+            .await
+            .unwrap_or_else(|e| panic!("act at step {step}: {e}"));
+        let info = env.step_into(&reply.action, &mut next);
+        let t = Transition {
+            episode,
+            step,
+            observation: obs.clone(),
+            action: reply.action,
+            reward: info.reward,
+            next_observation: next.clone(),
+            terminated: false,
+            truncated: step + 1 == steps,
+        };
+        let ack = agent
+            .ingest(std::slice::from_ref(&t))
+            .await
+            .expect("ingest");
+        assert_eq!(ack.accepted, 1, "step {step} stored once");
+        obs.copy_from_slice(&next);
+    }
+    comeback.expect("the daemon left").join().unwrap();
+    assert_eq!(agent.status().await.unwrap().transitions, u64::from(steps));
+    client.close().await.unwrap();
+    home.lock().unwrap().terminate(Duration::from_secs(10));
+    let mut log = read_log(&dir.join("data/agents/pend/replay.log"));
+    log.sort_by_key(|t| t.step);
+    let logged: Vec<u32> = log.iter().map(|t| t.step).collect();
+    assert_eq!(logged, (0..steps).collect::<Vec<_>>(), "every step once");
+    drop(other);
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&other_dir);
 }

@@ -17,14 +17,11 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use foresight_client::Client;
-use foresight_proto::{
-    encode, ActReply, AgentSpec, Controller, ErrorCode, PlannerKind, PlannerSpec, PROTOCOL_VERSION,
-};
+use foresight_proto::{AgentSpec, ErrorCode, PlannerKind, PlannerSpec};
 use foresight_testkit::{
-    enter_netns, foresight_cli, foresightd, temp_dir, transition, Proc, Relay, SecureFiles,
-    Topology,
+    enter_netns, foresight_cli, foresightd, rogue_queryable, temp_dir, transition, Proc, Relay,
+    SecureFiles, Topology, FORGED_MODEL_VERSION,
 };
-use zenoh::Wait;
 
 /// One-way delay of every link end: the client ↔ daemon round trip through the router
 /// crosses two links, each delayed on both ends: 4 × 5 ms = 20 ms.
@@ -58,9 +55,8 @@ const ROUTER_DAEMON_PORT: u16 = 17448;
 /// The router, the daemons and the files of one run. Processes are declared before the
 /// topology so they are killed before their namespaces are removed.
 struct Net {
-    relays: Vec<Relay>,
-    /// The delay the relays add (zero where netem delays the links).
-    relay_delay: Duration,
+    /// Held for their lifetime: dropping one kills its relay.
+    _relays: Vec<Relay>,
     router: Proc,
     daemons: Vec<(String, Proc)>,
     files: SecureFiles,
@@ -108,8 +104,7 @@ impl Net {
         );
         let client_ep = format!("tls/{}:{CLIENT_PORT}", topo.host("client").hub_ip);
         let mut net = Net {
-            relays,
-            relay_delay,
+            _relays: relays,
             router,
             daemons: Vec::new(),
             files,
@@ -250,29 +245,7 @@ fn access_control_holds_across_hosts() {
         enter(&rogue_ns);
         rt().block_on(async move {
             let c = Client::connect(&rogue_cfg).await.expect("rogue login");
-            let forged = encode(&ActReply {
-                version: PROTOCOL_VERSION,
-                episode: 0,
-                step: 0,
-                action: vec![123.0],
-                controller: Controller::Planner,
-                model_version: 999,
-                planning_us: 0,
-                iterations: 0,
-                predicted_cost: 0.0,
-                aleatoric: 0.0,
-                epistemic: 0.0,
-                policy_version: 0,
-            });
-            let _qb = c
-                .session()
-                .declare_queryable("foresight/**")
-                .callback(move |query| {
-                    q.fetch_add(1, Ordering::SeqCst);
-                    let _ = query.reply(query.key_expr().clone(), forged.clone()).wait();
-                })
-                .await
-                .unwrap();
+            let _qb = rogue_queryable(c.session(), q).await;
             ready_tx.send(()).unwrap();
             let _ =
                 tokio::task::spawn_blocking(move || stop_rx.recv_timeout(Duration::from_secs(120)))
@@ -311,7 +284,7 @@ fn access_control_holds_across_hosts() {
                 .await
                 .expect("act");
             assert!(
-                r.action[0].abs() <= 2.0 && r.model_version != 999,
+                r.action[0].abs() <= 2.0 && r.model_version != FORGED_MODEL_VERSION,
                 "forged: {r:?}"
             );
         }
@@ -386,8 +359,9 @@ fn two_daemons_a_router_delay_and_a_cut_link() {
             .await
             .expect("gamma served");
 
-        // Daemon d2 leaves: its agents get a clear error (d1 answers unknown_agent), the
-        // other daemon's keep working; it comes back and they recover.
+        // Daemon d2 leaves: its agents get a clear error (d1 answers unknown_agent) once
+        // the client's recovery is over, the other daemon's keep working; it comes back and
+        // they recover.
         let i = net.daemons.iter().position(|(t, _)| t == "d2").unwrap();
         net.daemons[i].1.kill();
         let until = Instant::now() + Duration::from_secs(30);
@@ -411,13 +385,18 @@ fn two_daemons_a_router_delay_and_a_cut_link() {
             .act(2, 0, obs(0))
             .await
             .expect("alpha unaffected");
+        // An act sent while d2 is away waits (within the client's recovery) for its return.
+        let in_flight = tokio::spawn({
+            let c = client.clone();
+            async move { c.agent("beta").act(3, 0, obs(0)).await }
+        });
+        tokio::time::sleep(Duration::from_secs(1)).await;
         let p = net.spawn_daemon("d2", "beta");
         net.daemons[i].1 = p;
-        let until = Instant::now() + Duration::from_secs(60);
-        while client.agent("beta").act(3, 0, obs(0)).await.is_err() {
-            assert!(Instant::now() < until, "beta never came back");
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
+        in_flight
+            .await
+            .unwrap()
+            .expect("an act in flight while d2 was away is answered once it is back");
         net.wait_listed(&admin, &["alpha", "beta", "gamma"]).await;
 
         // The client's link is cut for 3 s while it ingests: the ingests in flight ride
@@ -460,152 +439,5 @@ fn two_daemons_a_router_delay_and_a_cut_link() {
         admin.close().await.unwrap();
     });
     drop(runtime);
-    let _ = std::fs::remove_dir_all(&net.dir);
-}
-
-/// `p50` and `p99` of `samples`.
-fn quantiles(samples: &mut [Duration]) -> (Duration, Duration) {
-    samples.sort();
-    let at = |q: f64| samples[((samples.len() - 1) as f64 * q).round() as usize];
-    (at(0.5), at(0.99))
-}
-
-/// Benchmark (run with `--run-ignored only`): the act round trip through a router with the
-/// secure deployment (TLS, passwords, access control) against a plain-TCP router on the
-/// same emulated hosts, without and with netem delay. Prints a table: p50/p99 round trip,
-/// the TLS/TCP ratio, and the time above emulated RTT + planning.
-#[test]
-#[ignore = "benchmark: prints a table"]
-fn bench_act_through_router_tls_vs_tcp() {
-    let Some(topo) = topology(&["d1", "client"]) else {
-        return;
-    };
-    let mut net = Net::start("netns-bench", topo, &[("d1", "alpha")]);
-    // The plain side: a router without TLS, auth or ACL on another port, and a daemon.
-    let plain_port = 7457;
-    let plain_router = std::fs::write(
-        net.dir.join("plain-router.json5"),
-        r#"{ mode: "router", scouting: { multicast: { enabled: false } } }"#,
-    )
-    .map(|_| {
-        let mut cmd = Topology::command(&net.topo.hub, foresight_cli());
-        cmd.arg("router")
-            .arg("--zenoh-config")
-            .arg(net.dir.join("plain-router.json5"))
-            .arg("--listen")
-            .arg(format!("tcp/127.0.0.1:{}", plain_port + 10000));
-        Proc::spawn("plain router", cmd, &net.dir.join("plain-router.log"))
-    })
-    .unwrap();
-    for h in &net.topo.hosts {
-        let relay = Relay::start(
-            &net.topo.hub,
-            format!("{}:{plain_port}", h.hub_ip).parse().unwrap(),
-            format!("127.0.0.1:{}", plain_port + 10000).parse().unwrap(),
-            net.relay_delay,
-        )
-        .expect("relay");
-        net.relays.push(relay);
-    }
-    std::thread::sleep(Duration::from_millis(500));
-    let d1 = net.topo.host("d1").clone();
-    let plain_cfg = net.dir.join("plain.toml");
-    std::fs::write(
-        &plain_cfg,
-        format!(
-            r#"
-mode = "client"
-listen = []
-connect = ["tcp/{}:{plain_port}"]
-compute_threads = 1
-[[agents]]
-name = "alpha"
-env = "pendulum"
-seed = 1
-planner = {{ kind = "random_shooting", budget = 100, horizon = 15 }}
-"#,
-            d1.hub_ip
-        ),
-    )
-    .unwrap();
-    let mut cmd = Topology::command(&d1.ns, foresightd());
-    cmd.arg("--config")
-        .arg(&plain_cfg)
-        .arg("--data-dir")
-        .arg(net.dir.join("data-plain"))
-        .arg("--log-level")
-        .arg("warn");
-    let plain_daemon = Proc::spawn("plain daemon", cmd, &net.dir.join("plain.log"));
-    enter(&net.topo.host("client").ns);
-    let queries = 200u32;
-    let rows = rt().block_on(async {
-        let admin = net.connect("admin.json5").await;
-        net.wait_listed(&admin, &["alpha"]).await;
-        let tls = net.connect("client.json5").await;
-        let plain = Client::connect(&foresight_client::ClientConfig {
-            connect: vec![format!(
-                "tcp/{}:{plain_port}",
-                net.topo.host("client").hub_ip
-            )],
-            mode: "client".into(),
-            timeout: Duration::from_secs(5),
-            ..foresight_client::ClientConfig::default()
-        })
-        .await
-        .expect("plain client");
-        let mut rows = Vec::new();
-        {
-            let one_way = ONE_WAY;
-            let rtt = one_way * 4;
-            let mut samples = [Vec::new(), Vec::new()];
-            let mut above = [Vec::new(), Vec::new()];
-            for (i, c) in [&plain, &tls].iter().enumerate() {
-                // Warm up: sessions learn the queryables, the daemon its episode.
-                let until = Instant::now() + Duration::from_secs(30);
-                while c.agent("alpha").act(9, 0, obs(0)).await.is_err() {
-                    assert!(Instant::now() < until, "no daemon behind router {i}");
-                }
-            }
-            // Interleaved, so drift on the shared host hits both alike.
-            for step in 1..=queries {
-                for (i, c) in [&plain, &tls].iter().enumerate() {
-                    let t = Instant::now();
-                    let r = c
-                        .agent("alpha")
-                        .act(10 + one_way.as_millis() as u64, step, obs(step))
-                        .await
-                        .unwrap();
-                    let took = t.elapsed();
-                    samples[i].push(took);
-                    above[i].push(took.saturating_sub(rtt + Duration::from_micros(r.planning_us)));
-                }
-            }
-            let (tcp50, tcp99) = quantiles(&mut samples[0]);
-            let (tls50, tls99) = quantiles(&mut samples[1]);
-            let (tcp_over, _) = quantiles(&mut above[0]);
-            let (tls_over, _) = quantiles(&mut above[1]);
-            rows.push((rtt, tcp50, tcp99, tls50, tls99, tcp_over, tls_over));
-        }
-        rows
-    });
-    println!("act round trip client → router → daemon, {queries} acts each, pendulum random shooting 100×15");
-    println!("| emulated RTT | TCP p50 | TCP p99 | TLS+auth+ACL p50 | TLS p99 | TLS/TCP p50 | above RTT+planning TCP / TLS (p50) |");
-    println!("| --- | --- | --- | --- | --- | --- | --- |");
-    for (rtt, tcp50, tcp99, tls50, tls99, tcp_over, tls_over) in rows {
-        println!(
-            "| {:.1} ms | {:.2} ms | {:.2} ms | {:.2} ms | {:.2} ms | {:.2} | {:.2} / {:.2} ms |",
-            rtt.as_secs_f64() * 1e3,
-            tcp50.as_secs_f64() * 1e3,
-            tcp99.as_secs_f64() * 1e3,
-            tls50.as_secs_f64() * 1e3,
-            tls99.as_secs_f64() * 1e3,
-            tls50.as_secs_f64() / tcp50.as_secs_f64(),
-            tcp_over.as_secs_f64() * 1e3,
-            tls_over.as_secs_f64() * 1e3,
-        );
-    }
-    drop(plain_daemon);
-    drop(plain_router);
-    net.daemons.clear();
     let _ = std::fs::remove_dir_all(&net.dir);
 }

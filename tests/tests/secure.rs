@@ -12,13 +12,13 @@ use std::time::{Duration, Instant};
 
 use foresight_client::{Client, ClientError};
 use foresight_proto::{
-    decode, encode, ActReply, AgentSpec, ConfigPatch, Controller, Event, EventKind, PlannerKind,
-    PlannerSpec, PROTOCOL_VERSION,
+    decode, encode, AgentSpec, ConfigPatch, Event, EventKind, PlannerKind, PlannerSpec,
+    PROTOCOL_VERSION,
 };
 use foresight_testkit::{
-    foresight_cli, foresightd, free_port, temp_dir, transition, Proc, SecureFiles,
+    foresight_cli, foresightd, free_port, rogue_queryable, temp_dir, transition, Proc, SecureFiles,
+    FORGED_MODEL_VERSION,
 };
-use zenoh::Wait;
 
 /// A running secure network on loopback.
 struct Net {
@@ -330,29 +330,7 @@ fn a_rogue_with_a_login_cannot_answer_publish_or_listen() {
                 .await
                 .expect("a rogue with a valid login connects");
             let s = rogue.session().clone();
-            let q = queries.clone();
-            let forged = encode(&ActReply {
-                version: PROTOCOL_VERSION,
-                episode: 0,
-                step: 0,
-                action: vec![123.0],
-                controller: Controller::Planner,
-                model_version: 999,
-                planning_us: 0,
-                iterations: 0,
-                predicted_cost: 0.0,
-                aleatoric: 0.0,
-                epistemic: 0.0,
-                policy_version: 0,
-            });
-            let queryable = s
-                .declare_queryable("foresight/**")
-                .callback(move |query| {
-                    q.fetch_add(1, Ordering::SeqCst);
-                    let _ = query.reply(query.key_expr().clone(), forged.clone()).wait();
-                })
-                .await
-                .expect("declare");
+            let queryable = rogue_queryable(&s, queries.clone()).await;
             let o = overheard.clone();
             let sub = s
                 .declare_subscriber("foresight/agents/*/transitions")
@@ -391,7 +369,7 @@ fn a_rogue_with_a_login_cannot_answer_publish_or_listen() {
                 .await
                 .expect("act");
             assert!(
-                r.action[0].abs() <= 2.0 && r.model_version != 999,
+                r.action[0].abs() <= 2.0 && r.model_version != FORGED_MODEL_VERSION,
                 "forged reply: {r:?}"
             );
         }

@@ -10,6 +10,8 @@ use foresight_proto::{ActMode, ActRequest, AgentSpec, PolicySpec};
 use foresight_server::service::{Daemon, DaemonConfig};
 use serde::Serialize;
 
+use crate::pct;
+
 /// `act` latency of one mode through the daemon.
 #[derive(Debug, Clone, Serialize)]
 pub struct ActRow {
@@ -27,12 +29,6 @@ pub struct ActRow {
     pub server_p99_us: u64,
 }
 
-fn pct(v: &[u64], q: f64) -> u64 {
-    v.get(((v.len() as f64 - 1.0) * q).round() as usize)
-        .copied()
-        .unwrap_or(0)
-}
-
 /// Runs the daemon half with `queries` queries per mode on a pendulum agent (ground-truth
 /// model, iCEM budget 300, H 30, policy `hidden_layers × hidden_width`).
 pub async fn act_rows(
@@ -40,10 +36,7 @@ pub async fn act_rows(
     hidden_layers: u32,
     hidden_width: u32,
 ) -> anyhow::Result<Vec<ActRow>> {
-    let port = {
-        let l = std::net::TcpListener::bind("127.0.0.1:0")?;
-        l.local_addr()?.port()
-    };
+    let port = crate::free_port()?;
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let data_dir = std::env::temp_dir().join(format!(
         "foresight-bench-policy-{}-{port}",

@@ -43,6 +43,7 @@ use foresight_server::store::{FsyncMode, ReplayStore, SharedStore, StoreConfig};
 use serde::Serialize;
 use zenoh::Wait;
 
+use crate::free_port;
 use foresight_client::{Client, ClientConfig};
 
 /// What to measure.
@@ -270,12 +271,6 @@ fn pendulum_transition(i: u32) -> Transition {
         terminated: false,
         truncated: false,
     }
-}
-
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
 }
 
 /// Runs the benchmark (see the module docs). Takes a few tens of seconds with the

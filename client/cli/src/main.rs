@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use foresight_cli::free_port;
 use foresight_client::runner::{run_episodes, EpisodeReport, RunOptions};
 use foresight_client::{Client, ClientConfig, DEFAULT_ENDPOINT};
 use foresight_proto::{AgentSpec, AgentStatus, PlannerKind};
@@ -150,6 +151,20 @@ enum Command {
         #[arg(long)]
         listen: Vec<String>,
     },
+    /// Relay TCP connections from `--listen` to `--to`, delaying every byte by `--delay-ms`
+    /// each way, until SIGINT/SIGTERM: link delay without root or `tc netem`, to try a
+    /// deployment under latency. Bytes pass untouched, so TLS runs end to end.
+    Relay {
+        /// Address to listen on, e.g. `127.0.0.1:17447`.
+        #[arg(long)]
+        listen: std::net::SocketAddr,
+        /// Address to relay to, e.g. a router's `127.0.0.1:7447`.
+        #[arg(long)]
+        to: std::net::SocketAddr,
+        /// Delay added to each direction, milliseconds.
+        #[arg(long, default_value_t = 0.0)]
+        delay_ms: f64,
+    },
     /// Benchmarks (tables, or JSON lines with --json); figures are ratios against baselines
     /// measured in the same run.
     Bench {
@@ -216,6 +231,21 @@ enum BenchCommand {
         #[arg(long, default_value_t = 128)]
         hidden_width: u32,
     },
+    /// `act` round trip through a router with the secure deployment (TLS, mutual TLS,
+    /// passwords, access control) against plain TCP, on loopback with emulated link delay
+    /// (a delaying relay); ratios and time above the emulated round trip.
+    Router {
+        /// Output directory of `deploy/secure/make-dev-certs.sh DIR` (default: made now in
+        /// a temporary directory by that script, run from the repository's root).
+        #[arg(long)]
+        secure_dir: Option<PathBuf>,
+        /// One-way delays of the client's link, milliseconds, comma-separated.
+        #[arg(long, value_delimiter = ',', default_values_t = [0.0f64, 5.0, 20.0])]
+        delays_ms: Vec<f64>,
+        /// Timed acts per side and delay.
+        #[arg(long, default_value_t = 200)]
+        queries: u32,
+    },
     /// iCEM planning steps on the learned ensemble at HalfCheetah sizes.
     Plan {
         /// Minimum measuring time per row, seconds.
@@ -249,21 +279,34 @@ fn client_config(cli: &Cli) -> ClientConfig {
     }
 }
 
+/// `foresight relay`: a delaying TCP relay until SIGINT/SIGTERM.
+async fn relay(
+    listen: std::net::SocketAddr,
+    to: std::net::SocketAddr,
+    delay_ms: f64,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        delay_ms.is_finite() && delay_ms >= 0.0,
+        "--delay-ms must be a non-negative number of milliseconds"
+    );
+    let delay = Duration::from_secs_f64(delay_ms / 1e3);
+    let relay = foresight_cli::relay::Relay::start(listen, to, delay)
+        .with_context(|| format!("cannot listen on {listen}"))?;
+    eprintln!(
+        "relay listening on {} → {to}, {delay_ms} ms each way",
+        relay.local_addr()
+    );
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+    Ok(())
+}
+
 /// `foresight router`: a Zenoh session in router mode, configured from the file.
 async fn router(cli: &Cli, listen: &[String]) -> anyhow::Result<()> {
-    let mut zc = match &cli.zenoh_config {
-        Some(p) => zenoh::Config::from_file(p)
-            .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", p.display()))?,
-        None => zenoh::Config::default(),
-    };
-    let set = |zc: &mut zenoh::Config, k: &str, v: String| {
-        zc.insert_json5(k, &v)
-            .map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
-    };
-    set(&mut zc, "mode", "\"router\"".to_string())?;
-    if !listen.is_empty() {
-        set(&mut zc, "listen/endpoints", serde_json::to_string(listen)?)?;
-    }
+    let zc = foresight_cli::router::config(cli.zenoh_config.as_deref(), listen)?;
     let session = zenoh::open(zc)
         .await
         .map_err(|e| anyhow::anyhow!("cannot start the router: {e}"))?;
@@ -459,6 +502,11 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             quick,
         } => experiment(name, *seeds, out.clone(), *quick, cli.json),
         Command::Router { listen } => router(&cli, listen).await,
+        Command::Relay {
+            listen,
+            to,
+            delay_ms,
+        } => relay(*listen, *to, *delay_ms).await,
         Command::Envs => {
             for info in foresight_envs::registry() {
                 let env = (info.make)(Default::default())
@@ -500,6 +548,41 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
 
 async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
     match which {
+        BenchCommand::Router {
+            secure_dir,
+            delays_ms,
+            queries,
+        } => {
+            use foresight_cli::bench_router::{print, run, secure_dir as dir, Options};
+            anyhow::ensure!(
+                delays_ms.iter().all(|d| d.is_finite() && *d >= 0.0),
+                "--delays-ms must be non-negative numbers of milliseconds"
+            );
+            let (secure_dir, made) = dir(secure_dir.clone())?;
+            let opts = Options {
+                secure_dir,
+                delays: delays_ms
+                    .iter()
+                    .map(|d| Duration::from_secs_f64(d / 1e3))
+                    .collect(),
+                queries: *queries,
+            };
+            let bar = ProgressBar::new_spinner();
+            bar.enable_steady_tick(Duration::from_millis(200));
+            let rows = run(&opts, |m| bar.set_message(m.to_string())).await;
+            bar.finish_and_clear();
+            if let Some(d) = made {
+                let _ = std::fs::remove_dir_all(d);
+            }
+            let rows = rows?;
+            if json_out {
+                for r in &rows {
+                    println!("{}", serde_json::to_string(r)?);
+                }
+            } else {
+                print(&rows);
+            }
+        }
         BenchCommand::Envs { steps, threads } => {
             if !json_out {
                 println!("{}", foresight_envs::bench::BenchRow::HEADER);
@@ -1022,12 +1105,6 @@ fn summary(reports: &[EpisodeReport], json_out: bool) {
     } else {
         println!("mean return over {} episodes: {mean:.2}", reports.len());
     }
-}
-
-/// Picks a free loopback TCP port.
-fn free_port() -> anyhow::Result<u16> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0")?;
-    Ok(l.local_addr()?.port())
 }
 
 async fn demo(cli: &Cli, episodes: u32, seed: u64, budget: u32) -> anyhow::Result<()> {

@@ -8,8 +8,11 @@
 Every query is retried with exponential backoff while its failure is transient (no reply,
 or the daemon said ``unavailable`` / ``storage``): for one ``timeout`` before any daemon has
 answered this client, for up to ``recovery`` seconds after, which rides through a daemon
-restart. Retries are safe: ``act`` is a query, ``ingest`` is de-duplicated by the daemon on
-``(episode, step)``.
+restart. Where several daemons serve the prefix, the others answer ``unknown_agent`` while
+the one hosting an agent is away: once a daemon has served an agent to this client, that
+agent's ``unknown_agent`` is retried within the same window too, and after it the error
+says the agent's daemon is away. Retries are safe: ``act`` is a query, ``ingest`` is
+de-duplicated by the daemon on ``(episode, step)``.
 """
 
 from __future__ import annotations
@@ -122,6 +125,8 @@ class Client:
         self.timeout = float(timeout)
         self.recovery = float(recovery)
         self._answered = False
+        # Agents a daemon has served: their unknown_agent means the daemon is away.
+        self._served: set[str] = set()
 
     @classmethod
     def connect(
@@ -262,9 +267,12 @@ class Client:
         payload: bytes,
         reply_type: type[M],
         attempts: Optional[list[int]] = None,
+        agent: Optional[str] = None,
     ) -> M:
         """A query retried with backoff while its failure is transient (see the module
-        docs). ``attempts``, if given, is a one-element list counting the attempts made."""
+        docs). ``attempts``, if given, is a one-element list counting the attempts made.
+        ``agent``: the agent whose key this is (its ``unknown_agent`` is retried once a
+        daemon has served it)."""
         patience = max(self.recovery, self.timeout) if self._answered else self.timeout
         started = time.monotonic()
         delay = 0.02
@@ -274,10 +282,25 @@ class Client:
             try:
                 out = self.query(key, payload, reply_type)
                 self._answered = True
+                if agent is not None:
+                    self._served.add(agent)
                 return out
             except DaemonError as e:
                 self._answered = True
-                if not e.transient or time.monotonic() - started + delay >= patience:
+                away = (
+                    agent is not None
+                    and e.code == ErrorCode.UNKNOWN_AGENT
+                    and agent in self._served
+                )
+                waited = time.monotonic() - started
+                if not (e.transient or away) or waited + delay >= patience:
+                    if away:
+                        raise DaemonError(
+                            e.code,
+                            f"{e.message} (agent {agent} was served before: the daemon "
+                            f"hosting it has been away for {waited:.1f} s)",
+                            e.key,
+                        ) from None
                     raise
             except NoReplyError:
                 waited = time.monotonic() - started
@@ -403,7 +426,9 @@ class Agent:
             mode=ActMode.parse(mode),
             deadline_us=None if deadline is None else int(deadline * 1e6),
         )
-        return self.client.request(self.client.key(self.name, "act"), codec.encode(req), ActReply)
+        return self.client.request(
+            self.client.key(self.name, "act"), codec.encode(req), ActReply, agent=self.name
+        )
 
     def act(self, observation: Any, **kw: Any) -> np.ndarray:
         """The action for ``observation`` as a float32 array (options as
@@ -417,7 +442,9 @@ class Agent:
         key = self.client.key(self.name, "ingest")
         for i in range(0, len(transitions), MAX_BATCH_TRANSITIONS):
             chunk = list(transitions[i : i + MAX_BATCH_TRANSITIONS])
-            ack = self.client.request(key, codec.encode(TransitionBatch(chunk)), IngestAck)
+            ack = self.client.request(
+                key, codec.encode(TransitionBatch(chunk)), IngestAck, agent=self.name
+            )
             if ack.accepted + ack.duplicates != len(chunk):
                 raise DecodeError(
                     f"ingest ack accounts for {ack.accepted}+{ack.duplicates} of {len(chunk)}"
@@ -429,7 +456,9 @@ class Agent:
 
     def status(self) -> AgentStatus:
         """The agent's status."""
-        return self.client.request(self.client.key(self.name, "status"), b"", AgentStatus)
+        return self.client.request(
+            self.client.key(self.name, "status"), b"", AgentStatus, agent=self.name
+        )
 
     def wait_for_training(self, trainings_done: int, timeout: float = 60.0) -> AgentStatus:
         """Waits until the daemon has finished a training job beyond ``trainings_done``
@@ -458,7 +487,9 @@ class Agent:
 
     def spec(self) -> AgentSpec:
         """The agent's effective spec."""
-        return self.client.request(self.client.key(self.name, "config"), b"", AgentSpec)
+        return self.client.request(
+            self.client.key(self.name, "config"), b"", AgentSpec, agent=self.name
+        )
 
     def configure(self, patch: ConfigPatch | None = None, **fields: Any) -> AgentSpec:
         """Applies a :class:`ConfigPatch` (or its fields as keywords); returns the new
@@ -466,5 +497,5 @@ class Agent:
         if patch is None:
             patch = ConfigPatch(**fields)
         return self.client.request(
-            self.client.key(self.name, "config"), codec.encode(patch), AgentSpec
+            self.client.key(self.name, "config"), codec.encode(patch), AgentSpec, agent=self.name
         )

@@ -1,6 +1,7 @@
 """The Python client rides through a daemon crash: SIGKILL mid-episode, restart on the same
 port and data dir 1 s later; the gymnasium episode goes on and the daemon's replay log
-holds every step exactly once."""
+holds every step exactly once. Also where a second daemon answers ``unknown_agent`` for
+the agent while its own daemon is away."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import pytest
 
-from foresight_client import Transition, run_gym
+from foresight_client import Client, Transition, run_gym
 from foresight_client.codec import Reader, Struct
 
 from conftest import PENDULUM_GT, Daemon
@@ -50,11 +52,15 @@ class KillAt(gym.Wrapper):  # type: ignore[type-arg]
         return self.env.step(action)
 
 
-def test_gym_episode_survives_daemon_restart() -> None:
+@pytest.mark.parametrize("second_daemon", [False, True], ids=["alone", "beside_another"])
+def test_gym_episode_survives_daemon_restart(second_daemon: bool) -> None:
     daemon = Daemon(PENDULUM_GT)
+    other = Daemon(PENDULUM_GT.replace('name = "pendulum"', 'name = "other"')) if second_daemon else None
     try:
-        client = daemon.client(timeout=2.0)
+        endpoints = [daemon.endpoint] + ([other.endpoint] if other else [])
+        client = Client.connect(endpoints, timeout=2.0, recovery=30.0)
         try:
+            client.wait_for_daemon(20.0)
             agent = client.agent("pendulum")
             env = KillAt(gym.make("Pendulum-v1"), daemon, at=45)
             results = run_gym(env, agent, episodes=2, seed=0, max_steps=60, batch=8)
@@ -72,3 +78,5 @@ def test_gym_episode_survives_daemon_restart() -> None:
         assert keys == expected, "the log must hold every step exactly once"
     finally:
         daemon.stop()
+        if other is not None:
+            other.stop()

@@ -131,14 +131,7 @@ impl Daemon {
 
     /// Connects a client and waits (up to 30 s) until the daemon answers.
     pub async fn client(&self) -> Client {
-        let client = Client::connect(&self.client_config())
-            .await
-            .expect("connect");
-        client
-            .wait_for_daemon(Duration::from_secs(30))
-            .await
-            .expect("daemon answers");
-        client
+        connect_client(&self.client_config()).await
     }
 
     /// Sends SIGTERM and waits for the exit status, SIGKILLing after `grace`; `None` if it
@@ -174,4 +167,14 @@ impl Drop for Daemon {
     fn drop(&mut self) {
         self.kill();
     }
+}
+
+/// Connects a client with `cfg` and waits (up to 30 s) until a daemon answers it.
+pub async fn connect_client(cfg: &ClientConfig) -> Client {
+    let client = Client::connect(cfg).await.expect("connect");
+    client
+        .wait_for_daemon(Duration::from_secs(30))
+        .await
+        .expect("a daemon answers");
+    client
 }

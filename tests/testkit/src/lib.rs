@@ -24,12 +24,12 @@ mod relay;
 mod secure;
 
 pub use bins::{binary, foresight_cli, foresightd};
-pub use daemon::Daemon;
+pub use daemon::{connect_client, Daemon};
 pub use fixtures::{batch, pendulum_config, temp_dir, transition};
 pub use netns::{Host, Topology};
 pub use peer::{Events, Peer};
 pub use relay::{enter_netns, Relay};
-pub use secure::{Proc, SecureFiles};
+pub use secure::{rogue_queryable, Proc, SecureFiles, FORGED_MODEL_VERSION};
 
 /// A free TCP port on 127.0.0.1 (free when asked: a test binds it soon after).
 pub fn free_port() -> u16 {

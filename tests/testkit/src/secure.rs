@@ -161,3 +161,40 @@ impl SecureFiles {
         Client::connect(&self.client_config(connect, &self.path(role_file))).await
     }
 }
+
+/// The model version a [`rogue_queryable`] claims in its forged replies; no real daemon
+/// gets there in a test.
+pub const FORGED_MODEL_VERSION: u64 = 999;
+
+/// Declares on `session` what an impersonating peer would: a queryable on `foresight/**`
+/// answering every query with a forged [`ActReply`](foresight_proto::ActReply) (action
+/// `[123.0]`, model version [`FORGED_MODEL_VERSION`]), counting the queries it receives.
+pub async fn rogue_queryable(
+    session: &zenoh::Session,
+    received: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+) -> zenoh::query::Queryable<()> {
+    use foresight_proto::{encode, ActReply, Controller, PROTOCOL_VERSION};
+    use zenoh::Wait;
+    let forged = encode(&ActReply {
+        version: PROTOCOL_VERSION,
+        episode: 0,
+        step: 0,
+        action: vec![123.0],
+        controller: Controller::Planner,
+        model_version: FORGED_MODEL_VERSION,
+        planning_us: 0,
+        iterations: 0,
+        predicted_cost: 0.0,
+        aleatoric: 0.0,
+        epistemic: 0.0,
+        policy_version: 0,
+    });
+    session
+        .declare_queryable("foresight/**")
+        .callback(move |query| {
+            received.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let _ = query.reply(query.key_expr().clone(), forged.clone()).wait();
+        })
+        .await
+        .expect("declare the rogue queryable")
+}
