@@ -6,6 +6,7 @@
 use std::time::{Duration, Instant};
 
 use foresight_envs::Env;
+use foresight_proto::{ActMode, Controller};
 
 use crate::{ActOptions, AgentHandle, ClientError, EpisodeOptions, Episodes};
 
@@ -35,6 +36,9 @@ pub struct RunOptions {
     /// `training.every_episodes = 1` every ended episode triggers one). For simulators
     /// much faster than the trainer.
     pub wait_training: Option<Duration>,
+    /// Which controller answers each step (`auto`: the agent's schedule; `policy`: its
+    /// policy alone, e.g. to evaluate an extracted policy).
+    pub mode: ActMode,
 }
 
 impl Default for RunOptions {
@@ -49,6 +53,7 @@ impl Default for RunOptions {
             episode_base: None,
             queue: 1024,
             wait_training: None,
+            mode: ActMode::default(),
         }
     }
 }
@@ -72,6 +77,10 @@ pub struct EpisodeReport {
     pub model_version: u64,
     /// Whether the episode ended in a terminal state.
     pub terminated: bool,
+    /// Steps answered by the agent's policy (asked for, scheduled or as the reflex).
+    pub policy_steps: u32,
+    /// Policy version of the last reply (0 = untrained or no policy).
+    pub policy_version: u64,
 }
 
 /// Runs episodes; `on_step(episode_index, step)` is called after every step (for progress
@@ -96,6 +105,7 @@ pub async fn run_episodes(
     );
     let act_opts = ActOptions {
         deadline: opts.deadline_us.map(Duration::from_micros),
+        mode: opts.mode,
         ..ActOptions::default()
     };
     let max_steps = opts.max_steps.unwrap_or(env.max_episode_steps());
@@ -108,12 +118,17 @@ pub async fn run_episodes(
         let mut obs = env.reset(opts.seed + index as u64);
         let (mut ret, mut act_s, mut iters, mut model_version) = (0.0f64, 0.0f64, 0u64, 0u64);
         let mut terminated = false;
+        let (mut policy_steps, mut policy_version) = (0u32, 0u64);
         for step in 0..max_steps {
             let t = Instant::now();
             let reply = ep.act(&obs).await?;
             act_s += t.elapsed().as_secs_f64();
             iters += reply.iterations as u64;
             model_version = reply.model_version;
+            policy_version = reply.policy_version;
+            if reply.controller != Controller::Planner {
+                policy_steps += 1;
+            }
             let info = env.step_into(&reply.action, &mut next);
             ret += info.reward as f64;
             let done = info.terminated || info.truncated || step + 1 == max_steps;
@@ -144,6 +159,8 @@ pub async fn run_episodes(
             mean_iterations: iters as f64 / steps.max(1) as f64,
             model_version,
             terminated,
+            policy_steps,
+            policy_version,
         };
         on_episode(&report);
         reports.push(report);

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use foresight_client::runner::{run_episodes, EpisodeReport, RunOptions};
 use foresight_client::{Client, ClientConfig, DEFAULT_ENDPOINT};
-use foresight_proto::{AgentSpec, AgentStatus, PlannerKind};
+use foresight_proto::{ActMode, AgentSpec, AgentStatus, PlannerKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
@@ -84,6 +84,10 @@ enum Command {
         /// Also write the episode returns as an SVG plot to this file.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// Which controller answers: `auto` (the agent's schedule: the planner, or the
+        /// APEX schedule of an agent with a policy), `plan`, or `policy` (the policy alone).
+        #[arg(long, default_value = "auto", value_parser = parse_act_mode)]
+        act_mode: ActMode,
     },
     /// Ask an agent for one action.
     Act {
@@ -334,6 +338,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             no_ingest,
             wait_training,
             plot,
+            act_mode,
         } => {
             let client = Client::connect(&client_config(&cli)).await?;
             let opts = RunOptions {
@@ -343,6 +348,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 ingest: !no_ingest,
                 deadline_us: deadline_ms.map(|ms| (ms * 1e3) as u64),
                 wait_training: wait_training.map(Duration::from_secs_f64),
+                mode: *act_mode,
                 ..RunOptions::default()
             };
             let reports = simulate(&client, agent, env, &opts, cli.json).await?;
@@ -949,10 +955,11 @@ async fn simulate(
                         "episode": r.episode, "return": r.episode_return, "steps": r.steps,
                         "mean_act_ms": r.mean_act_ms, "mean_iterations": r.mean_iterations,
                         "model_version": r.model_version, "terminated": r.terminated,
+                        "policy_steps": r.policy_steps, "policy_version": r.policy_version,
                     })
                 );
             } else {
-                let line = format!(
+                let mut line = format!(
                     "episode {}/{total}: return {:9.2} · {} steps · {:.2} ms/act · model v{}",
                     r.index + 1,
                     r.episode_return,
@@ -960,6 +967,9 @@ async fn simulate(
                     r.mean_act_ms,
                     r.model_version
                 );
+                if r.policy_steps > 0 {
+                    line += &format!(" · {} by policy v{}", r.policy_steps, r.policy_version);
+                }
                 if bar.is_hidden() {
                     println!("{line}");
                 } else {
@@ -971,6 +981,16 @@ async fn simulate(
     .await?;
     bar.finish_and_clear();
     Ok(reports)
+}
+
+/// `--act-mode`: `plan`, `policy` or `auto`.
+fn parse_act_mode(s: &str) -> Result<ActMode, String> {
+    match s {
+        "plan" => Ok(ActMode::Plan),
+        "policy" => Ok(ActMode::Policy),
+        "auto" => Ok(ActMode::Auto),
+        _ => Err(format!("unknown mode {s:?}: plan, policy or auto")),
+    }
 }
 
 /// Writes the episode returns as an SVG line plot.
