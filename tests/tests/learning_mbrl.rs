@@ -4,6 +4,8 @@
 //! every episode) and
 //! `foresight run --env <env> --episodes 15` streaming the transitions.
 //!
+//! The last test adds an APEX policy extracted from that planner and scores it alone.
+//!
 //! Budgets are small so that both runs fit the CI budget on two cores (measured numbers
 //! in the test output and in ARCHITECTURE.md).
 
@@ -16,9 +18,16 @@ struct Run {
     returns: Vec<f64>,
     model_versions: Vec<u64>,
     iterations: Vec<f64>,
+    policy_steps: Vec<u64>,
+    policy_versions: Vec<u64>,
 }
 
 fn run_cli(daemon: &Daemon, env: &str, agent: &str, episodes: u32) -> Run {
+    run_cli_with(daemon, env, agent, episodes, &["--seed", "100"])
+}
+
+/// `foresight run` with `extra` arguments (seed, mode, …).
+fn run_cli_with(daemon: &Daemon, env: &str, agent: &str, episodes: u32, extra: &[&str]) -> Run {
     let out = Command::new(foresight_cli())
         .args([
             "--connect",
@@ -36,7 +45,7 @@ fn run_cli(daemon: &Daemon, env: &str, agent: &str, episodes: u32) -> Run {
             "--episodes",
             &episodes.to_string(),
         ])
-        .args(["--seed", "100"])
+        .args(extra)
         .output()
         .expect("run foresight");
     assert!(
@@ -48,6 +57,8 @@ fn run_cli(daemon: &Daemon, env: &str, agent: &str, episodes: u32) -> Run {
         returns: Vec::new(),
         model_versions: Vec::new(),
         iterations: Vec::new(),
+        policy_steps: Vec::new(),
+        policy_versions: Vec::new(),
     };
     for line in String::from_utf8_lossy(&out.stdout).lines() {
         let v: serde_json::Value = serde_json::from_str(line).expect("json line");
@@ -56,6 +67,9 @@ fn run_cli(daemon: &Daemon, env: &str, agent: &str, episodes: u32) -> Run {
             run.model_versions
                 .push(v["model_version"].as_u64().unwrap());
             run.iterations.push(v["mean_iterations"].as_f64().unwrap());
+            run.policy_steps.push(v["policy_steps"].as_u64().unwrap());
+            run.policy_versions
+                .push(v["policy_version"].as_u64().unwrap());
         }
     }
     assert_eq!(run.returns.len(), episodes as usize);
@@ -208,6 +222,104 @@ training = { every_transitions = 30, epochs = 300, patience = 300 }
     assert_eq!(versions.len(), 3);
     assert_eq!(versions[0], 0, "{versions:?}");
     assert!(versions[1] >= 1 && versions[2] >= 2, "{versions:?}");
+    assert!(daemon
+        .terminate(Duration::from_secs(60))
+        .is_some_and(|s| s.success()));
+}
+
+/// APEX on a learned model (the thesis uses the ground truth): a fresh pendulum agent with
+/// a learned ensemble and the `apex` variant, driven by `foresight run` in `auto` mode (the
+/// APEX schedule: two planner episodes, then one acted by the policy, whose states the
+/// trainer relabels), three episodes at a time. After each three the policy alone
+/// (`--act-mode policy`, not ingested) runs five evaluation episodes from fixed initial states.
+/// Within 30 driven episodes its mean return must beat −400 (random actions score about
+/// −1200; the planner teacher reaches −300 within about ten episodes).
+///
+/// Not yet reliable, so ignored (run it with `--run-ignored all`): on the loaded 2-core
+/// host one run reached a mean of −278 at episode 30 (−427 at 27, −439 at 24), another
+/// only −823 at 30 (−543 at 27), its planner having learned later (episodes of −240 only
+/// from episode 17 instead of 10). About 9 minutes of wall-clock per run.
+#[test]
+#[ignore = "the policy reaches -400 within 30 episodes in one of two measured runs"]
+fn apex_policy_alone_swings_the_pendulum_up_within_30_episodes() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let config = r#"
+trainer_nice = 0
+[[agents]]
+name = "apex"
+env = "pendulum"
+seed = 7
+model = { ensemble = { members = 5, hidden_layers = 3, hidden_width = 64, particles = 5 } }
+planner = { kind = "icem", budget = 100, horizon = 25 }
+training = { every_transitions = 200, epochs = 50, patience = 5 }
+policy = { variant = "apex", hidden_layers = 2, hidden_width = 64, iterations = 500, batch_size = 256, learning_rate = 1e-3, train_every_labels = 200, planner_episodes = 2 }
+"#;
+    let mut daemon = Daemon::start(config, &tmp.path().join("data"), free_port());
+    let started = Instant::now();
+    let (mut driven, mut policy_steps) = (0u32, 0u64);
+    let mut evaluations = Vec::new();
+    let mut driven_returns = Vec::new();
+    let best = loop {
+        let run = run_cli_with(
+            &daemon,
+            "pendulum",
+            "apex",
+            3,
+            &[
+                "--seed",
+                &(100 + driven).to_string(),
+                "--wait-training",
+                "120",
+            ],
+        );
+        driven += 3;
+        policy_steps += run.policy_steps.iter().sum::<u64>();
+        driven_returns.extend(run.returns.iter().map(|r| r.round()));
+        let eval = run_cli_with(
+            &daemon,
+            "pendulum",
+            "apex",
+            5,
+            &["--seed", "1000", "--act-mode", "policy", "--no-ingest"],
+        );
+        assert!(
+            eval.policy_steps.iter().all(|&s| s == 200),
+            "{:?}",
+            eval.policy_steps
+        );
+        let mean = eval.returns.iter().sum::<f64>() / 5.0;
+        evaluations.push((driven, eval.policy_versions[0], mean.round()));
+        if mean > -400.0 || driven >= 30 {
+            break mean;
+        }
+    };
+    eprintln!(
+        "apex pendulum: driven returns {driven_returns:?}\npolicy alone after (episodes, policy version, mean of 5): {evaluations:?} ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    // The schedule handed whole episodes to the policy, and they were relabelled: every
+    // driven step is a label (a planner's answer or a relabelled state).
+    assert!(policy_steps >= 200, "no policy episode in auto mode");
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let until = Instant::now() + Duration::from_secs(120);
+    loop {
+        let st = rt.block_on(async {
+            let c = daemon.client().await;
+            let st = c.agent("apex").status().await.expect("status");
+            c.close().await.ok();
+            st
+        });
+        if st.policy_labels >= driven as u64 * 200 {
+            break;
+        }
+        assert!(Instant::now() < until, "labels missing: {st:?}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(
+        best > -400.0,
+        "the policy alone scores {best:.1} after {driven} episodes, want > -400"
+    );
     assert!(daemon
         .terminate(Duration::from_secs(60))
         .is_some_and(|s| s.success()));
