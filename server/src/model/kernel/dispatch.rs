@@ -36,7 +36,7 @@ impl Isa {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::is_x86_feature_detected as has;
-            if has!("avx512f") && has!("fma") {
+            if has!("avx512f") && has!("avx2") && has!("fma") {
                 return Isa::Avx512;
             }
             if has!("avx2") && has!("fma") {

@@ -5,11 +5,12 @@
 //! sgemm repacks its right-hand matrix on every call, which dominates for the small row
 //! batches of planning; packing once per snapshot removes that. Rows go through all
 //! layers in blocks of 32 held feature-major on the stack, so that one layer's output
-//! is the next one's input without transposition, and the hidden activation (and, in the
-//! last layer, the output decoding) is applied in registers before the store. The
-//! instruction-set-specific part is the forward pass of one block (`avx512.rs`,
-//! `avx2.rs`, sharing the packing and block layout); a kernel for another [`Isa`] is
-//! another such file, dispatched in `PackedNets::forward` and enabled in
+//! is the next one's input without transposition; the hidden activation is applied to
+//! each layer's block output while it is in L1, and the output decoding to the last
+//! layer's, before the block is transposed back. The forward
+//! pass is written once over a vector type (`simd.rs`); `avx512.rs` and `avx2.rs` give
+//! it their intrinsics and compile it with their target features. A kernel for another
+//! [`Isa`] is another such file, dispatched in `PackedNets::forward` and enabled in
 //! [`PackedNets::pack`]. The generic path has no packed kernel (sgemm).
 
 use super::dispatch::{isa, Isa};
@@ -20,6 +21,8 @@ use super::mlp::Mlp;
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+#[cfg(target_arch = "x86_64")]
+mod simd;
 
 /// Output columns of one weight block of [`PackedNets`] (one broadcast each per `k` step
 /// of the micro-kernel).
