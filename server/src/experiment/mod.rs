@@ -36,6 +36,7 @@
 pub mod episode;
 pub mod icem;
 pub mod plot;
+pub mod razer;
 pub mod report;
 mod store;
 
@@ -258,7 +259,7 @@ pub fn entry<E: Experiment + Default>() -> Entry {
 
 /// Every experiment, in the order `all` runs them.
 pub fn registry() -> Vec<Entry> {
-    vec![entry::<icem::Icem>()]
+    vec![entry::<icem::Icem>(), entry::<razer::Razer>()]
 }
 
 /// The experiment called `name`.
