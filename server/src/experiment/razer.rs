@@ -33,7 +33,7 @@
 //! episodes of 80 steps, 5 seeds. Its network costs ≈ 80× the quick preset's per row and a
 //! step evaluates 5× the rows, so a cell is ≈ 10 CPU-hours on this kernel: the full run is
 //! hundreds of CPU-hours (it resumes per cell). **Quick** (`--quick`) is a stated smaller
-//! preset: 5 × 3 × 64, 5 particles, budget 50, 60 warm-up rollouts, 6 episodes, 1 seed
+//! preset: 5 × 3 × 64, 5 particles, budget 50, 40 warm-up rollouts, 4 episodes, 1 seed
 //! (`--seeds` for more).
 //!
 //! **Measured (AMD EPYC Zen 2, 2 shared cores; 2 seeds, 10–12 episodes, quick ensemble,
@@ -207,7 +207,7 @@ pub fn bridge_cells(method: &str, seeds: u32, quick: bool) -> Vec<Cell> {
             particles: 5,
             ..EnsembleSpec::default()
         };
-        (e, 25, 50, 30, 6, 60)
+        (e, 25, 50, 30, 4, 40)
     } else {
         (EnsembleSpec::table_d1(), 25, 100, 30, 20, 400)
     };
@@ -266,7 +266,7 @@ impl Experiment for Razer {
         for m in BRIDGE_METHODS {
             out.extend(bridge_cells(m, seeds, opts.quick));
         }
-        let (episodes, quick_seeds) = if opts.quick { (3, 1) } else { (12, seeds) };
+        let (episodes, quick_seeds) = if opts.quick { (1, 1) } else { (12, seeds) };
         for method in ["penalty", "probabilistic"] {
             for &weight in &safety_weights(opts.quick) {
                 for seed in 0..quick_seeds.min(seeds) as u64 {
