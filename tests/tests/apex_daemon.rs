@@ -15,7 +15,6 @@
 //!   without a policy, a goal of the wrong size for a goal-conditioned policy, an APEX spec
 //!   on an agent without a model.
 
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -27,7 +26,7 @@ use foresight_proto::{
 use foresight_server::policy::GaussianPolicy;
 use foresight_server::store::labels::{LabelLog, LabelSource};
 use foresight_server::trainer::policy_fit::{policy_checkpoints, LABELS_FILE};
-use foresight_testkit::{free_port, Daemon, Peer};
+use foresight_testkit::{copy_dir, free_port, kill_seed, xorshift, Daemon, Peer};
 
 const STEPS: u32 = 40;
 const PATIENCE: Duration = Duration::from_secs(30);
@@ -96,26 +95,6 @@ fn drive(
     episode + 1
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let p = e.path();
-        if p.is_dir() {
-            copy_dir(&p, &to.join(e.file_name()));
-        } else {
-            std::fs::copy(&p, to.join(e.file_name())).unwrap();
-        }
-    }
-}
-
-fn rand_u64(state: &mut u64) -> u64 {
-    *state ^= *state << 13;
-    *state ^= *state >> 7;
-    *state ^= *state << 17;
-    *state
-}
-
 /// The policy version a `policy_updated` event names ("policy v7 trained …").
 fn announced_version(message: &str) -> Option<u64> {
     let rest = message.strip_prefix("policy v")?;
@@ -154,11 +133,7 @@ fn kill_9_during_policy_training_and_relabelling_loses_no_label_nor_checkpoint()
     let mut announced = 0u64;
     let mut before: Vec<f32> = Vec::new();
     let mut on_disk: Option<GaussianPolicy> = None;
-    let mut seed = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as u64
-        | 1;
+    let mut seed = kill_seed();
     let mut next_episode = 0u64;
     let mut relabelled = 0usize;
     for rep in 0..5u32 {
@@ -208,7 +183,7 @@ fn kill_9_during_policy_training_and_relabelling_loses_no_label_nor_checkpoint()
             );
             std::thread::sleep(Duration::from_millis(2));
         }
-        let delay = Duration::from_micros(rand_u64(&mut seed) % 600_000);
+        let delay = Duration::from_micros(xorshift(&mut seed) % 600_000);
         let kill_at = Instant::now() + delay;
         while Instant::now() < kill_at {
             watch(&mut acked_labels, &mut announced);

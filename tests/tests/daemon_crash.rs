@@ -13,7 +13,9 @@ use std::time::{Duration, Instant};
 use foresight_proto::{EventKind, IngestAck, ModelSpec, Transition};
 use foresight_server::store::ReplayStore;
 use foresight_server::trainer;
-use foresight_testkit::{batch, free_port, transition, Daemon, Peer};
+use foresight_testkit::{
+    batch, copy_dir, free_port, kill_seed, transition, xorshift, Daemon, Peer,
+};
 
 const AGENT: &str = r#"
 trainer_nice = 0
@@ -26,27 +28,6 @@ model = { ensemble = { members = 3, hidden_layers = 2, hidden_width = 48, partic
 planner = { kind = "random_shooting", budget = 50, horizon = 10 }
 training = { every_transitions = 48, epochs = 8, patience = 3 }
 "#;
-
-fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let p = e.path();
-        if p.is_dir() {
-            copy_dir(&p, &to.join(e.file_name()));
-        } else {
-            std::fs::copy(&p, to.join(e.file_name())).unwrap();
-        }
-    }
-}
-
-/// Simple xorshift for kill moments (seeded from the clock: different every run).
-fn rand_u64(state: &mut u64) -> u64 {
-    *state ^= *state << 13;
-    *state ^= *state >> 7;
-    *state ^= *state << 17;
-    *state
-}
 
 #[test]
 fn kill_9_while_training_loses_nothing_acknowledged() {
@@ -72,11 +53,7 @@ fn crash_run(store: &str, senders: u64) {
     let data = tmp.path().join("data");
     let mut acked: HashMap<(u64, u32), Transition> = HashMap::new();
     let mut last_checkpoint = 0u64;
-    let mut seed = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as u64
-        | 1;
+    let mut seed = kill_seed();
     let mut next_episode = 0u64;
     let mut kill_delays = Vec::new();
     for rep in 0..5u32 {
@@ -143,7 +120,7 @@ fn crash_run(store: &str, senders: u64) {
             );
             std::thread::sleep(Duration::from_millis(2));
         }
-        let delay = Duration::from_micros(rand_u64(&mut seed) % 1_500_000);
+        let delay = Duration::from_micros(xorshift(&mut seed) % 1_500_000);
         kill_delays.push(delay);
         std::thread::sleep(delay);
         daemon.kill();

@@ -53,3 +53,42 @@ pub fn transition(episode: u64, step: u32) -> Transition {
 pub fn batch(ts: Vec<Transition>) -> Vec<u8> {
     encode(&TransitionBatch::new(ts))
 }
+
+/// Copies directory `from` into `to`, recursively (a crashed daemon's data, kept as it
+/// was before a restart changes it).
+pub fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).expect("create the copy's directory");
+    for e in std::fs::read_dir(from).expect("read the directory") {
+        let e = e.expect("directory entry");
+        let p = e.path();
+        if p.is_dir() {
+            copy_dir(&p, &to.join(e.file_name()));
+        } else {
+            std::fs::copy(&p, to.join(e.file_name())).expect("copy a file");
+        }
+    }
+}
+
+/// One step of xorshift64 over `state` (kill moments; not for statistics).
+pub fn xorshift(state: &mut u64) -> u64 {
+    *state ^= *state << 13;
+    *state ^= *state >> 7;
+    *state ^= *state << 17;
+    *state
+}
+
+/// The seed of a test's kill moments: `$FORESIGHT_KILL_SEED`, else the clock (a new
+/// interleaving every run). Printed, so that a failing run can be repeated with it.
+pub fn kill_seed() -> u64 {
+    let seed = std::env::var("FORESIGHT_KILL_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(1, |d| d.as_nanos() as u64)
+        })
+        | 1;
+    eprintln!("kill moments from seed {seed} (FORESIGHT_KILL_SEED={seed} repeats them)");
+    seed
+}

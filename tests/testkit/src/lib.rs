@@ -25,7 +25,7 @@ mod secure;
 
 pub use bins::{binary, foresight_cli, foresightd};
 pub use daemon::{connect_client, Daemon};
-pub use fixtures::{batch, pendulum_config, temp_dir, transition};
+pub use fixtures::{batch, copy_dir, kill_seed, pendulum_config, temp_dir, transition, xorshift};
 pub use netns::{Host, Topology};
 pub use peer::{Events, Peer};
 pub use relay::{enter_netns, Relay};
