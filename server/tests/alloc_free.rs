@@ -12,7 +12,6 @@
 //! single test (no other test may run concurrently in the process). It re-runs itself
 //! with `FORESIGHT_ISA` forced to every lower path the CPU has.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -22,36 +21,12 @@ use foresight_server::model::{Ensemble, RolloutRequest, RolloutWorkspace};
 use foresight_server::planning::bench::agent_spec;
 use foresight_server::planning::{EnsembleModel, EpisodeMemory, PlanInput, Planner};
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = ALLOCS.load(Ordering::SeqCst);
-    f();
-    ALLOCS.load(Ordering::SeqCst) - before
-}
+mod counting_alloc;
+use counting_alloc::{allocations_in, assert_counting};
 
 #[test]
 fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
+    assert_counting();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(2)
         .build()

@@ -3,47 +3,19 @@
 //! most one per matrix product (the packing buffer `matrixmultiply` allocates inside each
 //! sgemm call, as everywhere in the kernel's training path).
 //!
-//! A counting global allocator sees every thread's allocations, so this binary holds a
-//! single test.
-
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+//! The counting allocator sees every thread's allocations, so this binary holds a single test.
 
 use foresight_server::cwyc::goal_proposal::{GoalNet, GoalNetConfig};
 use foresight_server::cwyc::{ForwardModel, SacConfig, SacSkill, SurpriseConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = ALLOCS.load(Ordering::SeqCst);
-    f();
-    ALLOCS.load(Ordering::SeqCst) - before
-}
+mod counting_alloc;
+use counting_alloc::{allocations_in, assert_counting};
 
 #[test]
 fn cwyc_updates_allocate_at_most_the_sgemm_packing_buffers() {
+    assert_counting();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (low, high) = (vec![-10.0f32; 16], vec![10.0f32; 16]);
     let (alow, ahigh) = (vec![-1.0f32; 2], vec![1.0f32; 2]);
