@@ -236,14 +236,21 @@ impl Apex {
         &self,
         spec: &PolicySpec,
     ) -> Option<(Arc<GaussianPolicy>, Arc<dyn AuxiliaryCost>)> {
-        if !spec.variant.guides() {
-            return None;
-        }
         let policy = self.policy();
-        let kl: Arc<dyn AuxiliaryCost> = match spec.variant {
-            ApexVariant::GpsFixed => Arc::new(PolicyKl::fixed(policy.clone(), spec.fixed_lambda)),
-            _ => Arc::new(PolicyKl::adaptive(policy.clone(), spec.guidance_scale)),
-        };
+        let kl = gps_cost(spec, &policy)?;
         Some((policy, kl))
+    }
+}
+
+/// The GPS cost of `policy` for the spec's variant: fixed λ for `gps_fixed`, adaptive for
+/// `apex`, `None` for the BC variants (they do not guide the planner).
+pub fn gps_cost(spec: &PolicySpec, policy: &Arc<GaussianPolicy>) -> Option<Arc<dyn AuxiliaryCost>> {
+    match spec.variant {
+        ApexVariant::Bc | ApexVariant::BcDagger => None,
+        ApexVariant::GpsFixed => Some(Arc::new(PolicyKl::fixed(policy.clone(), spec.fixed_lambda))),
+        ApexVariant::Apex => Some(Arc::new(PolicyKl::adaptive(
+            policy.clone(),
+            spec.guidance_scale,
+        ))),
     }
 }

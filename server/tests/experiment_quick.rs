@@ -1,7 +1,7 @@
 //! Every experiment of `foresight experiment` at `--quick` size, asserting its headline
 //! ordering, so that the commands cannot rot; and the output directory's resumption.
 
-use foresight_server::experiment::{self, icem, razer, Options, Quiet};
+use foresight_server::experiment::{self, apex, icem, razer, Options, Quiet};
 
 fn quick(dir: &std::path::Path) -> Options {
     Options {
@@ -93,6 +93,70 @@ fn razer_beats_pets_on_three_bridges_with_learned_models() {
     );
 }
 
+/// `experiment apex` at quick size: the thesis' orderings on noise-free pick-and-place with
+/// the ground-truth model (Fig. 4.11 for Fetch Pick&Place, 4.13), over the last half of
+/// the APEX iterations. Policy-alone success: BC ≤ BC-DAgger, and APEX above BC-DAgger and
+/// GPS-fixed. GPS-fixed is not asserted above BC-DAgger: with a fixed λ > 0 its planner
+/// follows the untrained policy and never reaches the cube (the cost is exactly flat until
+/// the cube moves, so the KL alone ranks the candidates; Fig. 4.13's failure, and the
+/// thesis' Fetch result, where only APEX learns), which is asserted through its teacher
+/// doing worse than plain iCEM. APEX's policy succeeds alone (the thesis' 80 % of its
+/// teacher is not reached at this size: see `experiment::apex`); from the untrained
+/// policy the planner's action spread after the last CEM
+/// iteration stays with adaptive λ where fixed λ shrinks it; APEX's guided iCEM is at least
+/// as good as plain iCEM at the same budget. A rerun reuses every cell.
+fn apex_orderings_hold_and_resume(root: &std::path::Path) {
+    let dir = root.join("apex");
+    let opts = quick(&dir);
+    let t = std::time::Instant::now();
+    let s = experiment::run(&apex::Apex, &opts, &Quiet).unwrap();
+    println!("{}({:.0} s)", s.table, t.elapsed().as_secs_f64());
+    let m = &s.headline["methods"];
+    let success = |k: &str| m[k]["success_last_half"].as_f64().unwrap();
+    let ret = |k: &str| m[k]["return_last_half"].as_f64().unwrap();
+    let (bc, dagger, gps, apex) = (
+        success("bc"),
+        success("bc_dagger"),
+        success("gps_fixed"),
+        success("apex"),
+    );
+    assert!(
+        bc <= dagger && dagger < apex && gps < apex,
+        "policy-alone success bc {bc}, bc_dagger {dagger}, gps_fixed {gps}, apex {apex}: {m}"
+    );
+    assert!(
+        success("gps_fixed_teacher") < success("bc_teacher"),
+        "the fixed-λ planner {} against plain iCEM {}",
+        success("gps_fixed_teacher"),
+        success("bc_teacher")
+    );
+    // APEX's policy lags its teacher at this size (the module docs of `experiment::apex`).
+    let teacher = success("apex_teacher");
+    let plain = success("bc_teacher");
+    assert!(
+        teacher >= plain && ret("apex_teacher") >= ret("bc_teacher"),
+        "APEX's iCEM {teacher} ({}) against plain iCEM {plain} ({})",
+        ret("apex_teacher"),
+        ret("bc_teacher")
+    );
+    let sd = &s.headline["final_cem_std"];
+    let (fixed, adaptive, free) = (
+        sd["gps_fixed"].as_f64().unwrap(),
+        sd["apex"].as_f64().unwrap(),
+        sd["bc"].as_f64().unwrap(),
+    );
+    assert!(
+        adaptive >= 0.9 * free && fixed < 0.8 * adaptive,
+        "final CEM std: fixed λ {fixed}, adaptive λ {adaptive}, unguided {free}"
+    );
+    for f in ["apex_success.svg", "apex_return.svg", "apex_spread.svg"] {
+        assert!(dir.join(f).exists(), "{f}");
+    }
+    let again = experiment::run(&apex::Apex, &opts, &Quiet).unwrap();
+    assert_eq!(again.cells_run, 0);
+    assert_eq!(again.headline, s.headline);
+}
+
 /// Every experiment of the family at quick size, then `all` on the finished cells: it
 /// reuses them and writes the index linking each report.
 #[test]
@@ -100,6 +164,7 @@ fn every_experiment_holds_its_headline_and_all_resumes() {
     let root = tempfile::tempdir().unwrap();
     icem_beats_every_cem_variant_and_resumes(root.path());
     razer_runs_both_parts_and_resumes(root.path());
+    apex_orderings_hold_and_resume(root.path());
     let all = experiment::run_all(&quick(root.path()), &Quiet).unwrap();
     assert!(
         all.iter().all(|s| s.cells_run == 0),
@@ -108,4 +173,5 @@ fn every_experiment_holds_its_headline_and_all_resumes() {
     let index = std::fs::read_to_string(root.path().join("report.md")).unwrap();
     assert!(index.contains("(icem/report.md)"), "{index}");
     assert!(index.contains("(razer/report.md)"), "{index}");
+    assert!(index.contains("(apex/report.md)"), "{index}");
 }

@@ -211,6 +211,9 @@ pub struct EpisodeMemory {
     pub(crate) secs_per_candidate: f64,
     /// Steps planned in this episode.
     pub(crate) steps: u64,
+    /// When set, the mean sampling std (action units, over the horizon and action
+    /// coordinates) after each optimizer iteration is appended (diagnostics only).
+    pub(crate) std_trace: Option<Vec<f32>>,
 }
 
 impl EpisodeMemory {
@@ -223,6 +226,18 @@ impl EpisodeMemory {
     /// Steps planned with this memory.
     pub fn steps(&self) -> u64 {
         self.steps
+    }
+
+    /// Starts recording the sampling std after every optimizer iteration of the steps
+    /// planned with this memory (see [`EpisodeMemory::std_trace`]).
+    pub fn trace_std(&mut self) {
+        self.std_trace.get_or_insert_with(Vec::new);
+    }
+
+    /// The recorded mean sampling std (action units) after each optimizer iteration, in
+    /// order over the steps; empty unless [`EpisodeMemory::trace_std`] was called.
+    pub fn std_trace(&self) -> &[f32] {
+        self.std_trace.as_deref().unwrap_or(&[])
     }
 }
 

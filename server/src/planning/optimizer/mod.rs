@@ -210,6 +210,7 @@ pub(crate) fn optimize(
         carry,
         ws,
         secs_per_candidate,
+        std_trace,
         ..
     } = memory;
     let particles = model.particles().max(1);
@@ -315,6 +316,10 @@ pub(crate) fn optimize(
         variant
             .update
             .fit(s, &mut ws.dist, &mut ws.pop, total, elites, k);
+        if let Some(t) = std_trace.as_mut() {
+            let sd = &ws.dist.std[..seq];
+            t.push(sd.iter().sum::<f32>() / seq.max(1) as f32);
+        }
         iterations += 1;
         pacer.record(started, m);
     }
