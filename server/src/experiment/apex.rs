@@ -438,6 +438,14 @@ impl Experiment for Apex {
             a.seeds,
             markdown_table(&h, &success_rows)
         );
+        md += "\"Last half\": per seed, the mean over iterations ⌊I/2⌋ + 1 … I; mean ± std \
+               over seeds.\n\n**Reading it.** GPS with a fixed λ cannot learn on this task: \
+               the cost is exactly flat until a candidate moves the cube, so with any λ > 0 \
+               the KL term alone ranks the candidates and the planner follows the untrained \
+               policy without ever reaching the cube (thesis Fig. 4.13; in the thesis' Fetch \
+               Pick&Place only APEX learns). With the adaptive λ the weight is 0 while the \
+               cost is flat, so APEX's planner explores like plain iCEM and is then pulled \
+               towards the policy it trains.\n\n";
         md += &format!(
             "## Return per APEX iteration\n\n{}\n![return per iteration](apex_return.svg)\n\n",
             markdown_table(&h, &return_rows)
