@@ -35,6 +35,11 @@
 //!   bolted with probability 1/2; the drone's home is where it starts.
 //! - **Goals** ([`Env::sample_goal`], Alg. 1 line 3): uniform in `[−9, 9]²`, at least
 //!   [`GOAL_MIN_DIST`] from the task's entity.
+//! - **Smaller presets**: option `arena=h` sets the half-side (placement and goals then in
+//!   `[−(h−1), h−1]²`), `grab=r` the pick-up distance; `arena=4,grab=1` is the quick CWYC
+//!   preset (random contacts are frequent, and a robot within δ of an object holds it).
+//!   [`Warehouse::scripted_action`] is the hand-written controller that measures the
+//!   ceiling of a preset.
 //!
 //! **Competence ceiling: 70 %** (thesis 3.5.1), i.e. `(1 + 1 + 1 + ½ + 0) / 5`: robot,
 //! forklift and anvil can always be brought to their goals, the cone in the half of the trials
@@ -66,6 +71,9 @@ pub const GRAB: f32 = 0.5;
 pub const HOVER: f32 = 1.0;
 /// Smallest distance of a sampled goal from its task's entity.
 pub const GOAL_MIN_DIST: f32 = 3.5;
+/// Smallest half-side (option `arena`): room for four objects 2 apart and goals
+/// [`GOAL_MIN_DIST`] from any point of the placement square.
+pub const MIN_HALF_ARENA: f32 = 3.5;
 const DT: f32 = 0.1;
 const FORCE: f32 = 2.0;
 const FRICTION: f32 = 1.0;
@@ -91,6 +99,8 @@ struct State {
 pub struct Warehouse {
     st: State,
     max_steps: u32,
+    half: f32,
+    grab: f32,
     task: usize,
     goal: [f32; 2],
     obs_space: Space,
@@ -104,8 +114,14 @@ fn dist2(a: &[f32], b: &[f32]) -> f32 {
 impl Warehouse {
     /// A warehouse whose reward is task `task` (0–4) with goal `goal`.
     pub fn new(max_steps: u32, task: usize, goal: [f32; 2]) -> Self {
+        Self::with_arena(max_steps, task, goal, HALF_ARENA, GRAB)
+    }
+
+    /// A warehouse with half-side `half` (≥ [`MIN_HALF_ARENA`]) and pick-up distance `grab`.
+    pub fn with_arena(max_steps: u32, task: usize, goal: [f32; 2], half: f32, grab: f32) -> Self {
         assert!(task < 5, "task {task} out of range");
-        let h = HALF_ARENA;
+        assert!(half >= MIN_HALF_ARENA, "arena half-side {half} too small");
+        let h = half;
         let mut low = vec![-h; 10];
         low.extend([-FORCE / FRICTION, -FORCE / FRICTION, 0.0, 0.0, 0.0, 0.0]);
         let mut high = vec![h; 10];
@@ -119,6 +135,8 @@ impl Warehouse {
                 steps: 0,
             },
             max_steps,
+            half,
+            grab,
             task,
             goal,
             obs_space: Space::new(low, high),
@@ -128,13 +146,24 @@ impl Warehouse {
         w
     }
 
-    /// Registry constructor; options `max_steps=1600`, `task=2`, `goal_x=0`, `goal_y=0`.
+    /// Registry constructor; options `max_steps=1600`, `task=2`, `goal_x=0`, `goal_y=0`,
+    /// `arena=10` (half-side), `grab=0.5`.
     pub fn from_options(mut o: Options) -> Result<Box<dyn Env>, EnvError> {
         let max_steps = o.take("max_steps", 1600.0);
         let task = o.take("task", 2.0);
         let gx = o.take("goal_x", 0.0);
         let gy = o.take("goal_y", 0.0);
+        let half = o.take("arena", HALF_ARENA as f64);
+        let grab = o.take("grab", GRAB as f64);
         o.finish("warehouse")?;
+        if !(MIN_HALF_ARENA as f64..=1e3).contains(&half) {
+            return Err(EnvError::Option(format!(
+                "arena {half} must be in {MIN_HALF_ARENA}..=1000"
+            )));
+        }
+        if !(0.01..=2.0).contains(&grab) {
+            return Err(EnvError::Option(format!("grab {grab} must be in 0.01..=2")));
+        }
         if !(1.0..=1e9).contains(&max_steps) {
             return Err(EnvError::Option(format!(
                 "max_steps {max_steps} out of range"
@@ -143,14 +172,15 @@ impl Warehouse {
         if !(0.0..=4.0).contains(&task) || task.fract() != 0.0 {
             return Err(EnvError::Option(format!("task {task} must be 0..=4")));
         }
-        let h = HALF_ARENA as f64;
-        if !(-h..=h).contains(&gx) || !(-h..=h).contains(&gy) {
+        if !(-half..=half).contains(&gx) || !(-half..=half).contains(&gy) {
             return Err(EnvError::Option("goal must lie in the arena".into()));
         }
-        Ok(Box::new(Self::new(
+        Ok(Box::new(Self::with_arena(
             max_steps as u32,
             task as usize,
             [gx as f32, gy as f32],
+            half as f32,
+            grab as f32,
         )))
     }
 
@@ -162,6 +192,30 @@ impl Warehouse {
     /// Whether task `task`'s entity is within δ of `goal` in `obs` (eq. 3.19).
     pub fn success(obs: &[f32], task: usize, goal: [f32; 2]) -> bool {
         dist2(&obs[2 * task..2 * task + 2], &goal) <= DELTA * DELTA
+    }
+
+    /// The scripted controller that measures the ceiling: a PD force towards what task
+    /// `task` needs next (the forklift, then the anvil with the held forklift, …), with the
+    /// held object's offset subtracted once it is carried. The drone's task drives to the
+    /// goal (the drone cannot be moved).
+    pub fn scripted_action(obs: &[f32], task: usize, goal: [f32; 2]) -> [f32; 2] {
+        let at = |e: usize| [obs[2 * e], obs[2 * e + 1]];
+        let held = |e: usize| obs[POSSESS + e - 1] == 1.0;
+        let robot = at(0);
+        // Where the robot must be for entity `e` (carried at its offset) to be at `p`.
+        let carry = |e: usize, p: [f32; 2]| {
+            let o = at(e);
+            [p[0] - (o[0] - robot[0]), p[1] - (o[1] - robot[1])]
+        };
+        let target = match task {
+            1 | 3 if !held(task) => at(task),
+            1 | 3 => carry(task, goal),
+            2 if !held(1) => at(1),
+            2 if !held(2) => carry(1, at(2)),
+            2 => carry(2, goal),
+            _ => goal,
+        };
+        std::array::from_fn(|k| (2.0 * (target[k] - obs[k]) - obs[VEL + k]).clamp(-1.0, 1.0))
     }
 
     fn cost(&self, next: &[f32]) -> f32 {
@@ -185,9 +239,10 @@ impl Env for Warehouse {
     fn reset(&mut self, seed: u64) -> Vec<f32> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut s = [0.0f32; OBS_DIM];
+        let m = self.half - 1.0;
         for obj in 1..5 {
             loop {
-                let p = [rng.random_range(-9.0..9.0), rng.random_range(-9.0..9.0)];
+                let p = [rng.random_range(-m..m), rng.random_range(-m..m)];
                 if (0..obj).all(|o| dist2(&p, &s[2 * o..2 * o + 2]) >= 4.0) {
                     s[2 * obj..2 * obj + 2].copy_from_slice(&p);
                     break;
@@ -205,7 +260,7 @@ impl Env for Warehouse {
         s.to_vec()
     }
     fn step_into(&mut self, action: &[f32], obs: &mut [f32]) -> StepInfo {
-        let h = HALF_ARENA;
+        let h = self.half;
         let st = &mut self.st;
         let s = &mut st.s;
         let old = [s[0], s[1]];
@@ -230,7 +285,7 @@ impl Env for Warehouse {
             }
         }
         // Pick-ups (after the move).
-        let g2 = GRAB * GRAB;
+        let g2 = self.grab * self.grab;
         let robot = [s[0], s[1]];
         if s[POSSESS] == 0.0 && dist2(&robot, &s[2..4]) <= g2 {
             s[POSSESS] = 1.0;
@@ -284,7 +339,7 @@ impl Env for Warehouse {
         let s = &mut self.st.s;
         s.copy_from_slice(obs);
         for x in &mut s[..10] {
-            *x = x.clamp(-HALF_ARENA, HALF_ARENA);
+            *x = x.clamp(-self.half, self.half);
         }
         for p in &mut s[POSSESS..] {
             *p = if *p >= 0.5 { 1.0 } else { 0.0 };
@@ -321,8 +376,9 @@ impl Env for Warehouse {
     }
     fn sample_goal(&self, task: usize, obs: &[f32], rng: &mut dyn RngCore, goal: &mut [f32]) {
         let at = [obs[2 * task], obs[2 * task + 1]];
+        let m = self.half - 1.0;
         loop {
-            let p = [rng.random_range(-9.0..9.0), rng.random_range(-9.0..9.0)];
+            let p = [rng.random_range(-m..m), rng.random_range(-m..m)];
             if dist2(&p, &at) >= GOAL_MIN_DIST * GOAL_MIN_DIST {
                 goal.copy_from_slice(&p);
                 return;
