@@ -7,13 +7,17 @@ use foresight_envs::Env;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::baseline::Planning;
 use super::goal_proposal::targets;
+use super::her::{relabel, Trajectory};
 use super::sac::{reached, ActScratch};
 use super::task_planner::START;
 use super::{
     Competence, CwycConfig, ForwardModel, GoalNet, SacSkill, Scheduler, SurpriseDetector,
     TaskPlanner,
 };
+
+mod eval;
 
 /// Why an agent cannot be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -121,6 +125,11 @@ impl CwycAgent {
         }
         let k = self.dims.len();
         let next = chain[idx + 1];
+        if let Planning::Oracle(g) = &self.cfg.planning {
+            if let Some(goal) = g.sub_goal(&self.dims, l, next, obs) {
+                return goal;
+            }
+        }
         let free: Vec<usize> = chain[..=idx]
             .iter()
             .flat_map(|&t| self.dims[t].iter().copied())
@@ -139,16 +148,22 @@ impl CwycAgent {
         let delta = self.cfg.delta;
         let mut o = env.reset(seed);
         let n = o.len();
+        self.detector.gate(self.model.settled());
         self.detector.start_trial();
         let final_task = self.scheduler.sample(&mut self.rng);
         let mut goal = vec![0.0; self.dims[final_task].len()];
         env.sample_goal(final_task, &o, &mut self.rng, &mut goal);
-        let chain = self.planner.chain(final_task, &mut self.rng);
+        let chain = match &self.cfg.planning {
+            Planning::Learned => self.planner.chain(final_task, &mut self.rng),
+            Planning::Oracle(g) => g.chain(final_task),
+            Planning::Flat => vec![final_task],
+        };
         let (mut idx, mut pred, mut cur) = (0usize, START, chain[0]);
         let mut sub_goal = self.sub_goal(&chain, 0, &o, &goal);
         let mut sub_start = 0u32;
         let mut obs_hist: Vec<f32> = Vec::with_capacity(n * t_max.min(1 << 16) as usize);
         let mut running: Vec<usize> = Vec::new();
+        let mut act_hist: Vec<f32> = Vec::new();
         let mut surprise_hist: Vec<bool> = Vec::new();
         let mut switches: Vec<(usize, usize, usize)> = Vec::new();
         let mut solved = Vec::new();
@@ -177,6 +192,7 @@ impl CwycAgent {
                 surprised.iter_mut().for_each(|s| *s = false);
             }
             obs_hist.extend_from_slice(&o);
+            act_hist.extend_from_slice(&act);
             running.push(cur);
             surprise_hist.extend_from_slice(&surprised);
             o.copy_from_slice(&next);
@@ -204,6 +220,20 @@ impl CwycAgent {
         }
         self.env_steps += steps as u64;
         self.competence.record(final_task, success);
+        let tr = Trajectory {
+            obs: &obs_hist,
+            last: &o,
+            act: &act_hist,
+            running: &running,
+        };
+        relabel(
+            &mut self.skills,
+            &self.dims,
+            delta,
+            &tr,
+            &self.cfg.her,
+            &mut self.rng,
+        );
 
         let trial_surprised: Vec<bool> = (0..k)
             .map(|tk| surprise_hist.iter().skip(tk).step_by(k).any(|&s| s))
@@ -264,6 +294,9 @@ impl CwycAgent {
             s.train(&mut self.rng);
         }
         self.model.train(&mut self.rng);
+        if !self.cfg.planning.learns_goals() {
+            return;
+        }
         for g in &mut self.goal_nets {
             let (p, q) = g.samples();
             if p > 0 && q > 0 {

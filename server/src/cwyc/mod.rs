@@ -10,6 +10,8 @@
 //! | [`scheduler`] | the bandit that picks the final task | eq. 3.9–3.11 |
 //! | [`task_planner`] | the matrix B and the backtracked task chain | eq. 3.12–3.13 |
 //! | [`goal_proposal`] | the attention networks `G_{ℓ→k}`, their targets and sub-goals | eq. 3.14–3.18 |
+//! | [`her`] | hindsight relabelling of the skills' transitions ("future") | beyond the thesis |
+//! | [`baseline`] | learned, oracle (Fig. 3.11) or no task planning | 3.4 |
 //! | [`agent`] | one learner running trials on an [`Env`](foresight_envs::Env) and training between them | Alg. 1 |
 //!
 //! Every choice the thesis leaves open is a field of [`CwycConfig`] (serde, defaults = the
@@ -22,9 +24,15 @@
 //! exact for 10⁴ derivatives, then exponential; none before 100. Networks see inputs scaled
 //! to [−1, 1] by the bounds; the skills' reward is eq. 3.2 over the half-range² (Q stays
 //! small). Sub-goals: exact least squares with ridge 1e-3 towards the current observation.
+//! Beyond the thesis: hindsight relabelling of the skills' data ([`her`], on by default),
+//! and surprise only once the forward model's training loss has settled ([`surprise`]).
+//! The baselines of 3.4 are fields: [`Planning`] (oracle graph, flat SAC),
+//! `surprise_enabled`, `scheduler.uniform`.
 
 pub mod agent;
+pub mod baseline;
 pub mod goal_proposal;
+pub mod her;
 pub mod net;
 pub mod progress;
 pub mod sac;
@@ -35,7 +43,9 @@ pub mod task_planner;
 use serde::{Deserialize, Serialize};
 
 pub use agent::{CwycAgent, CwycError, TrialReport};
+pub use baseline::{OracleGraph, Planning};
 pub use goal_proposal::{GoalNet, GoalNetConfig};
+pub use her::HerConfig;
 pub use progress::{Competence, ProgressConfig};
 pub use sac::{SacConfig, SacSkill};
 pub use scheduler::{Scheduler, SchedulerConfig};
@@ -64,6 +74,10 @@ pub struct CwycConfig {
     pub planner: PlannerConfig,
     /// Goal-proposal networks.
     pub goals: GoalNetConfig,
+    /// Hindsight relabelling of the skills' transitions.
+    pub her: HerConfig,
+    /// Learned, oracle or no task planning (the baselines).
+    pub planning: Planning,
 }
 
 impl Default for CwycConfig {
@@ -77,6 +91,8 @@ impl Default for CwycConfig {
             scheduler: SchedulerConfig::default(),
             planner: PlannerConfig::default(),
             goals: GoalNetConfig::default(),
+            her: HerConfig::default(),
+            planning: Planning::Learned,
         }
     }
 }

@@ -3,35 +3,9 @@
 //! Polyak average of target networks, and Adam over a flat parameter slice (the goal-proposal
 //! networks are not MLPs). All allocation-free once their buffers have grown.
 
+use crate::model::kernel::gemm::gemm_a_bt;
 use crate::model::kernel::{activation_grad, Mlp, TrainCache};
 use foresight_proto::Activation;
-
-/// `c (m×k) = a (m×n) · bᵀ` with `b` row-major `k × n`.
-fn gemm_a_bt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    assert!(a.len() >= m * n && b.len() >= k * n && c.len() >= m * k);
-    if m == 0 || k == 0 {
-        return;
-    }
-    // SAFETY: the assert above bounds every access of the strided views.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            n,
-            k,
-            1.0,
-            a.as_ptr(),
-            n as isize,
-            1,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            c.as_mut_ptr(),
-            k as isize,
-            1,
-        );
-    }
-}
 
 /// Scratch for [`input_grad`].
 #[derive(Debug, Clone, Default)]

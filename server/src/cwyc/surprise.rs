@@ -11,6 +11,12 @@
 //! raise its own threshold): exact while fewer than `moment_window` have been seen, then an
 //! exponential average with weight `1/moment_window`, so the threshold follows the model as
 //! it improves. No step is surprising before `warmup` derivatives have been seen.
+//!
+//! **Gate (a choice beyond the thesis):** an untrained model's error falls steeply and
+//! unevenly, so every early step would look surprising. The detector stays closed until the
+//! model has *settled* ([`ForwardModel::settled`]: at least `settle_updates` updates, and a
+//! trial's mean training loss within `settle_tol` of the previous trial's); it then starts
+//! its moments afresh ([`SurpriseDetector::gate`]).
 
 use foresight_proto::Activation;
 use rand::Rng;
@@ -42,6 +48,10 @@ pub struct SurpriseConfig {
     pub moment_window: u64,
     /// Derivatives seen before any step may be surprising.
     pub warmup: u64,
+    /// Updates before the model may count as settled (0: settled from the start).
+    pub settle_updates: u64,
+    /// Largest relative drop of the per-trial mean training loss of a settled model.
+    pub settle_tol: f32,
 }
 
 impl Default for SurpriseConfig {
@@ -56,6 +66,8 @@ impl Default for SurpriseConfig {
             buffer_size: 100_000,
             moment_window: 10_000,
             warmup: 100,
+            settle_updates: 1000,
+            settle_tol: 0.05,
         }
     }
 }
@@ -106,6 +118,7 @@ pub struct SurpriseDetector {
     warmup: u64,
     prev: Vec<Option<f32>>,
     moments: Vec<Moments>,
+    open: bool,
 }
 
 impl SurpriseDetector {
@@ -117,7 +130,25 @@ impl SurpriseDetector {
             warmup: cfg.warmup,
             prev: vec![None; tasks],
             moments: vec![Moments::default(); tasks],
+            open: true,
         }
+    }
+
+    /// Opens or closes the detector: closed, no step is surprising and nothing is learnt;
+    /// on opening, the moments start afresh (those of an unsettled model would mislead).
+    pub fn gate(&mut self, open: bool) {
+        if open && !self.open {
+            self.moments
+                .iter_mut()
+                .for_each(|m| *m = Moments::default());
+            self.prev.iter_mut().for_each(|p| *p = None);
+        }
+        self.open = open;
+    }
+
+    /// Whether the detector is open.
+    pub fn is_open(&self) -> bool {
+        self.open
     }
 
     /// Forgets the previous step's errors (a trial starts; `Δe` never spans two trials).
@@ -133,6 +164,10 @@ impl SurpriseDetector {
 
     /// Takes this step's errors `e[T]` and writes whether each task space is surprising.
     pub fn observe(&mut self, errors: &[f32], surprised: &mut [bool]) {
+        if !self.open {
+            surprised.iter_mut().for_each(|s| *s = false);
+            return;
+        }
         for (t, (&e, s)) in errors.iter().zip(surprised.iter_mut()).enumerate() {
             *s = false;
             if let Some(p) = self.prev[t] {
@@ -167,6 +202,9 @@ pub struct ForwardModel {
     buf_a: Vec<f32>,
     buf_b: Vec<f32>,
     pred: Vec<f32>,
+    updates: u64,
+    last_loss: Option<f32>,
+    settled: bool,
 }
 
 impl ForwardModel {
@@ -204,7 +242,20 @@ impl ForwardModel {
             y: vec![0.0; b * n],
             d_out: vec![0.0; b * n],
             cache: TrainCache::default(),
+            updates: 0,
+            last_loss: None,
+            settled: cfg.settle_updates == 0,
         }
+    }
+
+    /// Whether the training error has settled (see the module docs); once settled, always.
+    pub fn settled(&self) -> bool {
+        self.settled
+    }
+
+    /// Training updates done.
+    pub fn updates(&self) -> u64 {
+        self.updates
     }
 
     fn row_len(&self) -> usize {
@@ -304,9 +355,25 @@ impl ForwardModel {
 
     /// The configured number of training steps (Table B.1: 100 per trial).
     pub fn train(&mut self, rng: &mut impl Rng) -> Option<f32> {
-        let mut last = None;
+        let (mut last, mut sum, mut n) = (None, 0.0f64, 0u32);
         for _ in 0..self.cfg.train_iterations {
             last = self.train_step(rng);
+            if let Some(l) = last {
+                sum += l as f64;
+                n += 1;
+            }
+        }
+        if n > 0 {
+            self.updates += n as u64;
+            let mean = (sum / n as f64) as f32;
+            if let Some(prev) = self.last_loss {
+                if self.updates >= self.cfg.settle_updates
+                    && prev - mean <= self.cfg.settle_tol * prev
+                {
+                    self.settled = true;
+                }
+            }
+            self.last_loss = Some(mean);
         }
         last
     }
@@ -407,5 +474,62 @@ mod tests {
         assert!(e[0] < 0.1 && e[1] < 0.1, "{e:?}");
         m.errors(&o, &[1.0, -1.0], &[1.5, 1.5, 4.0, 4.0], &mut e);
         assert!(e[1] > 0.5, "a jump of 1 in task 1: {e:?}");
+    }
+
+    /// The gate: closed, a jump is not surprising and leaves no trace; on opening the
+    /// moments start afresh (the warm-up counts again). The model settles once its
+    /// per-trial loss stops falling by more than `settle_tol`, not before `settle_updates`.
+    #[test]
+    fn surprise_waits_for_a_settled_model() {
+        let mut d = SurpriseDetector::new(1, &cfg(2, 1000));
+        let mut s = [false];
+        d.gate(false);
+        for e in [1.0, 2.0, 1.0, 50.0] {
+            d.observe(&[e], &mut s);
+            assert!(!s[0]);
+        }
+        d.gate(true);
+        assert_eq!(d.threshold(0), 0.0, "moments start afresh");
+        for e in [1.0, 2.0, 1.0] {
+            d.observe(&[e], &mut s);
+            assert!(!s[0], "warm-up after opening");
+        }
+        d.observe(&[9.0], &mut s);
+        assert!(s[0]);
+
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let c = SurpriseConfig {
+            layers: 1,
+            layer_size: 8,
+            lr: 1e-2,
+            train_iterations: 50,
+            settle_updates: 100,
+            settle_tol: 0.05,
+            ..SurpriseConfig::default()
+        };
+        let mut m = ForwardModel::new(
+            &[-1.0],
+            &[1.0],
+            &[-1.0],
+            &[1.0],
+            vec![vec![0]],
+            &c,
+            &mut rng,
+        );
+        assert!(!m.settled());
+        for i in 0..200 {
+            let o = [(i as f32 * 0.37).sin()];
+            m.push(&o, &[0.5], &[o[0] * 0.9]);
+        }
+        m.train(&mut rng);
+        m.train(&mut rng);
+        assert_eq!(m.updates(), 100);
+        let mut trials = 2;
+        while !m.settled() && trials < 200 {
+            m.train(&mut rng);
+            trials += 1;
+        }
+        assert!(m.settled() && trials < 200, "never settled");
+        assert!(trials > 2, "settled while the loss still fell steeply");
     }
 }

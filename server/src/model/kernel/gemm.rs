@@ -70,9 +70,10 @@ pub(super) fn gemm_at_b(
     }
 }
 
-/// `c (m×k) = a · bᵀ` where `a` is `m × n` and `b` is `k × n` (input gradients).
+/// `c (m×k) = a · bᵀ` where `a` is `m × n` and `b` is `k × n` (input gradients; also
+/// CWYC's gradient with respect to a network's input).
 #[inline]
-pub(super) fn gemm_a_bt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+pub(crate) fn gemm_a_bt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
     assert!(a.len() >= m * n && b.len() >= k * n && c.len() >= m * k);
     if m == 0 || k == 0 {
         return;
