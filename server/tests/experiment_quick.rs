@@ -1,7 +1,7 @@
 //! Every experiment of `foresight experiment` at `--quick` size, asserting its headline
 //! ordering, so that the commands cannot rot; and the output directory's resumption.
 
-use foresight_server::experiment::{self, icem, razer, Options, Quiet};
+use foresight_server::experiment::{self, cwyc, icem, razer, Experiment, Options, Quiet};
 
 fn quick(dir: &std::path::Path) -> Options {
     Options {
@@ -93,6 +93,75 @@ fn razer_beats_pets_on_three_bridges_with_learned_models() {
     );
 }
 
+/// `experiment cwyc` at quick size (one seed per method): CWYC with the oracle's task
+/// structure ends above flat SAC (learned CWYC does not yet at this size, see the module
+/// docs), the scheduler moves probability to locomotion while it progresses and away from
+/// the drone (never any progress), the ceiling of the preset is measured (no goal is reached by
+/// chance), and a rerun reuses every cell.
+fn cwyc_oracle_beats_flat_sac_and_resumes(root: &std::path::Path) {
+    let dir = root.join("cwyc");
+    let opts = quick(&dir);
+    let t = std::time::Instant::now();
+    let s = experiment::run(&cwyc::Cwyc, &opts, &Quiet).unwrap();
+    println!("{}({:.0} s)", s.table, t.elapsed().as_secs_f64());
+    let h = &s.headline;
+    let comp = |m: &str| h[m]["final_competence"].as_f64().unwrap();
+    assert!(
+        comp("cwyc_oracle") > comp("flat_sac"),
+        "CWYC-oracle {} vs flat SAC {}",
+        comp("cwyc_oracle"),
+        comp("flat_sac")
+    );
+    let chance = h["chance"].as_array().unwrap();
+    assert!(chance.iter().all(|c| c.as_f64() == Some(0.0)), "{chance:?}");
+    let ceiling = h["ceiling"].as_f64().unwrap();
+    assert!((0.6..=0.8).contains(&ceiling), "ceiling {ceiling}");
+    // The scheduler (of the oracle run, whose skills progress within the quick size): it
+    // puts most of its probability on locomotion while locomotion's success rises, and the
+    // drone, which never progresses, ends below the uniform share.
+    let cell = cwyc::Cwyc
+        .cells(&opts)
+        .into_iter()
+        .find(|c| c.method == "cwyc_oracle")
+        .unwrap();
+    let out: cwyc::Outcome = {
+        let file = dir
+            .join("cells")
+            .join(format!("cwyc_oracle__{}steps__seed0.json", cell.steps));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        serde_json::from_value(v["outcome"].clone()).unwrap()
+    };
+    let k = out.tasks.len();
+    let peak = out
+        .points
+        .iter()
+        .position(|p| p.probabilities[0] > 2.0 / k as f32)
+        .unwrap_or_else(|| panic!("locomotion never preferred: {:?}", out.points));
+    assert!(
+        out.points[peak..]
+            .iter()
+            .any(|p| p.success[0] > out.points[0].success[0]),
+        "locomotion preferred without progress"
+    );
+    let last = out.points.last().unwrap();
+    assert!(
+        last.probabilities[4] < 1.0 / k as f32,
+        "{:?}",
+        last.probabilities
+    );
+    for f in [
+        "cwyc_competence.svg",
+        "cwyc_scheduler.svg",
+        "cwyc_success_robot.svg",
+    ] {
+        assert!(dir.join(f).exists(), "{f}");
+    }
+    let again = experiment::run(&cwyc::Cwyc, &opts, &Quiet).unwrap();
+    assert_eq!(again.cells_run, 0);
+    assert_eq!(again.headline, s.headline);
+}
+
 /// Every experiment of the family at quick size, then `all` on the finished cells: it
 /// reuses them and writes the index linking each report.
 #[test]
@@ -100,6 +169,7 @@ fn every_experiment_holds_its_headline_and_all_resumes() {
     let root = tempfile::tempdir().unwrap();
     icem_beats_every_cem_variant_and_resumes(root.path());
     razer_runs_both_parts_and_resumes(root.path());
+    cwyc_oracle_beats_flat_sac_and_resumes(root.path());
     let all = experiment::run_all(&quick(root.path()), &Quiet).unwrap();
     assert!(
         all.iter().all(|s| s.cells_run == 0),
@@ -108,4 +178,5 @@ fn every_experiment_holds_its_headline_and_all_resumes() {
     let index = std::fs::read_to_string(root.path().join("report.md")).unwrap();
     assert!(index.contains("(icem/report.md)"), "{index}");
     assert!(index.contains("(razer/report.md)"), "{index}");
+    assert!(index.contains("(cwyc/report.md)"), "{index}");
 }

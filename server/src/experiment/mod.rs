@@ -33,6 +33,7 @@
 //! 3. A test that runs it at `quick` size and asserts the headline ordering (see
 //!    `server/tests/experiment_quick.rs`).
 
+pub mod cwyc;
 pub mod episode;
 pub mod icem;
 pub mod plot;
@@ -259,7 +260,11 @@ pub fn entry<E: Experiment + Default>() -> Entry {
 
 /// Every experiment, in the order `all` runs them.
 pub fn registry() -> Vec<Entry> {
-    vec![entry::<icem::Icem>(), entry::<razer::Razer>()]
+    vec![
+        entry::<icem::Icem>(),
+        entry::<razer::Razer>(),
+        entry::<cwyc::Cwyc>(),
+    ]
 }
 
 /// The experiment called `name`.
