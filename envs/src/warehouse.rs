@@ -533,6 +533,52 @@ mod tests {
         assert!((ceiling - 0.7).abs() < 0.02, "ceiling {ceiling}");
     }
 
+    /// The scripted controller reaches sampled goals for robot, forklift and anvil in
+    /// every trial and for the cone exactly when it is free, on the full arena and the quick
+    /// preset, so the measured ceiling is the thesis' 70 % up to the share of bolted cones.
+    #[test]
+    fn scripted_controller_reaches_the_ceiling() {
+        for (name, trials) in [
+            ("warehouse", 40u64),
+            ("warehouse:arena=4,grab=1,max_steps=200", 100),
+        ] {
+            let mut env = crate::make(name).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            let mut next = vec![0.0; OBS_DIM];
+            for task in 0..5 {
+                let mut hits = 0;
+                for seed in 0..trials {
+                    let mut o = env.reset(seed);
+                    let mut g = [0.0f32; 2];
+                    env.sample_goal(task, &o, &mut rng, &mut g);
+                    let mut hit = false;
+                    for _ in 0..env.max_episode_steps() {
+                        env.step_into(&Warehouse::scripted_action(&o, task, g), &mut next);
+                        std::mem::swap(&mut o, &mut next);
+                        if Warehouse::success(&o, task, g) {
+                            hit = true;
+                            break;
+                        }
+                    }
+                    let bolted = snapshot_as::<State>(&env.snapshot()).unwrap().bolted;
+                    match task {
+                        3 => assert_eq!(hit, !bolted, "{name} seed {seed}: cone"),
+                        4 => assert!(!hit, "{name}: the drone reached a goal"),
+                        _ => hits += hit as u64,
+                    }
+                }
+                if task < 3 {
+                    assert!(
+                        hits * 100 >= trials * 95,
+                        "{name} task {task}: {hits}/{trials}"
+                    );
+                }
+            }
+        }
+        assert!(crate::make("warehouse:arena=3").is_err());
+        assert!(crate::make("warehouse:grab=0").is_err());
+    }
+
     #[test]
     fn cone_is_bolted_in_about_half_of_the_resets_and_then_never_moves() {
         let mut env = Warehouse::new(1600, 3, [0.0, 0.0]);

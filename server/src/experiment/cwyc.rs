@@ -549,7 +549,7 @@ impl Experiment for Cwyc {
 }
 
 #[cfg(test)]
-mod probe {
+mod writer {
     use super::*;
 
     /// Writes the quick report into `$OUT` (how `server/experiments/results/quick/cwyc`
@@ -565,49 +565,5 @@ mod probe {
         };
         let s = super::super::run(&Cwyc, &opts, &super::super::Quiet).unwrap();
         println!("{}", s.table);
-    }
-
-    #[test]
-    #[ignore]
-    fn probe() {
-        let method = std::env::var("M").unwrap_or("cwyc".into());
-        let steps: u64 = std::env::var("S")
-            .map(|s| s.parse().unwrap())
-            .unwrap_or(20000);
-        let env = std::env::var("E").unwrap_or(ENV.into());
-        let (s, r) = ceiling(&env, 100).unwrap();
-        println!("ceiling scripted {s:?} random {r:?}");
-        let cell = Cell {
-            method: method.clone(),
-            seed: std::env::var("SEED")
-                .map(|s| s.parse().unwrap())
-                .unwrap_or(1),
-            env: env.clone(),
-            steps,
-            eval_every: std::env::var("EV")
-                .map(|s| s.parse().unwrap())
-                .unwrap_or(2000),
-            eval_trials: 10,
-            config: match std::env::var("C") {
-                Ok(j) => {
-                    let mut v = serde_json::to_value(method_config(&method).unwrap()).unwrap();
-                    let o: serde_json::Value = serde_json::from_str(&j).unwrap();
-                    for (k, x) in o.as_object().unwrap() {
-                        for (k2, y) in x.as_object().unwrap() {
-                            v[k][k2] = y.clone();
-                        }
-                    }
-                    serde_json::from_value(v).unwrap()
-                }
-                Err(_) => method_config(&method).unwrap(),
-            },
-        };
-        let out = run(&cell).unwrap();
-        for p in &out.points {
-            println!(
-                "{:>7} {:>5} {:6.1}s comp {:.2} sr {:?} p {:?}",
-                p.steps, p.trials, p.seconds, p.competence, p.success, p.probabilities
-            );
-        }
     }
 }
