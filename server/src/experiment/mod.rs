@@ -34,6 +34,7 @@
 //!    `server/tests/experiment_quick.rs`).
 
 pub mod apex;
+pub mod cwyc;
 pub mod episode;
 pub mod icem;
 pub mod plot;
@@ -264,6 +265,7 @@ pub fn registry() -> Vec<Entry> {
         entry::<icem::Icem>(),
         entry::<razer::Razer>(),
         entry::<apex::Apex>(),
+        entry::<cwyc::Cwyc>(),
     ]
 }
 
