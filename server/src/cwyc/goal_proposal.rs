@@ -157,6 +157,39 @@ impl GoalNet {
         }
     }
 
+    /// The parameters (`w¹`, `w²`, `w³` per pair, then γ), for a checkpoint.
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// Restores what [`GoalNet::params`] returned.
+    pub fn load_params(&mut self, p: &[f32]) -> Result<(), String> {
+        if p.len() != self.params.len() {
+            return Err("goal network: parameter count differs".into());
+        }
+        self.params.copy_from_slice(p);
+        Ok(())
+    }
+
+    /// A copy without training data or optimiser state: what proposing sub-goals needs
+    /// (the snapshot acting reads while this network trains).
+    pub fn proposer(&self) -> Self {
+        Self {
+            n: self.n,
+            pairs: self.pairs.clone(),
+            params: self.params.clone(),
+            grads: Vec::new(),
+            adam: FlatAdam::new(0, self.cfg.lr),
+            scaling: self.scaling.clone(),
+            low: self.low.clone(),
+            high: self.high.clone(),
+            cfg: self.cfg.clone(),
+            pos: Ring::new(self.n, self.cfg.positive_capacity),
+            neg: Ring::new(self.n, self.cfg.negative_capacity),
+            x: vec![0.0; self.n],
+        }
+    }
+
     /// Sets `w¹_ab, w²_ab, w³_ab` of pair `(a, b)`, `a < b` (oracles and tests).
     pub fn set_pair(&mut self, a: usize, b: usize, w: [f32; 3]) {
         let i = self.pair_index(a, b);

@@ -10,7 +10,7 @@
 //! | [`scheduler`] | the bandit that picks the final task | eq. 3.9–3.11 |
 //! | [`task_planner`] | the matrix B and the backtracked task chain | eq. 3.12–3.13 |
 //! | [`goal_proposal`] | the attention networks `G_{ℓ→k}`, their targets and sub-goals | eq. 3.14–3.18 |
-//! | [`agent`] | one learner running trials on an [`Env`](foresight_envs::Env) and training between them | Alg. 1 |
+//! | [`agent`] | the step API: [`ActSnapshot`] begins, acts in and advances a [`Trial`]; [`Learner`] learns from finished trials and publishes snapshots; [`CwycAgent`] runs whole trials on an [`Env`](foresight_envs::Env) | Alg. 1 |
 //!
 //! Every choice the thesis leaves open is a field of [`CwycConfig`] (serde, defaults = the
 //! thesis' values where it gives them):
@@ -34,10 +34,12 @@ pub mod task_planner;
 
 use serde::{Deserialize, Serialize};
 
-pub use agent::{CwycAgent, CwycError, TrialReport};
+pub use agent::{
+    ActSnapshot, CwycAgent, CwycError, Learner, LearnerState, StepOutcome, Trial, TrialReport,
+};
 pub use goal_proposal::{GoalNet, GoalNetConfig};
 pub use progress::{Competence, ProgressConfig};
-pub use sac::{SacConfig, SacSkill};
+pub use sac::{ActScratch, SacActor, SacConfig, SacSkill};
 pub use scheduler::{Scheduler, SchedulerConfig};
 pub use surprise::{ForwardModel, SurpriseConfig, SurpriseDetector};
 pub use task_planner::{PlannerConfig, TaskPlanner};

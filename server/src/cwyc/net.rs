@@ -84,6 +84,40 @@ pub fn soft_update(target: &mut Mlp, source: &Mlp, tau: f32) {
     }
 }
 
+/// The weights of an [`Mlp`], layer by layer (checkpoints).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MlpWeights(pub Vec<(Vec<f32>, Vec<f32>)>);
+
+impl MlpWeights {
+    /// A copy of `mlp`'s weights and biases.
+    pub fn of(mlp: &Mlp) -> Self {
+        Self(
+            mlp.layers
+                .iter()
+                .map(|l| (l.weight.clone(), l.bias.clone()))
+                .collect(),
+        )
+    }
+
+    /// Writes them into `mlp`, which must have the same shapes.
+    pub fn load_into(&self, mlp: &mut Mlp) -> Result<(), String> {
+        let same = self.0.len() == mlp.layers.len()
+            && self
+                .0
+                .iter()
+                .zip(&mlp.layers)
+                .all(|((w, b), l)| w.len() == l.weight.len() && b.len() == l.bias.len());
+        if !same {
+            return Err("network shapes differ from the configuration's".into());
+        }
+        for ((w, b), l) in self.0.iter().zip(&mut mlp.layers) {
+            l.weight.copy_from_slice(w);
+            l.bias.copy_from_slice(b);
+        }
+        Ok(())
+    }
+}
+
 /// Adam over one flat parameter slice.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlatAdam {

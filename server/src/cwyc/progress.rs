@@ -32,6 +32,29 @@ pub struct Competence {
 }
 
 impl Competence {
+    /// The attempts per task and the outcomes in the window, for a checkpoint.
+    pub fn state(&self) -> (Vec<Vec<bool>>, Vec<u64>) {
+        (
+            self.history
+                .iter()
+                .map(|h| h.iter().copied().collect())
+                .collect(),
+            self.attempts.clone(),
+        )
+    }
+
+    /// Restores what [`Competence::state`] returned.
+    pub fn load_state(&mut self, history: &[Vec<bool>], attempts: &[u64]) -> Result<(), String> {
+        if history.len() != self.history.len() || attempts.len() != self.attempts.len() {
+            return Err("success rates: task count differs".into());
+        }
+        for (h, s) in self.history.iter_mut().zip(history) {
+            *h = s.iter().copied().collect();
+        }
+        self.attempts.copy_from_slice(attempts);
+        Ok(())
+    }
+
     /// For `tasks` tasks.
     pub fn new(tasks: usize, cfg: &ProgressConfig) -> Self {
         let window = cfg.window.max(1);

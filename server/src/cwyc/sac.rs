@@ -20,7 +20,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::net::{input_grad, soft_update, GradScratch};
+use super::net::{input_grad, soft_update, GradScratch, MlpWeights};
 use super::Scaling;
 use crate::model::kernel::{AdamW, Mlp, MlpBuffers, TrainCache};
 
@@ -136,6 +136,89 @@ pub struct ActScratch {
     a: Vec<f32>,
     b: Vec<f32>,
     out: Vec<f32>,
+}
+
+/// The acting part of a [`SacSkill`]: its policy network and scalings, without critics,
+/// optimisers or replay ([`SacSkill::actor`]).
+#[derive(Debug, Clone)]
+pub struct SacActor {
+    pi: Mlp,
+    obs: Scaling,
+    goal: Scaling,
+    act_low: Vec<f32>,
+    act_high: Vec<f32>,
+    layer_size: usize,
+    log_std: (f32, f32),
+}
+
+impl SacActor {
+    /// As [`SacSkill::act`] of the skill it was copied from.
+    pub fn act(
+        &self,
+        obs: &[f32],
+        goal: &[f32],
+        deterministic: bool,
+        rng: &mut impl Rng,
+        s: &mut ActScratch,
+        out: &mut [f32],
+    ) {
+        ActorView {
+            pi: &self.pi,
+            obs: &self.obs,
+            goal: &self.goal,
+            act_low: &self.act_low,
+            act_high: &self.act_high,
+            layer_size: self.layer_size,
+            log_std: self.log_std,
+        }
+        .act(obs, goal, deterministic, rng, s, out)
+    }
+}
+
+/// What acting reads, borrowed from a skill or an actor (one body for both).
+struct ActorView<'a> {
+    pi: &'a Mlp,
+    obs: &'a Scaling,
+    goal: &'a Scaling,
+    act_low: &'a [f32],
+    act_high: &'a [f32],
+    layer_size: usize,
+    log_std: (f32, f32),
+}
+
+impl ActorView<'_> {
+    fn act(
+        &self,
+        obs: &[f32],
+        goal: &[f32],
+        deterministic: bool,
+        rng: &mut impl Rng,
+        s: &mut ActScratch,
+        out: &mut [f32],
+    ) {
+        let (no, a) = (self.obs.dim(), self.act_low.len());
+        let n = no + self.goal.dim();
+        let h = self.layer_size.max(1);
+        s.x.resize(n, 0.0);
+        s.a.resize(h, 0.0);
+        s.b.resize(h, 0.0);
+        s.out.resize(2 * a, 0.0);
+        self.obs.apply(obs, &mut s.x[..no]);
+        self.goal.apply(goal, &mut s.x[no..]);
+        self.pi.forward(1, &s.x, &mut s.a, &mut s.b, &mut s.out);
+        for (k, o) in out.iter_mut().enumerate().take(a) {
+            let mu = s.out[k];
+            let u = if deterministic {
+                mu
+            } else {
+                let ls = s.out[a + k].clamp(self.log_std.0, self.log_std.1);
+                mu + ls.exp() * rng.sample::<f32, _>(StandardNormal)
+            };
+            let t = u.tanh();
+            let (lo, hi) = (self.act_low[k], self.act_high[k]);
+            *o = lo + (t + 1.0) * 0.5 * (hi - lo);
+        }
+    }
 }
 
 /// One goal-conditioned skill `π^T(o, g^T)` with its critics and replay.
@@ -312,27 +395,61 @@ impl SacSkill {
         s: &mut ActScratch,
         out: &mut [f32],
     ) {
-        let (n, a) = (self.in_dim(), self.act_dim());
-        let h = self.cfg.layer_size.max(1);
-        s.x.resize(n, 0.0);
-        s.a.resize(h, 0.0);
-        s.b.resize(h, 0.0);
-        s.out.resize(2 * a, 0.0);
-        let mut x = std::mem::take(&mut s.x);
-        self.input(obs, goal, &mut x);
-        self.pi.forward(1, &x, &mut s.a, &mut s.b, &mut s.out);
-        s.x = x;
-        for (k, o) in out.iter_mut().enumerate().take(a) {
-            let mu = s.out[k];
-            let u = if deterministic {
-                mu
-            } else {
-                let ls = s.out[a + k].clamp(self.cfg.log_std_min, self.cfg.log_std_max);
-                mu + ls.exp() * rng.sample::<f32, _>(StandardNormal)
-            };
-            let t = u.tanh();
-            let (lo, hi) = (self.act_low[k], self.act_high[k]);
-            *o = lo + (t + 1.0) * 0.5 * (hi - lo);
+        ActorView {
+            pi: &self.pi,
+            obs: &self.obs,
+            goal: &self.goal,
+            act_low: &self.act_low,
+            act_high: &self.act_high,
+            layer_size: self.cfg.layer_size,
+            log_std: (self.cfg.log_std_min, self.cfg.log_std_max),
+        }
+        .act(obs, goal, deterministic, rng, s, out)
+    }
+
+    /// The skill's networks and update count, for a checkpoint (optimiser moments and the
+    /// replay are not part of it).
+    pub fn weights(&self) -> (Vec<MlpWeights>, u64) {
+        let nets = [&self.pi, &self.q1, &self.q2, &self.v, &self.v_target];
+        (
+            nets.iter().map(|m| MlpWeights::of(m)).collect(),
+            self.updates,
+        )
+    }
+
+    /// Restores what [`SacSkill::weights`] returned.
+    pub fn load_weights(&mut self, nets: &[MlpWeights], updates: u64) -> Result<(), String> {
+        if nets.len() != 5 {
+            return Err(format!(
+                "a skill has 5 networks, the checkpoint {}",
+                nets.len()
+            ));
+        }
+        let mine = [
+            &mut self.pi,
+            &mut self.q1,
+            &mut self.q2,
+            &mut self.v,
+            &mut self.v_target,
+        ];
+        for (w, m) in nets.iter().zip(mine) {
+            w.load_into(m)?;
+        }
+        self.updates = updates;
+        Ok(())
+    }
+
+    /// A copy of the acting part alone (the policy network and its scalings), for the
+    /// snapshot acting reads while this skill trains.
+    pub fn actor(&self) -> SacActor {
+        SacActor {
+            pi: self.pi.clone(),
+            obs: self.obs.clone(),
+            goal: self.goal.clone(),
+            act_low: self.act_low.clone(),
+            act_high: self.act_high.clone(),
+            layer_size: self.cfg.layer_size,
+            log_std: (self.cfg.log_std_min, self.cfg.log_std_max),
         }
     }
 

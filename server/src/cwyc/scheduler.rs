@@ -55,6 +55,27 @@ pub struct Scheduler {
 }
 
 impl Scheduler {
+    /// `Q`, the trial of each task's last surprise and the trial count, for a checkpoint.
+    pub fn state(&self) -> (Vec<f32>, Vec<Option<u64>>, u64) {
+        (self.q.clone(), self.last_surprise.clone(), self.trial)
+    }
+
+    /// Restores what [`Scheduler::state`] returned.
+    pub fn load_state(
+        &mut self,
+        q: &[f32],
+        last: &[Option<u64>],
+        trial: u64,
+    ) -> Result<(), String> {
+        if q.len() != self.q.len() || last.len() != self.q.len() {
+            return Err("scheduler: task count differs".into());
+        }
+        self.q.copy_from_slice(q);
+        self.last_surprise.copy_from_slice(last);
+        self.trial = trial;
+        Ok(())
+    }
+
     /// For `tasks` tasks, all `Q = 0`.
     pub fn new(tasks: usize, cfg: &SchedulerConfig) -> Self {
         Self {

@@ -16,6 +16,7 @@ use foresight_proto::Activation;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::net::MlpWeights;
 use super::Scaling;
 use crate::model::kernel::{AdamW, Mlp, MlpBuffers, TrainCache};
 
@@ -109,6 +110,28 @@ pub struct SurpriseDetector {
 }
 
 impl SurpriseDetector {
+    /// The running moments and last errors per task, for a checkpoint:
+    /// `(n, mean, m2, previous error)`.
+    pub fn state(&self) -> Vec<(u64, f64, f64, Option<f32>)> {
+        self.moments
+            .iter()
+            .zip(&self.prev)
+            .map(|(m, &p)| (m.n, m.mean, m.m2, p))
+            .collect()
+    }
+
+    /// Restores what [`SurpriseDetector::state`] returned.
+    pub fn load_state(&mut self, s: &[(u64, f64, f64, Option<f32>)]) -> Result<(), String> {
+        if s.len() != self.moments.len() {
+            return Err("surprise detector: task count differs".into());
+        }
+        for ((m, p), &(n, mean, m2, prev)) in self.moments.iter_mut().zip(&mut self.prev).zip(s) {
+            *m = Moments { n, mean, m2 };
+            *p = prev;
+        }
+        Ok(())
+    }
+
     /// For `tasks` task spaces.
     pub fn new(tasks: usize, cfg: &SurpriseConfig) -> Self {
         Self {
@@ -219,6 +242,16 @@ impl ForwardModel {
     /// Whether no transition is held.
     pub fn is_empty(&self) -> bool {
         self.data.is_empty()
+    }
+
+    /// The model's weights (checkpoints; its replay is not part of them).
+    pub fn weights(&self) -> MlpWeights {
+        MlpWeights::of(&self.mlp)
+    }
+
+    /// Restores what [`ForwardModel::weights`] returned.
+    pub fn load_weights(&mut self, w: &MlpWeights) -> Result<(), String> {
+        w.load_into(&mut self.mlp)
     }
 
     /// Stores a transition for training.

@@ -64,6 +64,37 @@ pub struct TaskPlanner {
 }
 
 impl TaskPlanner {
+    /// The runtime windows, the trial of each pair's last surprise and the trial count, for
+    /// a checkpoint.
+    pub fn state(&self) -> (Vec<Vec<f32>>, Vec<Option<u64>>, u64) {
+        (
+            self.values
+                .iter()
+                .map(|v| v.iter().copied().collect())
+                .collect(),
+            self.last_surprise.clone(),
+            self.trial,
+        )
+    }
+
+    /// Restores what [`TaskPlanner::state`] returned.
+    pub fn load_state(
+        &mut self,
+        values: &[Vec<f32>],
+        last: &[Option<u64>],
+        trial: u64,
+    ) -> Result<(), String> {
+        if values.len() != self.values.len() || last.len() != self.last_surprise.len() {
+            return Err("task planner: task count differs".into());
+        }
+        for (v, s) in self.values.iter_mut().zip(values) {
+            *v = s.iter().copied().collect();
+        }
+        self.last_surprise.copy_from_slice(last);
+        self.trial = trial;
+        Ok(())
+    }
+
     /// For `tasks` tasks, no statistics yet.
     pub fn new(tasks: usize, cfg: &PlannerConfig) -> Self {
         let cells = tasks * (tasks + 1);
