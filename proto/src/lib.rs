@@ -49,7 +49,7 @@ pub use keys::Keys;
 pub use messages::*;
 
 /// The protocol version every message carries in its first two bytes.
-pub const PROTOCOL_VERSION: u16 = 4;
+pub const PROTOCOL_VERSION: u16 = 5;
 
 /// Largest payload, in bytes, the daemon accepts or a client should send (16 MiB).
 pub const MAX_PAYLOAD_BYTES: usize = 16 * 1024 * 1024;

@@ -101,7 +101,7 @@ impl ActRequest {
 
 /// Which controller produced an action.
 ///
-/// Wire: `u32` — `0` planner, `1` policy, `2` policy reflex.
+/// Wire: `u32` — `0` planner, `1` policy, `2` policy reflex, `3` CWYC skill.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Controller {
@@ -112,6 +112,8 @@ pub enum Controller {
     /// The policy, answering a planning request that could not be planned in time (its
     /// deadline would pass, or the compute pool was full).
     PolicyReflex,
+    /// A CWYC agent's skill for the active sub-task ([`ActReply::cwyc`]).
+    Cwyc,
 }
 
 /// Answer to an [`ActRequest`].
@@ -130,6 +132,7 @@ pub enum Controller {
 /// | `aleatoric` | `f32` | Σ_h √𝔄_h of the chosen plan (0 without a probabilistic model) |
 /// | `epistemic` | `f32` | Σ_h √𝔈_h of the chosen plan (0 without an ensemble) |
 /// | `policy_version` | `u64` | version of the agent's policy snapshot served now (0 = untrained or no policy); the one that acted when `controller` is a policy |
+/// | `cwyc` | `Option<CwycStep>` | a CWYC agent's trial: final task and goal, active sub-task and sub-goal |
 ///
 /// A policy answer has `iterations = 0`, `predicted_cost = aleatoric = epistemic = 0` and
 /// `planning_us` the policy's inference time.
@@ -159,6 +162,40 @@ pub struct ActReply {
     pub epistemic: f32,
     /// Version of the agent's policy (0 = untrained or none).
     pub policy_version: u64,
+    /// A CWYC agent's trial state at this step (none for other agents).
+    pub cwyc: Option<CwycStep>,
+}
+
+/// Where a CWYC agent's trial stands at one step ([`ActReply::cwyc`]).
+///
+/// | field | type | meaning |
+/// | --- | --- | --- |
+/// | `trial` | `u64` | the trial's number within the agent, from 0 |
+/// | `trial_step` | `u32` | steps of the trial before this one |
+/// | `final_task` | `u32` | `T*`, picked by the scheduler at the trial's first step (or the request's goal) |
+/// | `goal` | `Vec<f32>` | `T*`'s goal |
+/// | `task` | `u32` | the active sub-task (the skill that acts) |
+/// | `sub_goal` | `Vec<f32>` | its goal (`goal` once `task` is `T*`) |
+/// | `reached` | `bool` | this observation reached `T*`'s goal: the trial is over, a success, and the client should end the episode (the action is still the skill's) |
+/// | `snapshot` | `u64` | version of the learned state that acted |
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CwycStep {
+    /// Trial number within the agent.
+    pub trial: u64,
+    /// Steps of the trial before this one.
+    pub trial_step: u32,
+    /// The final task.
+    pub final_task: u32,
+    /// Its goal.
+    pub goal: Vec<f32>,
+    /// The active sub-task.
+    pub task: u32,
+    /// The active sub-goal.
+    pub sub_goal: Vec<f32>,
+    /// The observation reached the final goal: the trial succeeded.
+    pub reached: bool,
+    /// Version of the learned state that acted.
+    pub snapshot: u64,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -274,6 +311,7 @@ pub struct IngestAck {
 /// | `policy_version` | `u64` | policy served now (0 = untrained or no policy) |
 /// | `policy_labels` | `u64` | state–action labels the policy learns from (planner actions and DAgger relabels), durably stored |
 /// | `policy_acts` | `u64` | `act` queries answered by the policy (including reflexes) |
+/// | `cwyc` | `Option<CwycStatus>` | a CWYC agent's learning |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentStatus {
     /// Protocol version.
@@ -325,13 +363,53 @@ pub struct AgentStatus {
     pub policy_labels: u64,
     /// `act` queries answered by the policy.
     pub policy_acts: u64,
+    /// A CWYC agent's learning (none for other agents).
+    pub cwyc: Option<CwycStatus>,
+}
+
+/// What a CWYC agent has learned ([`AgentStatus::cwyc`]).
+///
+/// | field | type | meaning |
+/// | --- | --- | --- |
+/// | `tasks` | `Vec<String>` | the task spaces' names |
+/// | `trials` | `u64` | trials learned from |
+/// | `env_steps` | `u64` | environment steps of those trials |
+/// | `competence` | `f32` | mean success rate over the tasks (eq. 3.24) |
+/// | `success_rates` | `Vec<f32>` | per task, over its last attempts (eq. 3.4) |
+/// | `probabilities` | `Vec<f32>` | the scheduler's probability of each task (eq. 3.11) |
+/// | `planner` | `Vec<f32>` | B row by row: row `k` is `[B_{k,start}, B_{k,0}, …]` (eq. 3.13) |
+/// | `skill_updates` | `u64` | SAC updates done, all skills |
+/// | `snapshot` | `u64` | version of the learned state acting reads |
+/// | `mastered` | `Vec<bool>` | per task: its success rate has reached the mastery level |
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CwycStatus {
+    /// Task names.
+    pub tasks: Vec<String>,
+    /// Trials learned from.
+    pub trials: u64,
+    /// Environment steps learned from.
+    pub env_steps: u64,
+    /// Overall competence.
+    pub competence: f32,
+    /// Success rate per task.
+    pub success_rates: Vec<f32>,
+    /// Scheduler probability per task.
+    pub probabilities: Vec<f32>,
+    /// The planner matrix B, row by row.
+    pub planner: Vec<f32>,
+    /// SAC updates, all skills.
+    pub skill_updates: u64,
+    /// Version of the served learned state.
+    pub snapshot: u64,
+    /// Tasks mastered.
+    pub mastered: Vec<bool>,
 }
 
 /// What an [`Event`] reports.
 ///
 /// Wire: `u32` — `0` model updated, `1` checkpoint written, `2` training failed,
 /// `3` store recovered, `4` store quarantined, `5` agent created, `6` config changed,
-/// `7` agent refused, `8` agent deleted, `9` policy updated.
+/// `7` agent refused, `8` agent deleted, `9` policy updated, `10` task mastered.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EventKind {
@@ -356,6 +434,9 @@ pub enum EventKind {
     AgentDeleted,
     /// A new policy snapshot is served (the message names its version).
     PolicyUpdated,
+    /// A CWYC agent's success rate on a task reached its mastery level (the message names
+    /// the task).
+    TaskMastered,
 }
 
 /// Published on `<prefix>/agents/<agent>/events`.
@@ -457,11 +538,13 @@ pub enum ErrorCode {
     OverLimit = 13,
     /// 14 — a `policy` request to an agent that has no policy.
     NoPolicy = 14,
+    /// 15 — a goal for a task the agent does not have.
+    UnknownTask = 15,
 }
 
 impl ErrorCode {
     /// All codes, in numeric order.
-    pub const ALL: [ErrorCode; 14] = [
+    pub const ALL: [ErrorCode; 15] = [
         ErrorCode::Decode,
         ErrorCode::VersionMismatch,
         ErrorCode::WrongLength,
@@ -476,6 +559,7 @@ impl ErrorCode {
         ErrorCode::Internal,
         ErrorCode::OverLimit,
         ErrorCode::NoPolicy,
+        ErrorCode::UnknownTask,
     ];
 
     /// The numeric wire value.
@@ -505,6 +589,7 @@ impl ErrorCode {
             ErrorCode::Internal => "internal",
             ErrorCode::OverLimit => "over_limit",
             ErrorCode::NoPolicy => "no_policy",
+            ErrorCode::UnknownTask => "unknown_task",
         }
     }
 }
@@ -565,6 +650,7 @@ impl ErrorReply {
 /// | `training` | [`TrainingSpec`] | |
 /// | `seed` | `u64` | all of the agent's randomness derives from it |
 /// | `policy` | `Option<PolicySpec>` | an extracted neural-network policy (APEX); none by default |
+/// | `cwyc` | `Option<CwycSpec>` | serve a CWYC agent (curious task planning over the env's task spaces) instead of the planner; none by default |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AgentSpec {
@@ -606,6 +692,43 @@ pub struct AgentSpec {
     /// The agent's extracted policy, if any.
     #[serde(default)]
     pub policy: Option<PolicySpec>,
+    /// Serve a CWYC agent (its `env` must have task spaces).
+    #[serde(default)]
+    pub cwyc: Option<CwycSpec>,
+}
+
+/// A CWYC agent (thesis ch. 3): the daemon picks each trial's final task and goal, acts
+/// with the skill of the active sub-task, and learns from the transitions the client
+/// streams, in trainer jobs while acting goes on.
+///
+/// | field | type | default | meaning |
+/// | --- | --- | --- | --- |
+/// | `config` | `String` | `""` | the algorithm's hyper-parameters as JSON (the server's `CwycConfig`: `sac`, `surprise`, `progress`, `scheduler`, `planner`, `goals`, `delta`, `surprise_enabled`); fields left out take Table B.1's values, unknown ones are refused |
+/// | `trial_steps` | `u32` | 0 | steps per trial (0 = the environment's episode limit) |
+/// | `mastery` | `f32` | 0.8 | success rate at which a task counts as mastered (a `task_mastered` event) |
+/// | `checkpoint_every_trials` | `u32` | 10 | trials between checkpoints of the learned state |
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CwycSpec {
+    /// Hyper-parameters as JSON (empty = the defaults).
+    pub config: String,
+    /// Steps per trial (0 = the environment's limit).
+    pub trial_steps: u32,
+    /// Mastery level of a task's success rate.
+    pub mastery: f32,
+    /// Trials between checkpoints.
+    pub checkpoint_every_trials: u32,
+}
+
+impl Default for CwycSpec {
+    fn default() -> Self {
+        Self {
+            config: String::new(),
+            trial_steps: 0,
+            mastery: 0.8,
+            checkpoint_every_trials: 10,
+        }
+    }
 }
 
 impl AgentSpec {
@@ -625,6 +748,7 @@ impl AgentSpec {
             training: TrainingSpec::default(),
             seed: 0,
             policy: None,
+            cwyc: None,
         }
     }
 }

@@ -104,6 +104,7 @@ pub fn spec(s: &AgentSpec) -> Result<(), ProtoError> {
     dimensions_and_bounds(s)?;
     planner(&s.planner)?;
     policy(s)?;
+    cwyc(s)?;
     model(s)?;
     cost(s)?;
     training(&s.training)
@@ -332,6 +333,29 @@ fn cost_term(w: &str, t: &CostTerm, od: usize) -> Result<(), ProtoError> {
         }
         CostTerm::Action { weight } => finite(&[*weight]),
     }
+}
+
+/// `cwyc.*`: what the wire can check (the environment's task spaces and the JSON of
+/// `cwyc.config` are the daemon's to check).
+fn cwyc(s: &AgentSpec) -> Result<(), ProtoError> {
+    let Some(c) = &s.cwyc else {
+        return Ok(());
+    };
+    if s.env.is_none() {
+        return Err(spec_err(
+            "cwyc: a CWYC agent needs an env with task spaces (e.g. env = \"warehouse\")".into(),
+        ));
+    }
+    if s.policy.is_some() {
+        return Err(spec_err(
+            "cwyc and policy exclude each other: a CWYC agent acts with its own skills".into(),
+        ));
+    }
+    in_range("cwyc.mastery", c.mastery, 0.0, 1.0)?;
+    if c.config.len() > 1 << 16 {
+        return Err(spec_err("cwyc.config is over 64 KiB".into()));
+    }
+    Ok(())
 }
 
 /// `policy.*`: the network's size and training settings, and what APEX needs of the agent

@@ -119,6 +119,7 @@ fn full_spec() -> AgentSpec {
             goal_dim: 2,
             ..PolicySpec::default()
         }),
+        cwyc: None,
     }
 }
 
@@ -150,6 +151,34 @@ fn vectors() -> Vec<Vector> {
                 aleatoric: 0.25,
                 epistemic: 0.0,
                 policy_version: 0,
+                cwyc: None,
+            },
+        ),
+        vector(
+            "ActReply_cwyc",
+            &ActReply {
+                version: PROTOCOL_VERSION,
+                episode: 8,
+                step: 12,
+                action: vec![0.25, -1.0],
+                controller: Controller::Cwyc,
+                model_version: 0,
+                planning_us: 40,
+                iterations: 0,
+                predicted_cost: 0.0,
+                aleatoric: 0.0,
+                epistemic: 0.0,
+                policy_version: 0,
+                cwyc: Some(CwycStep {
+                    trial: 3,
+                    trial_step: 12,
+                    final_task: 2,
+                    goal: vec![1.5, -3.0],
+                    task: 0,
+                    sub_goal: vec![0.5, 0.5],
+                    reached: false,
+                    snapshot: 7,
+                }),
             },
         ),
         vector(
@@ -167,6 +196,7 @@ fn vectors() -> Vec<Vector> {
                 aleatoric: 0.0,
                 epistemic: 0.0,
                 policy_version: 9,
+                cwyc: None,
             },
         ),
         vector(
@@ -207,8 +237,57 @@ fn vectors() -> Vec<Vector> {
                 policy_version: 3,
                 policy_labels: 1200,
                 policy_acts: 50,
+                cwyc: None,
             },
         ),
+        vector(
+            "AgentStatus_cwyc",
+            &AgentStatus {
+                version: PROTOCOL_VERSION,
+                name: "wh".into(),
+                model_version: 0,
+                transitions: 300,
+                episodes: 3,
+                training: false,
+                trainings_done: 3,
+                last_train_loss: None,
+                last_validation: None,
+                last_error: None,
+                acts: 300,
+                act_p50_us: 80,
+                act_p99_us: 300,
+                mean_iterations: 0.0,
+                live_episodes: 0,
+                episodes_finished: 3,
+                episodes_trained: 3,
+                episodes_evicted: 0,
+                uptime_s: 5,
+                policy_version: 0,
+                policy_labels: 0,
+                policy_acts: 0,
+                cwyc: Some(CwycStatus {
+                    tasks: vec!["robot".into(), "forklift".into()],
+                    trials: 3,
+                    env_steps: 300,
+                    competence: 0.25,
+                    success_rates: vec![0.5, 0.0],
+                    probabilities: vec![0.75, 0.25],
+                    planner: vec![0.5, 0.25, 0.25, 0.5, 0.25, 0.25],
+                    skill_updates: 600,
+                    snapshot: 7,
+                    mastered: vec![false, false],
+                }),
+            },
+        ),
+        vector("AgentSpec_cwyc", &{
+            let mut s = AgentSpec::for_env("wh", "warehouse");
+            s.cwyc = Some(CwycSpec {
+                config: r#"{"progress":{"window":20}}"#.into(),
+                trial_steps: 200,
+                ..CwycSpec::default()
+            });
+            s
+        }),
         vector("AgentSpec_ground_truth", &{
             let mut s = AgentSpec::for_env("pendulum", "pendulum");
             s.planner.kind = PlannerKind::RandomShooting;
@@ -264,6 +343,18 @@ fn vectors() -> Vec<Vector> {
                 kind: EventKind::PolicyUpdated,
                 model_version: 3,
                 message: "policy v2".into(),
+            },
+        ),
+        vector(
+            "Event_task_mastered",
+            &Event {
+                version: PROTOCOL_VERSION,
+                agent: "wh".into(),
+                seq: 9,
+                unix_ms: 1_700_000_000_002,
+                kind: EventKind::TaskMastered,
+                model_version: 0,
+                message: "task 0 (robot) mastered".into(),
             },
         ),
         vector(

@@ -33,7 +33,7 @@ from typing import Any, ClassVar, Protocol, Sequence, TypeVar
 
 import numpy as np
 
-PROTOCOL_VERSION: int = 4
+PROTOCOL_VERSION: int = 5
 """The protocol version every message carries in its first two bytes."""
 
 MAX_PAYLOAD_BYTES: int = 16 * 1024 * 1024

@@ -55,6 +55,7 @@ class ErrorCode(WireEnum):
     INTERNAL = 12
     OVER_LIMIT = 13
     NO_POLICY = 14
+    UNKNOWN_TASK = 15
 
 
 class ActMode(WireEnum):
@@ -79,6 +80,7 @@ class Controller(WireEnum):
     PLANNER = 0
     POLICY = 1
     POLICY_REFLEX = 2
+    CWYC = 3
 
 
 class EventKind(WireEnum):
@@ -94,6 +96,7 @@ class EventKind(WireEnum):
     AGENT_REFUSED = 7
     AGENT_DELETED = 8
     POLICY_UPDATED = 9
+    TASK_MASTERED = 10
 
 
 class Activation(WireEnum):
@@ -174,6 +177,34 @@ class ActRequest(Wire):
 
 
 @dataclass
+class CwycStep(Wire):
+    """A CWYC agent's trial at one step: final task and goal, active sub-task and sub-goal.
+
+    ``reached``: the observation reached the final goal; the trial is over (a success) and
+    the client should end its episode.
+    """
+
+    trial: int
+    trial_step: int
+    final_task: int
+    goal: FloatVec
+    task: int
+    sub_goal: FloatVec
+    reached: bool = False
+    snapshot: int = 0
+    __wire__: ClassVar = (
+        ("trial", U64),
+        ("trial_step", U32),
+        ("final_task", U32),
+        ("goal", Vec(F32)),
+        ("task", U32),
+        ("sub_goal", Vec(F32)),
+        ("reached", BOOL),
+        ("snapshot", U64),
+    )
+
+
+@dataclass
 class ActReply(Wire):
     """Answer to an :class:`ActRequest`.
 
@@ -192,6 +223,7 @@ class ActReply(Wire):
     aleatoric: float
     epistemic: float
     policy_version: int = 0
+    cwyc: Optional[CwycStep] = None
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
         ("version", U16),
@@ -206,6 +238,7 @@ class ActReply(Wire):
         ("aleatoric", F32),
         ("epistemic", F32),
         ("policy_version", U64),
+        ("cwyc", Opt(Struct(CwycStep))),
     )
 
 
@@ -269,6 +302,34 @@ class IngestAck(Wire):
 
 
 @dataclass
+class CwycStatus(Wire):
+    """What a CWYC agent has learned: competence, success rates, scheduler, planner B."""
+
+    tasks: list[str]
+    trials: int
+    env_steps: int
+    competence: float
+    success_rates: FloatVec
+    probabilities: FloatVec
+    planner: FloatVec
+    skill_updates: int
+    snapshot: int
+    mastered: list[bool]
+    __wire__: ClassVar = (
+        ("tasks", Vec(STR)),
+        ("trials", U64),
+        ("env_steps", U64),
+        ("competence", F32),
+        ("success_rates", Vec(F32)),
+        ("probabilities", Vec(F32)),
+        ("planner", Vec(F32)),
+        ("skill_updates", U64),
+        ("snapshot", U64),
+        ("mastered", Vec(BOOL)),
+    )
+
+
+@dataclass
 class AgentStatus(Wire):
     """Answer to a ``status`` query."""
 
@@ -293,6 +354,7 @@ class AgentStatus(Wire):
     policy_version: int = 0
     policy_labels: int = 0
     policy_acts: int = 0
+    cwyc: Optional[CwycStatus] = None
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
         ("version", U16),
@@ -317,6 +379,7 @@ class AgentStatus(Wire):
         ("policy_version", U64),
         ("policy_labels", U64),
         ("policy_acts", U64),
+        ("cwyc", Opt(Struct(CwycStatus))),
     )
 
 
@@ -661,6 +724,23 @@ class PolicySpec(Wire):
 
 
 @dataclass
+class CwycSpec(Wire):
+    """Serve a CWYC agent. ``config`` is the algorithm's configuration as JSON (empty =
+    thesis Table B.1)."""
+
+    config: str = ""
+    trial_steps: int = 0
+    mastery: float = 0.8
+    checkpoint_every_trials: int = 10
+    __wire__: ClassVar = (
+        ("config", STR),
+        ("trial_steps", U32),
+        ("mastery", F32),
+        ("checkpoint_every_trials", U32),
+    )
+
+
+@dataclass
 class AgentSpec(Wire):
     """Everything that defines a hosted agent (``admin/agents`` payload to create one).
 
@@ -681,6 +761,7 @@ class AgentSpec(Wire):
     training: TrainingSpec = field(default_factory=TrainingSpec)
     seed: int = 0
     policy: Optional[PolicySpec] = None
+    cwyc: Optional[CwycSpec] = None
     version: int = PROTOCOL_VERSION
     __wire__: ClassVar = (
         ("version", U16),
@@ -696,6 +777,7 @@ class AgentSpec(Wire):
         ("training", Struct(TrainingSpec)),
         ("seed", U64),
         ("policy", Opt(Struct(PolicySpec))),
+        ("cwyc", Opt(Struct(CwycSpec))),
     )
 
 
