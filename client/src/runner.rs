@@ -6,7 +6,8 @@
 use std::time::{Duration, Instant};
 
 use foresight_envs::Env;
-use foresight_proto::{ActMode, Controller};
+use foresight_proto::{ActMode, Controller, Goal};
+use rand::SeedableRng;
 
 use crate::{ActOptions, AgentHandle, ClientError, EpisodeOptions, Episodes};
 
@@ -39,6 +40,10 @@ pub struct RunOptions {
     /// Which controller answers each step (`auto`: the agent's schedule; `policy`: its
     /// policy alone, e.g. to evaluate an extracted policy).
     pub mode: ActMode,
+    /// For a CWYC agent: make every trial's final task this task space, with a goal the
+    /// environment draws ([`Env::sample_goal`], seeded by the episode's seed) sent with
+    /// each query. `None`: the daemon's scheduler picks.
+    pub cwyc_task: Option<u32>,
 }
 
 impl Default for RunOptions {
@@ -54,6 +59,7 @@ impl Default for RunOptions {
             queue: 1024,
             wait_training: None,
             mode: ActMode::default(),
+            cwyc_task: None,
         }
     }
 }
@@ -81,6 +87,19 @@ pub struct EpisodeReport {
     pub policy_steps: u32,
     /// Policy version of the last reply (0 = untrained or no policy).
     pub policy_version: u64,
+    /// A CWYC agent's trial: its final task and whether the episode reached its goal.
+    pub cwyc: Option<CwycTrial>,
+}
+
+/// A CWYC agent's trial as one episode saw it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct CwycTrial {
+    /// The trial's number within the agent.
+    pub trial: u64,
+    /// The final task the daemon picked.
+    pub final_task: u32,
+    /// Whether an observation reached the final goal (the episode ended there).
+    pub success: bool,
 }
 
 /// Runs episodes; `on_step(episode_index, step)` is called after every step (for progress
@@ -116,13 +135,42 @@ pub async fn run_episodes(
         ep.set_options(act_opts.clone());
         let episode = ep.id();
         let mut obs = env.reset(opts.seed + index as u64);
+        if let Some(task) = opts.cwyc_task {
+            let dims = env.task_spaces().get(task as usize).map(|t| t.dims.len());
+            let dims = dims.ok_or_else(|| {
+                ClientError::Config(format!("{} has no task space {task}", env.name()))
+            })?;
+            let mut values = vec![0.0; dims];
+            let mut rng = rand::rngs::StdRng::seed_from_u64(opts.seed + index as u64);
+            env.sample_goal(task as usize, &obs, &mut rng, &mut values);
+            let mut o = act_opts.clone();
+            o.goal = Some(Goal { task, values });
+            ep.set_options(o);
+        }
         let (mut ret, mut act_s, mut iters, mut model_version) = (0.0f64, 0.0f64, 0u64, 0u64);
         let mut terminated = false;
         let (mut policy_steps, mut policy_version) = (0u32, 0u64);
+        let mut cwyc: Option<CwycTrial> = None;
         for step in 0..max_steps {
             let t = Instant::now();
             let reply = ep.act(&obs).await?;
             act_s += t.elapsed().as_secs_f64();
+            if let Some(c) = &reply.cwyc {
+                if cwyc.as_ref().is_none_or(|t| t.trial != c.trial) && !c.reached {
+                    cwyc = Some(CwycTrial {
+                        trial: c.trial,
+                        final_task: c.final_task,
+                        success: false,
+                    });
+                }
+                if c.reached {
+                    // The trial is over at this observation: the episode ends here.
+                    if let Some(t) = &mut cwyc {
+                        t.success = true;
+                    }
+                    break;
+                }
+            }
             iters += reply.iterations as u64;
             model_version = reply.model_version;
             policy_version = reply.policy_version;
@@ -161,6 +209,7 @@ pub async fn run_episodes(
             terminated,
             policy_steps,
             policy_version,
+            cwyc,
         };
         on_episode(&report);
         reports.push(report);

@@ -19,12 +19,14 @@ use std::time::{Duration, Instant};
 use arc_swap::ArcSwap;
 use foresight_proto::{
     validate, ActMode, ActReply, ActRequest, AgentSpec, AgentStatus, ConfigPatch, Controller,
-    ErrorCode, Event, EventKind, IngestAck, ModelSpec, ProtoError, TransitionBatch,
+    CwycSpec, ErrorCode, Event, EventKind, IngestAck, ModelSpec, ProtoError, TransitionBatch,
     PROTOCOL_VERSION,
 };
 use hdrhistogram::Histogram;
 
 use crate::apex::{Apex, Inbox};
+use crate::cwyc::Learner;
+use crate::cwyc_serve::CwycServed;
 use crate::episodes::{EpisodeCap, Episodes};
 use crate::fsutil::write_atomic;
 use crate::model::Ensemble;
@@ -36,10 +38,13 @@ use crate::policy::GaussianPolicy;
 use crate::resources::SpecCost;
 use crate::store::labels::LabelLog;
 use crate::store::{AppendOutcome, Recovery, ReplayStore, SharedStore, StoreConfig};
+use crate::trainer::cwyc_fit::{self, CwycFit};
 use crate::trainer::policy_fit::{self, PolicyFit, Teacher};
 use crate::trainer::{
     model_fit, Events, JobEnv, LearningJob, ModelFit, Slot, SpecHandle, Trainer, TrainerOptions,
 };
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 pub use crate::trainer::EventSink;
 
@@ -76,6 +81,15 @@ pub fn resolve_spec(mut spec: AgentSpec) -> Result<AgentSpec, ProtoError> {
         }
         if spec.action_high.is_empty() {
             spec.action_high = env.action_space().high.clone();
+        }
+        if let Some(c) = &spec.cwyc {
+            if env.task_spaces().is_empty() {
+                return Err(invalid(format!(
+                    "cwyc: env {name} has no task spaces; a CWYC agent needs an environment \
+                     that declares them (e.g. warehouse)"
+                )));
+            }
+            crate::cwyc_serve::parse_config(c)?;
         }
         if matches!(spec.model, ModelSpec::GroundTruth) && !env.observation_is_state() {
             return Err(invalid(format!(
@@ -187,6 +201,8 @@ pub struct Agent {
     trainer: Option<Trainer>,
     /// The policy side (agents with a `policy` section).
     apex: Option<Arc<Apex>>,
+    /// The CWYC side (agents with a `cwyc` section).
+    cwyc: Option<Arc<CwycServed>>,
     episodes: Episodes,
     workspaces: WorkspacePool,
     /// Priced FLOPs of one planning step of the current spec (`f64` bits).
@@ -305,6 +321,15 @@ impl Agent {
                 Some(apex)
             }
         };
+        let cwyc = match &spec.cwyc {
+            None => None,
+            Some(c) => {
+                let (served, job, problems) = open_cwyc(&spec, c, dir)?;
+                startup.extend(problems);
+                jobs.push(job);
+                Some(served)
+            }
+        };
         let trainer = (!jobs.is_empty()).then(|| {
             let env = JobEnv {
                 agent: spec.name.clone(),
@@ -321,6 +346,7 @@ impl Agent {
             ensemble,
             trainer,
             apex,
+            cwyc,
             episodes: Episodes::new(hosting.max_live_episodes, hosting.episode_cap),
             workspaces: WorkspacePool::default(),
             step_flops: std::sync::atomic::AtomicU64::new(SpecCost::of(&spec).step_flops.to_bits()),
@@ -393,6 +419,38 @@ impl Agent {
     pub fn act(&self, req: &ActRequest, received: Instant) -> Result<ActReply, ProtoError> {
         let spec = self.spec.load_full();
         validate::act_request(req, spec.obs_dim as usize)?;
+        if let Some(c) = &self.cwyc {
+            let started = Instant::now();
+            let mut action = vec![0.0; spec.act_dim as usize];
+            let info = c.act(
+                req,
+                step_seed(spec.seed, req.episode, req.step),
+                &mut action,
+            )?;
+            let reply = ActReply {
+                version: PROTOCOL_VERSION,
+                episode: req.episode,
+                step: req.step,
+                action,
+                controller: Controller::Cwyc,
+                model_version: 0,
+                planning_us: started.elapsed().as_micros() as u64,
+                iterations: 0,
+                predicted_cost: 0.0,
+                aleatoric: 0.0,
+                epistemic: 0.0,
+                policy_version: 0,
+                cwyc: Some(info),
+            };
+            if reply.cwyc.as_ref().is_some_and(|i| i.reached) {
+                // The trial may be complete already: the trainer may learn from it.
+                if let Some(t) = &self.trainer {
+                    t.poke();
+                }
+            }
+            self.record_act(received, 0);
+            return Ok(reply);
+        }
         if let Some(reply) = self.act_by_policy(&spec, req, received)? {
             return Ok(reply);
         }
@@ -452,6 +510,7 @@ impl Agent {
             aleatoric: out.aleatoric,
             epistemic: out.epistemic,
             policy_version: self.apex.as_ref().map_or(0, |a| a.version()),
+            cwyc: None,
         };
         self.record_act(received, out.iterations);
         Ok(reply)
@@ -562,7 +621,7 @@ impl Agent {
     pub fn ingest(&self, batch: &TransitionBatch) -> Result<IngestAck, ProtoError> {
         self.validate_batch(batch)?;
         let out = self.store.append(&batch.transitions);
-        self.finish_ingest(out, ends(batch))
+        self.finish_ingest(out, ends(batch), self.cwyc.is_some().then_some(batch))
     }
 
     /// Like [`Agent::ingest`], but returns once the batch is written: `done` gets the
@@ -580,10 +639,11 @@ impl Agent {
         }
         let agent = Arc::downgrade(self);
         let ended = ends(batch);
+        let for_cwyc = self.cwyc.is_some().then(|| batch.clone());
         self.store.append_then(
             &batch.transitions,
             Box::new(move |out| match agent.upgrade() {
-                Some(a) => done(a.finish_ingest(out, ended)),
+                Some(a) => done(a.finish_ingest(out, ended, for_cwyc.as_ref())),
                 None => done(out.map(ack).map_err(storage_error)),
             }),
         );
@@ -600,6 +660,7 @@ impl Agent {
         &self,
         out: std::io::Result<AppendOutcome>,
         ended: Vec<u64>,
+        cwyc_batch: Option<&TransitionBatch>,
     ) -> Result<IngestAck, ProtoError> {
         let out = out.map_err(|e| {
             let e = storage_error(e);
@@ -607,6 +668,14 @@ impl Agent {
             e
         })?;
         let ended = self.episodes.end(ended);
+        if let (Some(c), Some(b)) = (&self.cwyc, cwyc_batch) {
+            // On disk now: the trials that acted at these steps may learn from them.
+            if c.record(&b.transitions) > 0 {
+                if let Some(t) = &self.trainer {
+                    t.poke();
+                }
+            }
+        }
         if let Some(t) = &self.trainer {
             t.notify_new(out.accepted as u64, ended);
         }
@@ -660,6 +729,7 @@ impl Agent {
             policy_version: self.apex.as_ref().map_or(0, |a| a.version()),
             policy_labels: self.apex.as_ref().map_or(0, |a| a.labels()),
             policy_acts: self.apex.as_ref().map_or(0, |a| a.policy_acts()),
+            cwyc: self.cwyc.as_ref().map(|c| c.status()),
         }
     }
 
@@ -820,6 +890,68 @@ fn open_apex(
         spec.obs_dim as usize,
     );
     Ok((apex, Box::new(job), events))
+}
+
+/// An agent's CWYC side, its learning job and the problems found opening them.
+type OpenedCwyc = (
+    Arc<CwycServed>,
+    Box<dyn LearningJob>,
+    Vec<(EventKind, String)>,
+);
+
+/// Opens an agent's CWYC side: the learner of the last good checkpoint in `dir` (or a new
+/// one seeded from the spec), its snapshot served, and the job that learns from finished
+/// trials. Returns the problems found, as events.
+fn open_cwyc(spec: &AgentSpec, c: &CwycSpec, dir: &Path) -> Result<OpenedCwyc, ProtoError> {
+    let invalid = |m: String| ProtoError::new(ErrorCode::InvalidSpec, m);
+    let cfg = crate::cwyc_serve::parse_config(c)?;
+    let name = spec.env.as_deref().unwrap_or_default();
+    let env = foresight_envs::make(name).map_err(|e| invalid(format!("env: {e}")))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    let mut learner =
+        Learner::new(env.as_ref(), &cfg, &mut rng).map_err(|e| invalid(format!("cwyc: {e}")))?;
+    let names: Vec<String> = env.task_spaces().into_iter().map(|t| t.name).collect();
+    let mut mastered = vec![false; names.len()];
+    let (loaded, problems) = cwyc_fit::cwyc_checkpoints(dir).load(|ck| {
+        // Only a checkpoint that fits this configuration is accepted.
+        let mut probe = Learner::new(env.as_ref(), &cfg, &mut ChaCha8Rng::seed_from_u64(0))
+            .map_err(|e| e.to_string())?;
+        probe.load_state(&ck.learner)?;
+        (ck.mastered.len() == names.len())
+            .then_some(())
+            .ok_or_else(|| "task count differs".to_string())
+    });
+    let events: Vec<(EventKind, String)> = problems
+        .into_iter()
+        .map(|m| (EventKind::StoreQuarantined, m))
+        .collect();
+    if let Some(ck) = loaded {
+        learner
+            .load_state(&ck.learner)
+            .map_err(|e| invalid(format!("cwyc checkpoint: {e}")))?;
+        rng = ck.rng();
+        mastered = ck.mastered;
+    }
+    let snap = learner.snapshot();
+    let status = cwyc_fit::status(&learner, &names, &mastered, snap.version());
+    let t_max = if c.trial_steps > 0 {
+        c.trial_steps
+    } else {
+        env.max_episode_steps()
+    };
+    let trials = learner.trials();
+    let served = Arc::new(CwycServed::new(snap, status, env, t_max, trials));
+    let job = CwycFit::new(
+        served.clone(),
+        learner,
+        rng,
+        names,
+        mastered,
+        c.mastery,
+        dir,
+        c.checkpoint_every_trials,
+    );
+    Ok((served, Box::new(job), events))
 }
 
 fn storage_error(e: std::io::Error) -> ProtoError {

@@ -182,6 +182,7 @@ impl Apex {
             aleatoric: 0.0,
             epistemic: 0.0,
             policy_version: version,
+            cwyc: None,
         })
     }
 

@@ -27,6 +27,7 @@
 pub mod agent;
 pub mod apex;
 pub mod cwyc;
+pub mod cwyc_serve;
 pub mod episodes;
 pub mod experiment;
 pub mod fsutil;

@@ -338,6 +338,7 @@ async fn run_in(
         aleatoric: 0.0,
         epistemic: 0.0,
         policy_version: 0,
+        cwyc: None,
     })
     .len();
     let echo_key = "foresight-bench/echo";

@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod bench_adversarial;
+pub mod bench_cwyc;
 pub mod bench_policy;
 pub mod bench_router;
 pub mod bench_serve;

@@ -82,13 +82,18 @@ enum Command {
         /// After each episode, wait up to this many seconds for the daemon to retrain on it.
         #[arg(long, value_name = "SECONDS")]
         wait_training: Option<f64>,
-        /// Also write the episode returns as an SVG plot to this file.
+        /// Also write the episode returns as an SVG plot to this file (for a CWYC agent: its
+        /// competence per task over environment steps).
         #[arg(long)]
         plot: Option<PathBuf>,
         /// Which controller answers: `auto` (the agent's schedule: the planner, or the
         /// APEX schedule of an agent with a policy), `plan`, or `policy` (the policy alone).
         #[arg(long, default_value = "auto", value_parser = parse_act_mode)]
         act_mode: ActMode,
+        /// CWYC agents: make every trial's final task this task space (goals drawn by the
+        /// environment, seeded); default: the agent's scheduler picks.
+        #[arg(long)]
+        task: Option<u32>,
     },
     /// Ask an agent for one action.
     Act {
@@ -187,6 +192,16 @@ enum BenchCommand {
         /// Threads of the multi-threaded measurement (0 = all cores).
         #[arg(long, default_value_t = 0)]
         threads: usize,
+    },
+    /// A CWYC agent on an embedded daemon: served-loop steps/s and act latency with its
+    /// trainer idle vs busy, and SAC update throughput against the sgemm peak.
+    Cwyc {
+        /// Served-loop steps per phase.
+        #[arg(long, default_value_t = 1000)]
+        steps: u32,
+        /// The agent's `cwyc.config` as JSON (empty = Table B.1).
+        #[arg(long, default_value = "")]
+        config: String,
     },
     /// Ensemble forward / rollout / training throughput against this machine's sgemm peak.
     Model {
@@ -382,6 +397,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             wait_training,
             plot,
             act_mode,
+            task,
         } => {
             let client = Client::connect(&client_config(&cli)).await?;
             let opts = RunOptions {
@@ -392,8 +408,15 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 deadline_us: deadline_ms.map(|ms| (ms * 1e3) as u64),
                 wait_training: wait_training.map(Duration::from_secs_f64),
                 mode: *act_mode,
+                cwyc_task: *task,
                 ..RunOptions::default()
             };
+            let cwyc = client.agent(agent).status().await?.cwyc.is_some();
+            if cwyc {
+                simulate_cwyc(&client, agent, env, &opts, cli.json, plot.as_deref()).await?;
+                client.close().await?;
+                return Ok(());
+            }
             let reports = simulate(&client, agent, env, &opts, cli.json).await?;
             summary(&reports, cli.json);
             if let Some(path) = plot {
@@ -703,6 +726,20 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 }
             }
         }
+        BenchCommand::Cwyc { steps, config } => {
+            use foresight_cli::bench_cwyc::{print, run, BenchCwycOptions};
+            let r = run(BenchCwycOptions {
+                steps: *steps,
+                config: config.clone(),
+                ..BenchCwycOptions::default()
+            })
+            .await?;
+            if json_out {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print(&r);
+            }
+        }
         BenchCommand::Serve {
             adversarial: true,
             clients,
@@ -977,10 +1014,37 @@ fn print_status(s: &AgentStatus, json_out: bool) {
                 "last_train_loss": s.last_train_loss, "last_validation": s.last_validation,
                 "last_error": s.last_error, "acts": s.acts, "act_p50_us": s.act_p50_us,
                 "act_p99_us": s.act_p99_us, "mean_iterations": s.mean_iterations,
-                "live_episodes": s.live_episodes, "uptime_s": s.uptime_s,
+                "live_episodes": s.live_episodes, "uptime_s": s.uptime_s, "cwyc": s.cwyc.as_ref().map(|c| json!({
+                    "tasks": c.tasks, "trials": c.trials, "env_steps": c.env_steps,
+                    "competence": c.competence, "success_rates": c.success_rates,
+                    "probabilities": c.probabilities, "planner": c.planner,
+                    "skill_updates": c.skill_updates, "mastered": c.mastered,
+                })),
             })
         );
     } else {
+        if let Some(c) = &s.cwyc {
+            println!(
+                "{}: CWYC · {} trials, {} steps learned · competence {:.3} · {} SAC updates",
+                s.name, c.trials, c.env_steps, c.competence, c.skill_updates
+            );
+            let k = c.tasks.len();
+            println!(
+                "  task        success  p(schedule)  mastered   B: start {}",
+                c.tasks.join(" ")
+            );
+            for (t, name) in c.tasks.iter().enumerate() {
+                let row = c.planner.get(t * (k + 1)..(t + 1) * (k + 1)).unwrap_or(&[]);
+                let b: Vec<String> = row.iter().map(|v| format!("{v:.2}")).collect();
+                println!(
+                    "  {name:<10} {:>8.2} {:>12.2} {:>9}   {}",
+                    c.success_rates.get(t).copied().unwrap_or(0.0),
+                    c.probabilities.get(t).copied().unwrap_or(0.0),
+                    c.mastered.get(t).copied().unwrap_or(false),
+                    b.join(" ")
+                );
+            }
+        }
         println!(
             "{}: model v{} · {} transitions in {} episodes · {} acts, p50 {:.2} ms, p99 {:.2} ms, {:.1} iterations · training {}{}",
             s.name,
@@ -1064,6 +1128,141 @@ async fn simulate(
     .await?;
     bar.finish_and_clear();
     Ok(reports)
+}
+
+/// `foresight run` against a CWYC agent: one trial per episode (the daemon picks the final
+/// task and goal; the episode ends when an observation reaches it), then the agent's
+/// competence and success rates per task as its trainer last published them.
+async fn simulate_cwyc(
+    client: &Client,
+    agent: &str,
+    env_name: &str,
+    opts: &RunOptions,
+    json_out: bool,
+    plot: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let mut env = foresight_envs::make(env_name)?;
+    let names: Vec<String> = env.task_spaces().into_iter().map(|t| t.name).collect();
+    let handle = client.agent(agent);
+    let base = opts.episode_base.unwrap_or_else(|| {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
+        (nanos as u64) << 32
+    });
+    let mut points: Vec<(u64, Vec<f32>)> = Vec::new();
+    let mut successes = 0u32;
+    for i in 0..opts.episodes {
+        let one = RunOptions {
+            episodes: 1,
+            seed: opts.seed + i as u64,
+            episode_base: Some(base + i as u64),
+            ..opts.clone()
+        };
+        let r = run_episodes(&handle, env.as_mut(), &one, |_, _| {}, |_| {})
+            .await?
+            .pop()
+            .context("no episode ran")?;
+        let trial = r
+            .cwyc
+            .clone()
+            .context("the agent did not answer as a CWYC agent")?;
+        successes += trial.success as u32;
+        let st = handle.status().await?;
+        let Some(c) = st.cwyc else {
+            anyhow::bail!("agent {agent} is no longer a CWYC agent");
+        };
+        let task = names
+            .get(trial.final_task as usize)
+            .cloned()
+            .unwrap_or_else(|| trial.final_task.to_string());
+        if json_out {
+            println!(
+                "{}",
+                json!({
+                    "type": "trial", "agent": agent, "index": i, "trial": trial.trial,
+                    "final_task": trial.final_task, "success": trial.success, "steps": r.steps,
+                    "competence": c.competence, "success_rates": c.success_rates,
+                    "probabilities": c.probabilities, "learned_trials": c.trials,
+                    "learned_env_steps": c.env_steps,
+                })
+            );
+        } else {
+            let rates: Vec<String> = names
+                .iter()
+                .zip(&c.success_rates)
+                .map(|(n, r)| format!("{n} {r:.2}"))
+                .collect();
+            println!(
+                "trial {}/{}: {task:>9} {} in {:4} steps · competence {:.3} · {} · learned {} trials",
+                i + 1,
+                opts.episodes,
+                if trial.success { "reached" } else { "missed " },
+                r.steps,
+                c.competence,
+                rates.join(", "),
+                c.trials
+            );
+        }
+        points.push((c.env_steps, c.success_rates));
+    }
+    if json_out {
+        println!(
+            "{}",
+            json!({"type": "summary", "episodes": opts.episodes, "successes": successes})
+        );
+    } else {
+        println!("{successes} of {} trials reached their goal", opts.episodes);
+    }
+    if let Some(path) = plot {
+        plot_competence(path, &format!("{agent} on {env_name}"), &names, &points)?;
+        if !json_out {
+            println!("competence plotted to {}", path.display());
+        }
+    }
+    Ok(())
+}
+
+/// Writes success rate per task over the environment steps learned from as an SVG plot.
+fn plot_competence(
+    path: &std::path::Path,
+    title: &str,
+    names: &[String],
+    points: &[(u64, Vec<f32>)],
+) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (800, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let x_max = points.iter().map(|p| p.0).max().unwrap_or(1).max(1) as f64;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0f64..x_max, 0f64..1.05f64)?;
+    chart
+        .configure_mesh()
+        .x_desc("environment steps learned from")
+        .y_desc("success rate")
+        .draw()?;
+    for (t, name) in names.iter().enumerate() {
+        let color = Palette99::pick(t).to_rgba();
+        let pts: Vec<(f64, f64)> = points
+            .iter()
+            .filter_map(|(x, r)| r.get(t).map(|&v| (*x as f64, v as f64)))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts, color.stroke_width(2)))?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
 }
 
 /// `--act-mode`: `plan`, `policy` or `auto`.

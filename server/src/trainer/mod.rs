@@ -45,6 +45,7 @@ use std::time::{Duration, Instant};
 
 use foresight_proto::EventKind;
 
+pub mod cwyc_fit;
 mod events;
 pub mod job;
 pub mod model_fit;

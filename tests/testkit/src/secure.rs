@@ -188,6 +188,7 @@ pub async fn rogue_queryable(
         aleatoric: 0.0,
         epistemic: 0.0,
         policy_version: 0,
+        cwyc: None,
     });
     session
         .declare_queryable("foresight/**")
