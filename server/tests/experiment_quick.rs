@@ -153,6 +153,10 @@ fn apex_orderings_hold_and_resume(root: &std::path::Path) {
         assert!(dir.join(f).exists(), "{f}");
     }
     let again = experiment::run(&apex::Apex, &opts, &Quiet).unwrap();
+    assert_eq!(again.cells_run, 0);
+    assert_eq!(again.headline, s.headline);
+}
+
 /// `experiment cwyc` at quick size (one seed per method): CWYC with the oracle's task
 /// structure ends above flat SAC (learned CWYC does not yet at this size, see the module
 /// docs), the scheduler moves probability to locomotion while it progresses and away from
