@@ -74,6 +74,7 @@ async fn main() -> Result<(), ClientError> {
         },
         seed: 1,
         policy: None,
+        cwyc: None,
     };
     match client.create_agent(&spec).await {
         Ok(created) => println!(
