@@ -1019,12 +1019,10 @@ mod tests {
         let mut env_b = foresight_envs::make("warehouse:max_steps=120").unwrap();
         let mut a = CwycAgent::new(env_a.as_ref(), &tiny(), 11).unwrap();
         let mut b = CwycAgent::new(env_b.as_ref(), &tiny(), 11).unwrap();
-        let mut switched = false;
         for trial in 0..10u64 {
             let ra = a.run_trial(env_a.as_mut(), trial);
             let rb = reference_trial(&mut b, env_b.as_mut(), trial);
             assert_eq!(ra, rb, "trial {trial}");
-            switched |= ra.solved.len() > 0 && ra.chain.len() > 1;
             a.train();
             b.train();
             assert_eq!(a.probabilities(), b.probabilities());
@@ -1032,7 +1030,6 @@ mod tests {
             assert_eq!(a.success_rates(), b.success_rates());
             assert_eq!(a.env_steps(), b.env_steps());
         }
-        let _ = switched;
     }
 
     /// A trial driven from outside: a client-given task and goal are checked, the active
