@@ -33,12 +33,11 @@
 //!
 //! **Measured (quick, seed 0, AMD EPYC Zen 2, 2 shared cores):** the preset's ceiling is
 //! 70.4 % (scripted: robot, forklift, anvil 100 %, cone 52 %, drone 0 %; random actions
-//! 0 % everywhere). After 10⁴ steps CWYC-oracle reaches 18 % (locomotion 80 %, mastered at
-//! 6·10³, its scheduler at 0.89 on locomotion, then shifting to forklift), flat SAC and the
-//! uniform scheduler 12 %, CWYC without surprise 6 %, CWYC 2 %: the learned planner and goal
-//! networks have not found the dependencies yet, and CWYC's surprise keeps the scheduler on
-//! the object tasks (anvil, cone), so it practises locomotion least. The thesis' ordering
-//! (CWYC above flat SAC) is not reproduced at this size; the oracle's is.
+//! 0 % everywhere). After 10⁴ steps CWYC-oracle reaches 26 % (locomotion 100 %, forklift
+//! 10 %, cone 20 %; its scheduler ends at 0.54 on the forklift), the uniform scheduler 20 %,
+//! CWYC without surprise 16 %, CWYC 12 % (locomotion 60 %) and flat SAC 2 %. One seed:
+//! CWYC above flat SAC is seen, but CWYC above the uniform scheduler (the thesis' ordering)
+//! is not, and the test asserts only the oracle above flat SAC.
 
 use std::path::Path;
 
