@@ -51,18 +51,19 @@ use std::collections::HashMap;
 use std::fs;
 use std::path::Path;
 
-use foresight_proto::{Activation, EnsembleSpec};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use foresight_proto::EnsembleSpec;
 use serde::{Deserialize, Serialize};
 
 use super::ensemble::{Ensemble, Normalizer};
-use super::kernel::{Dense, Members, Mlp};
+use super::kernel::{Members, Mlp};
 use super::ModelError;
-use crate::fsutil::write_atomic;
 
 mod dir;
+pub(crate) mod tensors;
 
 pub use dir::{checkpoint_name, CheckpointDir, CheckpointError, CheckpointFormat, CURRENT_FILE};
+pub use tensors::LayerInfo;
+use tensors::{open_checked, read_f32, write_pair, TensorSet};
 
 /// Name of the weights file inside a checkpoint directory.
 pub const WEIGHTS_FILE: &str = "model.safetensors";
@@ -72,17 +73,6 @@ pub const HEADER_FILE: &str = "model.json";
 pub const FORMAT: &str = "foresight-ensemble";
 /// Current [`Header::format_version`].
 pub const FORMAT_VERSION: u32 = 1;
-
-/// One layer's shape in the [`Header`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LayerInfo {
-    /// Input width.
-    pub in_dim: usize,
-    /// Output width.
-    pub out_dim: usize,
-    /// Activation after the affine map.
-    pub activation: Activation,
-}
 
 /// Contents of `model.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -113,37 +103,29 @@ pub struct Header {
     pub weights_bytes: u64,
 }
 
-fn f32_bytes(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
 /// Serialises `model` to the bytes of `model.safetensors` and the [`Header`] of
 /// `model.json` (no I/O).
 pub fn to_bytes(model: &Ensemble) -> Result<(Vec<u8>, Header), ModelError> {
     let e = model.members();
-    let nl = model.members[0].layers.len();
-    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    let mut layers = Vec::new();
-    for i in 0..nl {
-        let l0 = &model.members[0].layers[i];
-        let (din, dout) = (l0.in_dim, l0.out_dim);
-        let mut w = Vec::with_capacity(e * din * dout);
-        let mut b = Vec::with_capacity(e * dout);
-        for m in model.members.iter() {
-            w.extend_from_slice(&m.layers[i].weight);
-            b.extend_from_slice(&m.layers[i].bias);
-        }
-        tensors.push((
+    let layers = LayerInfo::of(&model.members[0]);
+    let mut tensors = TensorSet::default();
+    for (i, li) in layers.iter().enumerate() {
+        let w: Vec<f32> = model
+            .members
+            .iter()
+            .flat_map(|m| m.layers[i].weight.clone())
+            .collect();
+        let b: Vec<f32> = model
+            .members
+            .iter()
+            .flat_map(|m| m.layers[i].bias.clone())
+            .collect();
+        tensors.push(
             format!("layer{i}.weight"),
-            vec![e, din, dout],
-            f32_bytes(&w),
-        ));
-        tensors.push((format!("layer{i}.bias"), vec![e, dout], f32_bytes(&b)));
-        layers.push(LayerInfo {
-            in_dim: din,
-            out_dim: dout,
-            activation: l0.activation,
-        });
+            vec![e, li.in_dim, li.out_dim],
+            &w,
+        );
+        tensors.push(format!("layer{i}.bias"), vec![e, li.out_dim], &b);
     }
     let n = &model.norm;
     for (name, v) in [
@@ -152,7 +134,7 @@ pub fn to_bytes(model: &Ensemble) -> Result<(Vec<u8>, Header), ModelError> {
         ("normalizer.target_mean", &n.target_mean),
         ("normalizer.target_std", &n.target_std),
     ] {
-        tensors.push((name.to_string(), vec![v.len()], f32_bytes(v)));
+        tensors.push(name, vec![v.len()], v);
     }
     let mut header = Header {
         format: FORMAT.into(),
@@ -170,36 +152,11 @@ pub fn to_bytes(model: &Ensemble) -> Result<(Vec<u8>, Header), ModelError> {
     };
     let meta_json = serde_json::to_string(&header)
         .map_err(|err| ModelError::Checkpoint(format!("header: {err}")))?;
-    let views = tensors
-        .iter()
-        .map(|(name, shape, data)| {
-            TensorView::new(Dtype::F32, shape.clone(), data).map(|v| (name.clone(), v))
-        })
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|err| ModelError::Checkpoint(format!("tensor: {err}")))?;
     let meta = HashMap::from([("foresight.header".to_string(), meta_json)]);
-    let bytes = safetensors::serialize(views, Some(meta))
-        .map_err(|err| ModelError::Checkpoint(format!("safetensors: {err}")))?;
+    let bytes = tensors.serialize(meta).map_err(ModelError::Checkpoint)?;
     header.weights_crc32 = crc32fast::hash(&bytes);
     header.weights_bytes = bytes.len() as u64;
     Ok((bytes, header))
-}
-
-fn read_f32(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, ModelError> {
-    let t = st
-        .tensor(name)
-        .map_err(|err| ModelError::Checkpoint(format!("tensor {name}: {err}")))?;
-    if t.dtype() != Dtype::F32 || t.shape() != shape {
-        return Err(ModelError::Checkpoint(format!(
-            "tensor {name}: {:?} {:?}, want F32 {shape:?}",
-            t.dtype(),
-            t.shape()
-        )));
-    }
-    Ok(t.data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect())
 }
 
 /// Rebuilds an ensemble from the bytes of `model.safetensors` and its [`Header`] (no I/O).
@@ -210,14 +167,10 @@ pub fn from_bytes(bytes: &[u8], header: &Header) -> Result<Ensemble, ModelError>
             header.format, header.format_version
         )));
     }
-    if crc32fast::hash(bytes) != header.weights_crc32 || bytes.len() as u64 != header.weights_bytes
-    {
-        return Err(ModelError::Checkpoint(
-            "weights file does not match its header (torn or foreign checkpoint)".into(),
-        ));
-    }
-    let st = SafeTensors::deserialize(bytes)
-        .map_err(|err| ModelError::Checkpoint(format!("safetensors: {err}")))?;
+    let st = open_checked(bytes, header.weights_crc32, header.weights_bytes)
+        .map_err(ModelError::Checkpoint)?;
+    let read =
+        |name: &str, shape: &[usize]| read_f32(&st, name, shape).map_err(ModelError::Checkpoint);
     let e = header.members;
     if e == 0 || header.layers.is_empty() {
         return Err(ModelError::Checkpoint("empty architecture".into()));
@@ -225,36 +178,26 @@ pub fn from_bytes(bytes: &[u8], header: &Header) -> Result<Ensemble, ModelError>
     let mut members: Vec<Mlp> = (0..e).map(|_| Mlp { layers: vec![] }).collect();
     for (i, li) in header.layers.iter().enumerate() {
         let (din, dout) = (li.in_dim, li.out_dim);
-        let w = read_f32(&st, &format!("layer{i}.weight"), &[e, din, dout])?;
-        let b = read_f32(&st, &format!("layer{i}.bias"), &[e, dout])?;
+        let w = read(&format!("layer{i}.weight"), &[e, din, dout])?;
+        let b = read(&format!("layer{i}.bias"), &[e, dout])?;
         for (k, m) in members.iter_mut().enumerate() {
-            m.layers.push(Dense {
-                in_dim: din,
-                out_dim: dout,
-                activation: li.activation,
-                weight: w[k * din * dout..(k + 1) * din * dout].to_vec(),
-                bias: b[k * dout..(k + 1) * dout].to_vec(),
-            });
+            m.layers.push(li.dense(
+                w[k * din * dout..(k + 1) * din * dout].to_vec(),
+                b[k * dout..(k + 1) * dout].to_vec(),
+            ));
         }
     }
     let (ind, d) = (header.obs_dim + header.act_dim, header.target_dim);
-    let first = &header.layers[0];
-    let last = header.layers.last().expect("non-empty");
-    if first.in_dim != ind
-        || last.out_dim != 2 * d
+    if !LayerInfo::chain_fits(&header.layers, ind, 2 * d)
         || d != header.obs_dim + header.spec.predict_reward as usize
-        || header
-            .layers
-            .windows(2)
-            .any(|w| w[0].out_dim != w[1].in_dim)
     {
         return Err(ModelError::Checkpoint("inconsistent architecture".into()));
     }
     let norm = Normalizer {
-        input_mean: read_f32(&st, "normalizer.input_mean", &[ind])?,
-        input_std: read_f32(&st, "normalizer.input_std", &[ind])?,
-        target_mean: read_f32(&st, "normalizer.target_mean", &[d])?,
-        target_std: read_f32(&st, "normalizer.target_std", &[d])?,
+        input_mean: read("normalizer.input_mean", &[ind])?,
+        input_std: read("normalizer.input_std", &[ind])?,
+        target_mean: read("normalizer.target_mean", &[d])?,
+        target_std: read("normalizer.target_std", &[d])?,
     };
     Ok(Ensemble {
         spec: header.spec.clone(),
@@ -271,11 +214,7 @@ pub fn from_bytes(bytes: &[u8], header: &Header) -> Result<Ensemble, ModelError>
 /// mismatched pair that [`load`] rejects.
 pub fn save(model: &Ensemble, dir: &Path) -> Result<Header, ModelError> {
     let (bytes, header) = to_bytes(model)?;
-    fs::create_dir_all(dir)?;
-    write_atomic(&dir.join(WEIGHTS_FILE), &bytes)?;
-    let json = serde_json::to_vec_pretty(&header)
-        .map_err(|err| ModelError::Checkpoint(format!("header: {err}")))?;
-    write_atomic(&dir.join(HEADER_FILE), &json)?;
+    write_pair(dir, WEIGHTS_FILE, &bytes, HEADER_FILE, &header)?;
     Ok(header)
 }
 
@@ -305,7 +244,10 @@ impl CheckpointFormat for EnsembleFormat {
 
 #[cfg(test)]
 mod tests {
+    use safetensors::SafeTensors;
+
     use super::*;
+    use crate::fsutil::write_atomic;
 
     #[test]
     fn save_load_predict_is_bit_identical() {

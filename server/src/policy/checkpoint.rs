@@ -13,14 +13,14 @@ use std::collections::HashMap;
 use std::fs;
 use std::path::Path;
 
-use foresight_proto::{Activation, PolicySpec};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use foresight_proto::PolicySpec;
 use serde::{Deserialize, Serialize};
 
 use super::{GaussianPolicy, PolicyError};
-use crate::fsutil::write_atomic;
+use crate::model::checkpoint::tensors::{open_checked, read_f32, write_pair, TensorSet};
 use crate::model::checkpoint::CheckpointFormat;
-use crate::model::kernel::{Dense, Members, Mlp};
+pub use crate::model::checkpoint::LayerInfo;
+use crate::model::kernel::{Members, Mlp};
 
 /// Weights file name.
 pub const WEIGHTS_FILE: &str = "policy.safetensors";
@@ -28,17 +28,6 @@ pub const WEIGHTS_FILE: &str = "policy.safetensors";
 pub const HEADER_FILE: &str = "policy.json";
 /// [`Header::format`].
 pub const FORMAT: &str = "foresight-policy";
-
-/// One layer's shape.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LayerInfo {
-    /// Input width.
-    pub in_dim: usize,
-    /// Output width.
-    pub out_dim: usize,
-    /// Activation.
-    pub activation: Activation,
-}
 
 /// Contents of `policy.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -65,10 +54,6 @@ pub struct Header {
     pub weights_bytes: u64,
 }
 
-fn bytes(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
 fn ck(e: impl std::fmt::Display) -> PolicyError {
     PolicyError::Checkpoint(e.to_string())
 }
@@ -76,14 +61,14 @@ fn ck(e: impl std::fmt::Display) -> PolicyError {
 /// Writes `p` into `dir` (weights, then header).
 pub fn save(p: &GaussianPolicy, dir: &Path) -> Result<(), PolicyError> {
     let net = &p.net[0];
-    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut tensors = TensorSet::default();
     for (i, l) in net.layers.iter().enumerate() {
-        tensors.push((
+        tensors.push(
             format!("layer{i}.weight"),
             vec![l.in_dim, l.out_dim],
-            bytes(&l.weight),
-        ));
-        tensors.push((format!("layer{i}.bias"), vec![l.out_dim], bytes(&l.bias)));
+            &l.weight,
+        );
+        tensors.push(format!("layer{i}.bias"), vec![l.out_dim], &l.bias);
     }
     for (name, v) in [
         ("normalizer.input_mean", &p.input_mean),
@@ -91,14 +76,9 @@ pub fn save(p: &GaussianPolicy, dir: &Path) -> Result<(), PolicyError> {
         ("action.centre", &p.centre),
         ("action.half", &p.half),
     ] {
-        tensors.push((name.into(), vec![v.len()], bytes(v)));
+        tensors.push(name, vec![v.len()], v);
     }
-    let views = tensors
-        .iter()
-        .map(|(n, s, d)| TensorView::new(Dtype::F32, s.clone(), d).map(|v| (n.clone(), v)))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(ck)?;
-    let data = safetensors::serialize(views, Some(HashMap::new())).map_err(ck)?;
+    let data = tensors.serialize(HashMap::new()).map_err(ck)?;
     let header = Header {
         format: FORMAT.into(),
         format_version: 1,
@@ -106,73 +86,41 @@ pub fn save(p: &GaussianPolicy, dir: &Path) -> Result<(), PolicyError> {
         obs_dim: p.obs_dim,
         goal_dim: p.goal_dim,
         act_dim: p.act_dim,
-        layers: net
-            .layers
-            .iter()
-            .map(|l| LayerInfo {
-                in_dim: l.in_dim,
-                out_dim: l.out_dim,
-                activation: l.activation,
-            })
-            .collect(),
+        layers: LayerInfo::of(net),
         spec: p.spec.clone(),
         weights_crc32: crc32fast::hash(&data),
         weights_bytes: data.len() as u64,
     };
-    fs::create_dir_all(dir)?;
-    write_atomic(&dir.join(WEIGHTS_FILE), &data)?;
-    write_atomic(
-        &dir.join(HEADER_FILE),
-        &serde_json::to_vec_pretty(&header).map_err(ck)?,
-    )?;
+    write_pair(dir, WEIGHTS_FILE, &data, HEADER_FILE, &header)?;
     Ok(())
-}
-
-fn read(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, PolicyError> {
-    let t = st.tensor(name).map_err(ck)?;
-    if t.dtype() != Dtype::F32 || t.shape() != shape {
-        return Err(ck(format!("tensor {name} has the wrong type or shape")));
-    }
-    Ok(t.data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect())
 }
 
 /// Loads the policy in `dir`.
 pub fn load(dir: &Path) -> Result<GaussianPolicy, PolicyError> {
     let header: Header = serde_json::from_slice(&fs::read(dir.join(HEADER_FILE))?).map_err(ck)?;
     let data = fs::read(dir.join(WEIGHTS_FILE))?;
-    if header.format != FORMAT
-        || crc32fast::hash(&data) != header.weights_crc32
-        || data.len() as u64 != header.weights_bytes
-    {
-        return Err(ck("weights file does not match its header"));
+    if header.format != FORMAT {
+        return Err(ck(format!("unsupported format {}", header.format)));
     }
-    let st = SafeTensors::deserialize(&data).map_err(ck)?;
+    let st = open_checked(&data, header.weights_crc32, header.weights_bytes).map_err(ck)?;
+    let read = |name: &str, shape: &[usize]| read_f32(&st, name, shape).map_err(ck);
+    let (din, a) = (header.obs_dim + header.goal_dim, header.act_dim);
+    if !LayerInfo::chain_fits(&header.layers, din, 2 * a) {
+        return Err(ck("inconsistent architecture"));
+    }
     let mut layers = Vec::new();
     for (i, li) in header.layers.iter().enumerate() {
-        layers.push(Dense {
-            in_dim: li.in_dim,
-            out_dim: li.out_dim,
-            activation: li.activation,
-            weight: read(&st, &format!("layer{i}.weight"), &[li.in_dim, li.out_dim])?,
-            bias: read(&st, &format!("layer{i}.bias"), &[li.out_dim])?,
-        });
-    }
-    let (din, a) = (header.obs_dim + header.goal_dim, header.act_dim);
-    if layers.first().map(|l| l.in_dim) != Some(din)
-        || layers.last().map(|l| l.out_dim) != Some(2 * a)
-        || layers.windows(2).any(|w| w[0].out_dim != w[1].in_dim)
-    {
-        return Err(ck("inconsistent architecture"));
+        layers.push(li.dense(
+            read(&format!("layer{i}.weight"), &[li.in_dim, li.out_dim])?,
+            read(&format!("layer{i}.bias"), &[li.out_dim])?,
+        ));
     }
     Ok(GaussianPolicy {
         net: Members::new(vec![Mlp { layers }]),
-        input_mean: read(&st, "normalizer.input_mean", &[din])?,
-        input_std: read(&st, "normalizer.input_std", &[din])?,
-        centre: read(&st, "action.centre", &[a])?,
-        half: read(&st, "action.half", &[a])?,
+        input_mean: read("normalizer.input_mean", &[din])?,
+        input_std: read("normalizer.input_std", &[din])?,
+        centre: read("action.centre", &[a])?,
+        half: read("action.half", &[a])?,
         obs_dim: header.obs_dim,
         goal_dim: header.goal_dim,
         act_dim: a,
@@ -201,6 +149,7 @@ mod tests {
     use foresight_proto::AgentSpec;
 
     use super::*;
+    use crate::fsutil::write_atomic;
 
     #[test]
     fn save_load_is_bit_identical_and_torn_pairs_fail() {
