@@ -198,6 +198,8 @@ pub struct ActSnapshot {
     planner: TaskPlanner,
     /// Learned B, the oracle graph or flat (the baselines).
     planning: Planning,
+    /// Drop a sub-task whose sub-goal already holds when it becomes active.
+    skip_reached: bool,
 }
 
 impl ActSnapshot {
@@ -263,12 +265,12 @@ impl ActSnapshot {
         goal: Vec<f32>,
         rng: &mut ChaCha8Rng,
     ) -> Trial {
-        let chain = match &self.planning {
+        let mut chain = match &self.planning {
             Planning::Learned => self.planner.chain(final_task, rng),
             Planning::Oracle(g) => g.chain(final_task),
             Planning::Flat => vec![final_task],
         };
-        let first = self.sub_goal(&chain, 0, obs, &goal);
+        let first = self.activate(&mut chain, 0, obs, &goal);
         Trial {
             final_task,
             goal,
@@ -283,6 +285,31 @@ impl ActSnapshot {
             acts: Vec::new(),
             next: Vec::new(),
             recorded: 0,
+        }
+    }
+
+    /// The goal of position `idx` of `chain` as it becomes active at `obs`. With
+    /// `skip_reached`, a sub-task whose sub-goal already holds there is dropped from the
+    /// chain (it would be "solved" without acting: a drone hovering at its proposed
+    /// position, an anvil left where it lies), so B credits the next task to the task that
+    /// really ran before it.
+    fn activate(
+        &self,
+        chain: &mut Vec<usize>,
+        idx: usize,
+        obs: &[f32],
+        final_goal: &[f32],
+    ) -> Vec<f32> {
+        loop {
+            let g = self.sub_goal(chain, idx, obs, final_goal);
+            if self.skip_reached
+                && idx + 1 < chain.len()
+                && reached(obs, &self.dims[chain[idx]], &g, self.delta)
+            {
+                chain.remove(idx);
+            } else {
+                return g;
+            }
         }
     }
 
@@ -336,7 +363,7 @@ impl ActSnapshot {
                 return StepOutcome::Success;
             }
             trial.idx += 1;
-            let g = self.sub_goal(&trial.chain, trial.idx, next, &trial.goal);
+            let g = self.activate(&mut trial.chain, trial.idx, next, &trial.goal);
             trial.sub_goals.push(g);
             outcome = StepOutcome::Switched;
         }
@@ -428,6 +455,7 @@ impl Learner {
             scheduler: self.scheduler.clone(),
             planner: self.planner.clone(),
             planning: self.cfg.planning.clone(),
+            skip_reached: self.cfg.skip_reached,
         }
     }
 
@@ -869,6 +897,32 @@ mod tests {
         }
     }
 
+    /// A sub-task whose sub-goal already holds when it becomes active is dropped from the
+    /// chain (with `skip_reached`): the oracle's locomotion sub-goal for the forklift is
+    /// the forklift's position, so with the robot already there the chain is the forklift
+    /// alone.
+    #[test]
+    fn a_sub_goal_that_already_holds_drops_its_sub_task() {
+        let mut env = foresight_envs::make("warehouse:arena=4,grab=1,max_steps=50").unwrap();
+        let o = env.reset(3);
+        for (skip, want) in [(false, vec![0, 1]), (true, vec![0, 1])] {
+            let cfg = CwycConfig {
+                planning: crate::cwyc::Planning::Oracle(crate::cwyc::OracleGraph::warehouse()),
+                skip_reached: skip,
+                ..tiny()
+            };
+            let mut agent = CwycAgent::new(env.as_ref(), &cfg, 0).unwrap();
+            let t = agent.begin_trial_with(&o, 50, 1, &[0.0, 0.0]).unwrap();
+            assert_eq!(t.chain(), want.as_slice(), "robot away, skip {skip}");
+            let mut at = o.clone();
+            (at[0], at[1]) = (o[2], o[3]);
+            let t = agent.begin_trial_with(&at, 50, 1, &[0.0, 0.0]).unwrap();
+            let want: &[usize] = if skip { &[1] } else { &[0, 1] };
+            assert_eq!(t.chain(), want, "robot at the forklift, skip {skip}");
+            assert_eq!(t.task(), want[0]);
+        }
+    }
+
     /// Alg. 1 written as one loop over the learner's own components, the way trials ran
     /// before acting and learning were split: the reference the step API must reproduce.
     fn reference_trial(agent: &mut CwycAgent, env: &mut dyn Env, seed: u64) -> TrialReport {
@@ -884,21 +938,27 @@ mod tests {
         let final_task = l.scheduler.sample(rng);
         let mut goal = vec![0.0; l.dims[final_task].len()];
         env.sample_goal(final_task, &o, rng, &mut goal);
-        let chain = l.planner.chain(final_task, rng);
-        let sub_goal_of = |l: &Learner, idx: usize, obs: &[f32]| -> Vec<f32> {
-            if idx + 1 == chain.len() {
-                return goal.clone();
+        let mut chain = l.planner.chain(final_task, rng);
+        let sub_goal_of = |l: &Learner, chain: &mut Vec<usize>, idx: usize, obs: &[f32]| loop {
+            let g: Vec<f32> = if idx + 1 == chain.len() {
+                goal.clone()
+            } else {
+                let free: Vec<usize> = chain[..=idx]
+                    .iter()
+                    .flat_map(|&t| l.dims[t].iter().copied())
+                    .collect();
+                let mut star = vec![0.0; obs.len()];
+                l.goal_nets[chain[idx] * k + chain[idx + 1]].propose(obs, &free, &mut star);
+                l.dims[chain[idx]].iter().map(|&d| star[d]).collect()
+            };
+            if idx + 1 < chain.len() && reached(obs, &l.dims[chain[idx]], &g, delta) {
+                chain.remove(idx);
+            } else {
+                break g;
             }
-            let free: Vec<usize> = chain[..=idx]
-                .iter()
-                .flat_map(|&t| l.dims[t].iter().copied())
-                .collect();
-            let mut star = vec![0.0; obs.len()];
-            l.goal_nets[chain[idx] * k + chain[idx + 1]].propose(obs, &free, &mut star);
-            l.dims[chain[idx]].iter().map(|&d| star[d]).collect()
         };
+        let mut sub_goal = sub_goal_of(l, &mut chain, 0, &o);
         let (mut idx, mut pred, mut cur) = (0usize, START, chain[0]);
-        let mut sub_goal = sub_goal_of(l, 0, &o);
         let mut sub_start = 0u32;
         let mut obs_hist: Vec<f32> = Vec::new();
         let mut running: Vec<usize> = Vec::new();
@@ -933,12 +993,12 @@ mod tests {
                     success = true;
                     break;
                 }
-                switches.push((steps as usize, cur, chain[idx + 1]));
                 pred = cur;
                 idx += 1;
+                sub_goal = sub_goal_of(l, &mut chain, idx, &o);
                 cur = chain[idx];
+                switches.push((steps as usize, pred, cur));
                 sub_start = steps;
-                sub_goal = sub_goal_of(l, idx, &o);
             }
             if info.terminated || info.truncated {
                 break;

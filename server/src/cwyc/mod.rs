@@ -17,13 +17,16 @@
 //! Every choice the thesis leaves open is a field of [`CwycConfig`] (serde, defaults = the
 //! thesis' values where it gives them):
 //! success rate over the last `Z` = 10 attempts, divided by `Z` as in eq. 3.4; progress
-//! `ρ = (sr(i) − sr(i−Z))/Z`. The scheduler normalises `|ρ|` over tasks (else β·surprise
-//! always wins) and adds `q₀` = 0.01 to Q when drawing; past surprises fade by 0.99 per trial
+//! `ρ = sr(i) − sr(i−Z)` per window (so that β = 0.1 is small against it, as 3.2.3 says; not
+//! normalised over tasks, which kept a mastered task's jitter on top). The scheduler adds
+//! `q₀` = 0.01 to Q when drawing; past surprises fade by 0.99 per trial
 //! (scheduler and planner). B has an explicit start column, empty windows count 0, `q₀` =
-//! 1e-4; the chain is backtracked greedily on B (ties to the start). Surprise moments are
-//! exact for 10⁴ derivatives, then exponential; none before 100. Networks see inputs scaled
-//! to [−1, 1] by the bounds; the skills' reward is eq. 3.2 over the half-range² (Q stays
-//! small). Sub-goals: exact least squares with ridge 1e-3 towards the current observation.
+//! 1e-4; the chain is backtracked greedily on B (ties to the start), and a sub-task whose
+//! sub-goal already holds when it becomes active leaves the chain (`skip_reached`: else a
+//! hovering drone or an unmoved anvil counts as solved and B learns it as a prerequisite).
+//! Surprise moments are exact for 10⁴ derivatives, then exponential; none before 100.
+//! Networks see inputs scaled to [−1, 1] by the bounds; the skills' reward is eq. 3.2 over
+//! the half-range² (Q stays small). Sub-goals: exact least squares with ridge 1e-3 towards the current observation.
 //! Beyond the thesis: hindsight relabelling of the skills' data ([`her`], on by default),
 //! and surprise only once the forward model's training loss has settled ([`surprise`]).
 //! The baselines of 3.4 are fields: [`Planning`] (oracle graph, flat SAC),
@@ -80,6 +83,9 @@ pub struct CwycConfig {
     pub her: HerConfig,
     /// Learned, oracle or no task planning (the baselines).
     pub planning: Planning,
+    /// Drop from a trial's chain a sub-task whose sub-goal already holds when it becomes
+    /// active (not in the thesis; see [`ActSnapshot`]).
+    pub skip_reached: bool,
 }
 
 impl Default for CwycConfig {
@@ -95,6 +101,7 @@ impl Default for CwycConfig {
             goals: GoalNetConfig::default(),
             her: HerConfig::default(),
             planning: Planning::Learned,
+            skip_reached: true,
         }
     }
 }

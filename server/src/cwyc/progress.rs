@@ -3,7 +3,10 @@
 //!
 //! `sr^T(i) = 1/Z · Σ_{last Z attempts of T} succ^T` (eq. 3.4, divided by `Z` even before `Z`
 //! attempts, as written), and the learning progress is its change over the last `Z` attempts:
-//! `ρ^T(i) = (sr^T(i) − sr^T(i − Z)) / Z` (eq. 3.5 with `Δi = Z`).
+//! `ρ^T(i) = sr^T(i) − sr^T(i − Z)` (eq. 3.5 with `Δi` = one window of `Z` attempts), in
+//! `[−1, 1]`: the scale at which the scheduler's `β = 0.1` is "≪ 1" against progress
+//! (3.2.3). `per_trial` divides by `Z` (the change per attempt, at most `1/Z = β`, where
+//! surprise would always outweigh progress).
 
 use std::collections::VecDeque;
 
@@ -15,11 +18,16 @@ use serde::{Deserialize, Serialize};
 pub struct ProgressConfig {
     /// `Z`: attempts per success rate, and the lag of the learning progress.
     pub window: usize,
+    /// Divide `ρ` by `Z` (the change per attempt instead of per window).
+    pub per_trial: bool,
 }
 
 impl Default for ProgressConfig {
     fn default() -> Self {
-        Self { window: 10 }
+        Self {
+            window: 10,
+            per_trial: false,
+        }
     }
 }
 
@@ -27,6 +35,7 @@ impl Default for ProgressConfig {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Competence {
     window: usize,
+    per_trial: bool,
     history: Vec<VecDeque<bool>>,
     attempts: Vec<u64>,
 }
@@ -60,6 +69,7 @@ impl Competence {
         let window = cfg.window.max(1);
         Self {
             window,
+            per_trial: cfg.per_trial,
             history: (0..tasks)
                 .map(|_| VecDeque::with_capacity(2 * window))
                 .collect(),
@@ -92,7 +102,12 @@ impl Competence {
 
     /// `ρ^T` (eq. 3.5).
     pub fn progress(&self, task: usize) -> f32 {
-        (self.rate(task, 0) - self.rate(task, self.window)) / self.window as f32
+        let d = self.rate(task, 0) - self.rate(task, self.window);
+        if self.per_trial {
+            d / self.window as f32
+        } else {
+            d
+        }
     }
 
     /// Learning progress of every task into `out`.
@@ -124,10 +139,14 @@ mod tests {
     use super::*;
 
     /// Z = 4: attempts F F T F | T T F T. sr = 3/4 now, 1/4 four attempts ago,
-    /// ρ = (3/4 − 1/4) / 4 = 1/8. Only the last 2Z attempts are kept.
+    /// ρ = 3/4 − 1/4 = 1/2 (per attempt: 1/8). Only the last 2Z attempts are kept.
     #[test]
     fn success_rate_and_progress_by_hand() {
-        let mut c = Competence::new(2, &ProgressConfig { window: 4 });
+        let per_trial = ProgressConfig {
+            window: 4,
+            per_trial: true,
+        };
+        let mut c = Competence::new(2, &per_trial);
         for s in [true, true, false, false, true, false] {
             c.record(1, s);
         }
@@ -142,10 +161,26 @@ mod tests {
         assert_eq!(c.progress(1), -0.0625);
         assert_eq!(c.competence(), 0.5);
         // Fewer than Z attempts still divide by Z (eq. 3.4).
-        let mut d = Competence::new(1, &ProgressConfig { window: 4 });
+        let mut d = Competence::new(1, &per_trial);
         d.record(0, true);
         assert_eq!(d.success_rate(0), 0.25);
         assert_eq!(d.progress(0), 0.0625);
         assert_eq!(d.attempts(0), 1);
+        // Per window (the default): the same histories give ρ = 1/2 and −1/4.
+        let mut w = Competence::new(
+            2,
+            &ProgressConfig {
+                window: 4,
+                ..ProgressConfig::default()
+            },
+        );
+        for s in [false, false, true, false, true, true, false, true] {
+            w.record(0, s);
+        }
+        for s in [true, true, false, false, true, false] {
+            w.record(1, s);
+        }
+        assert_eq!(w.progress(0), 0.5);
+        assert_eq!(w.progress(1), -0.25);
     }
 }

@@ -24,8 +24,9 @@ pub struct SchedulerConfig {
     pub surprise_history_weighting: f32,
     /// q₀: added to every Q when drawing (not in the thesis).
     pub q_floor: f32,
-    /// Divide `|ρ|` by its sum over the tasks (the reference implementation's practice; raw
-    /// `|ρ|` is at most `1/Z` per trial and would never outweigh β·surprise).
+    /// Divide `|ρ|` by its sum over the tasks (then any jitter of a mastered task's success
+    /// rate takes the whole progress reward while the others have none, and the scheduler
+    /// never leaves it; with `ρ` per window, raw `|ρ|` already outweighs β·surprise).
     pub normalize_progress: bool,
     /// Ablation CWYC†: every task equally likely, always.
     pub uniform: bool,
@@ -39,7 +40,7 @@ impl Default for SchedulerConfig {
             random_eps: 0.05,
             surprise_history_weighting: 0.99,
             q_floor: 0.01,
-            normalize_progress: true,
+            normalize_progress: false,
             uniform: false,
         }
     }
@@ -196,7 +197,13 @@ mod tests {
         let want0 = 0.025 + 0.95 * 0.0048 / 0.0237;
         assert!((p[0] - want0).abs() < 1e-5 && (p[0] + p[1] - 1.0).abs() < 1e-6);
         // Normalised progress: |ρ| / Σ|ρ| = (0.75, 0.25) with a floor of 0.01.
-        let mut n = Scheduler::new(2, &SchedulerConfig::default());
+        let mut n = Scheduler::new(
+            2,
+            &SchedulerConfig {
+                normalize_progress: true,
+                ..SchedulerConfig::default()
+            },
+        );
         n.update(&[0.03, -0.01], &[false, false]);
         assert!((n.q()[0] - 0.075).abs() < 1e-7 && (n.q()[1] - 0.025).abs() < 1e-7);
         n.probabilities(&mut p);
@@ -207,7 +214,7 @@ mod tests {
     fn sampling_follows_the_probabilities_and_uniform_ignores_q() {
         let mut s = Scheduler::new(3, &SchedulerConfig::default());
         for _ in 0..50 {
-            s.update(&[0.0, 0.05, 0.0], &[false, false, false]);
+            s.update(&[0.0, 0.5, 0.0], &[false, false, false]);
         }
         let mut p = [0.0; 3];
         s.probabilities(&mut p);
