@@ -31,13 +31,17 @@
 //! scripted controller ([`Warehouse::scripted_action`]) per task, and uniform random
 //! actions (the chance rate, the drone's in particular).
 //!
-//! **Measured (quick, seed 0, AMD EPYC Zen 2, 2 shared cores):** the preset's ceiling is
-//! 70.4 % (scripted: robot, forklift, anvil 100 %, cone 52 %, drone 0 %; random actions
-//! 0 % everywhere). After 10⁴ steps CWYC-oracle reaches 26 % (locomotion 100 %, forklift
-//! 10 %, cone 20 %; its scheduler ends at 0.54 on the forklift), the uniform scheduler 20 %,
-//! CWYC without surprise 16 %, CWYC 12 % (locomotion 60 %) and flat SAC 2 %. One seed:
-//! CWYC above flat SAC is seen, but CWYC above the uniform scheduler (the thesis' ordering)
-//! is not, and the test asserts only the oracle above flat SAC.
+//! **Measured (quick, AMD EPYC Zen 2, 2 shared cores):** the preset's ceiling is 70.4 %
+//! (scripted: robot, forklift, anvil 100 %, cone 52 %, drone 0 %; random actions 0 %
+//! everywhere). At 10⁴ steps (50–76 trials) only locomotion is ever learned, and only in
+//! some seeds: CWYC reaches 18 % on seed 0 (locomotion 90 %, its scheduler moving from
+//! 0.82 on locomotion to ≈ 0.23 each on forklift, anvil and cone once locomotion is
+//! mastered) but 1 % and 0 % on seeds 1 and 2, where B's locomotion row locks onto the
+//! drone as predecessor (a drone sub-goal reached by the hovering drone by chance; the
+//! greedy chain then always starts with the drone, and ε-exploration ∝ B never tries the
+//! start again). The uniform scheduler (learned B) reaches 19 % on seed 0. One seed does
+//! not decide CWYC against flat SAC or the uniform scheduler at this size, so the test
+//! asserts only the oracle above flat SAC.
 
 use std::path::Path;
 
@@ -247,7 +251,7 @@ pub fn ceiling(env: &str, trials: u32) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
 }
 
 /// Quick and full sizes: (steps, evaluation interval, evaluation trials, seeds).
-const QUICK: (u64, u64, u32, u32) = (10_000, 2_000, 10, 1);
+const QUICK: (u64, u64, u32, u32) = (10_000, 2_000, 20, 1);
 const FULL: (u64, u64, u32, u32) = (60_000, 5_000, 20, 3);
 
 /// Steps of the first point at which `curve` reaches `level` (`None`: never).
