@@ -4,8 +4,7 @@
 //! networks are not MLPs). All allocation-free once their buffers have grown.
 
 use crate::model::kernel::gemm::gemm_a_bt;
-use crate::model::kernel::{activation_grad, Mlp, TrainCache};
-use foresight_proto::Activation;
+use crate::model::kernel::{Mlp, TrainCache};
 
 /// Scratch for [`input_grad`].
 #[derive(Debug, Clone, Default)]
@@ -32,10 +31,7 @@ pub fn input_grad(
     let (mut cur, mut nxt) = (a, b);
     for i in (0..n).rev() {
         let l = &mlp.layers[i];
-        if l.activation != Activation::Identity {
-            let act_out = &cache.inputs[i + 1];
-            activation_grad(cur, &cache.pre[i], act_out, l.activation);
-        }
+        cache.apply_activation_grad(i, cur);
         if i == 0 {
             gemm_a_bt(rows, l.out_dim, l.in_dim, cur, &l.weight, d_in);
         } else {
@@ -138,6 +134,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
+    use foresight_proto::Activation;
 
     /// The input gradient against central differences of a linear functional.
     #[test]

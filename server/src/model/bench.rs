@@ -153,6 +153,63 @@ pub(crate) fn time_interleaved(
     (stats(tf), stats(tg))
 }
 
+/// CPU time of the calling thread, seconds (`/proc/thread-self/schedstat`: nanoseconds
+/// on the CPU), or `None` where the kernel does not provide it. Unlike wall-clock time it
+/// does not count time the thread waited for a CPU, so it measures the work itself on a
+/// host shared with other load.
+pub(crate) fn thread_cpu_seconds() -> Option<f64> {
+    schedstat_seconds("/proc/thread-self/schedstat")
+}
+
+/// CPU time of all threads of this process, seconds (the sum of every task's
+/// `schedstat`), or `None` where the kernel does not provide it.
+pub(crate) fn process_cpu_seconds() -> Option<f64> {
+    let mut total = 0.0;
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let path = task.ok()?.path().join("schedstat");
+        // A thread that exited between listing and reading has no time left to count.
+        total += schedstat_seconds(path.to_str()?).unwrap_or(0.0);
+    }
+    Some(total)
+}
+
+fn schedstat_seconds(path: &str) -> Option<f64> {
+    let s = std::fs::read_to_string(path).ok()?;
+    let ns: u64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns as f64 * 1e-9)
+}
+
+/// Like [`time_interleaved`], but each repetition is measured by `clock` (a CPU-time
+/// clock: [`thread_cpu_seconds`] or [`process_cpu_seconds`]). `None` without that clock.
+pub(crate) fn time_interleaved_by(
+    clock: fn() -> Option<f64>,
+    min_seconds: f64,
+    f: &mut dyn FnMut(),
+    g: &mut dyn FnMut(),
+) -> Option<((f64, f64, usize), (f64, f64, usize))> {
+    clock()?;
+    f();
+    g();
+    let (mut tf, mut tg) = (Vec::new(), Vec::new());
+    let start = Instant::now();
+    while tf.len() < 5 || start.elapsed().as_secs_f64() < 2.0 * min_seconds {
+        let s = clock()?;
+        f();
+        tf.push(clock()? - s);
+        let s = clock()?;
+        g();
+        tg.push(clock()? - s);
+        if tf.len() >= 10_000 {
+            break;
+        }
+    }
+    let stats = |mut t: Vec<f64>| {
+        t.sort_by(f64::total_cmp);
+        (t[0].max(1e-9), t[t.len() / 2], t.len())
+    };
+    Some((stats(tf), stats(tg)))
+}
+
 pub(crate) fn row(
     name: String,
     flops: Option<f64>,
@@ -396,6 +453,108 @@ pub fn run(opts: &BenchOptions) -> Report {
         Some(peak),
         t,
     ));
+
+    // 5b. The same epoch and the same peak repetition in alternation, each timed by the
+    //     CPU time of all the process's threads: the FLOPs per CPU-second of training
+    //     against those of the peak, which other load on the host does not move.
+    let mut tm2 = model.clone();
+    if let Some((t_peak, t_train)) = time_interleaved_by(
+        process_cpu_seconds,
+        opts.min_seconds.min(0.1),
+        &mut peak_fn,
+        &mut || {
+            tm2.fit(&data, &cfg).expect("valid data");
+        },
+    ) {
+        let cpu_peak = flops * calls as f64 / t_peak.0 / 1e9;
+        rows.push(row(
+            "sgemm peak by CPU time (GFLOP per CPU-second, all threads)".to_string(),
+            Some(flops * calls as f64),
+            None,
+            Some(cpu_peak),
+            t_peak,
+        ));
+        rows.push(row(
+            format!(
+                "train epoch by CPU time, {nt} transitions, batch {}",
+                opts.batch_size
+            ),
+            Some(6.0 * macs * (nt * e) as f64),
+            Some((nt * e) as f64),
+            Some(cpu_peak),
+            t_train,
+        ));
+    }
+
+    // 5c. One member's training step (gather, forward, NLL gradient, backward, clipping,
+    //     AdamW) on one thread against one thread's share of the peak problem, both by
+    //     that thread's CPU time.
+    let bs = opts.batch_size.min(nt).max(1);
+    let mut mlp = model.networks()[0].clone();
+    let mut opt = super::kernel::AdamW::new(&mlp, cfg.learning_rate, cfg.weight_decay);
+    let mut cache = super::kernel::TrainCache::default();
+    let mut grads = super::kernel::MlpBuffers::zeros_like(&mlp);
+    let dim = mlp.out_dim() / 2;
+    let xs: Vec<f32> = (0..nt * ind).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let ys: Vec<f32> = (0..nt * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let order: Vec<usize> = (0..nt).map(|_| rng.random_range(0..nt)).collect();
+    let (mut xb, mut yb) = (vec![0.0f32; bs * ind], vec![0.0f32; bs * dim]);
+    let mut dout = vec![0.0f32; bs * 2 * dim];
+    let mut at = 0usize;
+    let (lo, hi) = (spec.min_logvar, spec.max_logvar);
+    let clip = cfg.grad_clip;
+    let step_flops = 6.0 * macs * bs as f64;
+    let share = m.div_ceil(threads.max(1));
+    let share_calls = (step_flops / (2.0 * (share * k * n) as f64))
+        .ceil()
+        .max(1.0) as usize;
+    let mut c2 = vec![0.0f32; share * n];
+    if let Some((t_gemm, t_step)) = time_interleaved_by(
+        thread_cpu_seconds,
+        opts.min_seconds,
+        &mut || {
+            for _ in 0..share_calls {
+                gemm(share, k, n, &a, &b, 0.0, &mut c2)
+            }
+        },
+        &mut || {
+            for j in 0..bs {
+                let r = order[(at + j) % nt];
+                xb[j * ind..(j + 1) * ind].copy_from_slice(&xs[r * ind..(r + 1) * ind]);
+                yb[j * dim..(j + 1) * dim].copy_from_slice(&ys[r * dim..(r + 1) * dim]);
+            }
+            at = (at + bs) % nt;
+            mlp.forward_train(bs, &xb, &mut cache);
+            super::kernel::nll_grad(&cache.out, &yb, bs, dim, lo, hi, &mut dout);
+            mlp.backward(&mut cache, &mut dout, &mut grads);
+            let norm = grads.norm();
+            let scale = if clip > 0.0 && norm > clip {
+                clip / norm
+            } else {
+                1.0
+            };
+            opt.step_scaled(&mut mlp, &grads, scale);
+        },
+    ) {
+        let one = 2.0 * (share * k * n * share_calls) as f64;
+        let one_peak = one / t_gemm.0 / 1e9;
+        rows.push(row(
+            format!(
+                "sgemm {share}x{k}x{n} by thread CPU time (1 thread, {share_calls} per repetition)"
+            ),
+            Some(one),
+            None,
+            Some(one_peak),
+            t_gemm,
+        ));
+        rows.push(row(
+            format!("train step, 1 member, batch {bs}, by thread CPU time (1 thread)"),
+            Some(step_flops),
+            Some(bs as f64),
+            Some(one_peak),
+            t_step,
+        ));
+    }
     std::hint::black_box(sink);
     Report {
         threads,
@@ -422,7 +581,9 @@ mod tests {
             ..Default::default()
         };
         let r = run(&opts);
-        assert_eq!(r.rows.len(), 8);
+        // Eight wall-clock rows, and four by CPU time where the kernel reports it.
+        let cpu = if thread_cpu_seconds().is_some() { 4 } else { 0 };
+        assert_eq!(r.rows.len(), 8 + cpu);
         assert!(r.peak_gflops > 0.0);
         assert!(r.rows.iter().all(|x| x.best_ms > 0.0));
         serde_json::to_string(&r).unwrap();

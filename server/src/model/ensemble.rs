@@ -693,13 +693,14 @@ impl Ensemble {
                 st.loss +=
                     nll_grad(&st.cache.out, &st.yb, rows, dim, lo, hi, &mut st.dout) * rows as f64;
                 mlp.backward(&mut st.cache, &mut st.dout, &mut st.grads);
+                let mut scale = 1.0;
                 if clip > 0.0 {
                     let norm = st.grads.norm();
                     if norm > clip {
-                        st.grads.scale(clip / norm);
+                        scale = clip / norm;
                     }
                 }
-                st.opt.step(mlp, &st.grads);
+                st.opt.step_scaled(mlp, &st.grads, scale);
                 // Under the lock: whoever takes the member next sees the new count.
                 done[k].fetch_add(1, Relaxed);
             }

@@ -56,6 +56,52 @@ fn activate_generic<const FMA: bool>(y: &mut [f32], act: Activation) {
 }
 
 simd_dispatch! {
+    /// The training forward pass's activation: `z = y + bias` row by row, then `y = act(z)`
+    /// (the same bits as [`bias_activation`]) and `d = act′(z)`, in one pass; `y` and `d`
+    /// are `rows × bias.len()`. SiLU's derivative `σ(z)·(1 + z·(1 − σ(z)))` reuses the
+    /// exponential of its value.
+    pub fn bias_activation_deriv<const FMA: bool>(
+        y: &mut [f32],
+        d: &mut [f32],
+        bias: &[f32],
+        act: Activation,
+    ) {
+        match act {
+            Activation::Silu => value_deriv_pass(y, d, bias, |z| {
+                let q = 1.0 + exp_approx_with::<FMA>(-z);
+                let s = 1.0 / q;
+                (z / q, s * (1.0 + z * (1.0 - s)))
+            }),
+            Activation::Relu => value_deriv_pass(y, d, bias, |z| {
+                (z.max(0.0), if z > 0.0 { 1.0 } else { 0.0 })
+            }),
+            Activation::Tanh => value_deriv_pass(y, d, bias, |z| {
+                let t = 2.0 / (1.0 + exp_approx_with::<FMA>(-2.0 * z)) - 1.0;
+                (t, 1.0 - t * t)
+            }),
+            Activation::Identity => value_deriv_pass(y, d, bias, |z| (z, 1.0)),
+        }
+    }
+}
+
+/// `(y, d) = f(y + bias)` element-wise, row by row (one loop per activation, so that it
+/// vectorises).
+#[inline(always)]
+fn value_deriv_pass(y: &mut [f32], d: &mut [f32], bias: &[f32], f: impl Fn(f32) -> (f32, f32)) {
+    let n = bias.len();
+    if n == 0 {
+        return;
+    }
+    for (row, drow) in y.chunks_exact_mut(n).zip(d.chunks_exact_mut(n)) {
+        for ((v, dv), &b) in row.iter_mut().zip(drow).zip(bias) {
+            let (a, g) = f(*v + b);
+            *v = a;
+            *dv = g;
+        }
+    }
+}
+
+simd_dispatch! {
     /// Multiplies `g` (∂loss/∂activation) by the activation's derivative, in place: `z` is
     /// the pre-activation and `a = act(z)`. Vectorised; the same bits in every build.
     pub fn activation_grad(g: &mut [f32], z: &[f32], a: &[f32], act: Activation) {

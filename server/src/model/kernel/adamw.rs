@@ -38,6 +38,12 @@ impl AdamW {
 
     /// One update of `mlp` with gradients `g`.
     pub fn step(&mut self, mlp: &mut Mlp, g: &MlpBuffers) {
+        self.step_scaled(mlp, g, 1.0);
+    }
+
+    /// One update of `mlp` with gradients `scale · g`: gradient clipping without a pass
+    /// that rescales `g` (the same bits as scaling `g` first).
+    pub fn step_scaled(&mut self, mlp: &mut Mlp, g: &MlpBuffers, scale: f32) {
         self.t += 1;
         let (b1, b2) = (self.beta1, self.beta2);
         let c1 = 1.0 - b1.powi(self.t as i32);
@@ -51,14 +57,14 @@ impl AdamW {
                 &g.weight[i],
                 &mut self.m.weight[i],
                 &mut self.v.weight[i],
-                [b1, b2, step, c2s, eps, decay],
+                [b1, b2, step, c2s, eps, decay, scale],
             );
             update(
                 &mut l.bias,
                 &g.bias[i],
                 &mut self.m.bias[i],
                 &mut self.v.bias[i],
-                [b1, b2, step, c2s, eps, 0.0],
+                [b1, b2, step, c2s, eps, 0.0, scale],
             );
         }
     }
@@ -66,11 +72,13 @@ impl AdamW {
 
 simd_dispatch! {
     /// One AdamW update of the parameters `w` with gradients `g` and moments `m`, `v`;
-    /// `c = [β₁, β₂, lr / (1 − β₁ᵗ), 1 / √(1 − β₂ᵗ), ε, lr · decay]`. Vectorised (sqrt
-    /// and division are exact, nothing is fused), so every build gives the same bits.
-    fn update(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: [f32; 6]) {
-        let [b1, b2, step, c2s, eps, decay] = c;
+    /// `c = [β₁, β₂, lr / (1 − β₁ᵗ), 1 / √(1 − β₂ᵗ), ε, lr · decay, gradient scale]`.
+    /// Vectorised (sqrt and division are exact, nothing is fused), so every build gives
+    /// the same bits.
+    fn update(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: [f32; 7]) {
+        let [b1, b2, step, c2s, eps, decay, scale] = c;
         for (((w, &gw), m), v) in w.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let gw = gw * scale;
             *m = b1 * *m + (1.0 - b1) * gw;
             *v = b2 * *v + (1.0 - b2) * gw * gw;
             *w -= step * *m / (v.sqrt() * c2s + eps) + decay * *w;

@@ -9,7 +9,8 @@ use foresight_proto::Activation;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::activation::{activate, activation_grad, bias_activation};
+use super::activation::{bias_activation, bias_activation_deriv};
+use super::dispatch::simd_dispatch;
 use super::gemm::{gemm, gemm_a_bt, gemm_at_b};
 
 /// One dense layer of one member.
@@ -39,14 +40,36 @@ pub struct Mlp {
 pub struct TrainCache {
     /// `inputs[i]` is the input of layer `i` (`rows × in_i`); `inputs[0]` is the batch.
     pub inputs: Vec<Vec<f32>>,
-    /// `pre[i]` is the pre-activation `x·w + b` of layer `i` (`rows × out_i`).
-    pub pre: Vec<Vec<f32>>,
     /// `rows × out` output of the last layer.
     pub out: Vec<f32>,
+    /// `deriv[i]` is `act′(z)` of hidden layer `i` at its pre-activation `z`
+    /// (`rows × out_i`), written by the forward pass's activation pass so that the
+    /// backward pass only multiplies.
+    deriv: Vec<Vec<f32>>,
     /// Scratch for back-propagated gradients.
     grad_a: Vec<f32>,
     grad_b: Vec<f32>,
     rows: usize,
+}
+
+impl TrainCache {
+    /// Multiplies `g` (∂loss/∂output of layer `layer`, `rows × out`) by that layer's
+    /// activation derivative at the last [`Mlp::forward_train`] batch, in place: `g`
+    /// becomes ∂loss/∂pre-activation. The last layer is linear (nothing to do).
+    pub fn apply_activation_grad(&self, layer: usize, g: &mut [f32]) {
+        if let Some(d) = self.deriv.get(layer) {
+            multiply(g, d);
+        }
+    }
+}
+
+simd_dispatch! {
+    /// `g *= d` element-wise (the same bits in every build).
+    fn multiply(g: &mut [f32], d: &[f32]) {
+        for (g, &d) in g.iter_mut().zip(d) {
+            *g *= d;
+        }
+    }
 }
 
 /// Parameter-shaped buffers of one member (gradients, Adam moments).
@@ -208,48 +231,47 @@ impl Mlp {
         }
     }
 
-    /// Forward pass keeping what [`Mlp::backward`] needs. `x` is `rows × in`.
+    /// Forward pass keeping what [`Mlp::backward`] needs. `x` is `rows × in`. Each layer
+    /// is one sgemm into the next layer's input and one pass adding the bias and applying
+    /// the activation, which also stores the activation's derivative; the outputs are the
+    /// same bits as [`Mlp::forward`]'s. Allocation-free once the cache has grown.
     pub fn forward_train(&self, rows: usize, x: &[f32], cache: &mut TrainCache) {
         let n = self.layers.len();
         cache.rows = rows;
         cache.inputs.resize_with(n, Vec::new);
-        cache.pre.resize_with(n, Vec::new);
+        cache.deriv.resize_with(n.saturating_sub(1), Vec::new);
         cache.inputs[0].clear();
         cache.inputs[0].extend_from_slice(&x[..rows * self.in_dim()]);
         for (i, l) in self.layers.iter().enumerate() {
             let len = rows * l.out_dim;
-            let pre = &mut cache.pre[i];
-            pre.resize(len, 0.0);
-            gemm(
-                rows,
-                l.in_dim,
-                l.out_dim,
-                &cache.inputs[i],
-                &l.weight,
-                0.0,
-                pre,
-            );
-            bias_activation(pre, &l.bias, Activation::Identity);
-            let next = if i + 1 == n {
+            let (src, rest) = cache.inputs.split_at_mut(i + 1);
+            let y = if i + 1 == n {
                 &mut cache.out
             } else {
-                &mut cache.inputs[i + 1]
+                &mut rest[0]
             };
-            next.clear();
-            next.extend_from_slice(&cache.pre[i]);
-            activate(next, l.activation);
+            y.resize(len, 0.0);
+            gemm(rows, l.in_dim, l.out_dim, &src[i], &l.weight, 0.0, y);
+            if i + 1 == n {
+                bias_activation(y, &l.bias, l.activation);
+            } else {
+                let d = &mut cache.deriv[i];
+                d.resize(len, 0.0);
+                bias_activation_deriv(y, d, &l.bias, l.activation);
+            }
         }
     }
 
     /// Backward pass of the batch last given to [`Mlp::forward_train`]: `d_out`
     /// (`rows × out`) is ∂loss/∂output; writes ∂loss/∂parameters into `grads`
-    /// (overwriting). `d_out` is used as scratch.
+    /// (overwriting); `d_out` is left unchanged. Allocation-free once the cache has grown,
+    /// apart from sgemm's packing buffers.
     pub fn backward(&self, cache: &mut TrainCache, d_out: &mut [f32], grads: &mut MlpBuffers) {
         let rows = cache.rows;
         let n = self.layers.len();
         let TrainCache {
             inputs,
-            pre,
+            deriv,
             grad_a,
             grad_b,
             ..
@@ -260,9 +282,12 @@ impl Mlp {
         let (mut cur, mut nxt) = (grad_a, grad_b);
         for i in (0..n).rev() {
             let l = &self.layers[i];
-            // Activation derivative (the last layer is linear).
-            if l.activation != Activation::Identity {
-                activation_grad(cur, &pre[i], &inputs[i + 1], l.activation);
+            // The bias gradient (column sums) in the same pass that applies the hidden
+            // layers' activation derivative (the last layer is linear).
+            if i + 1 == n {
+                column_sums(cur, &mut grads.bias[i]);
+            } else {
+                scale_column_sums(cur, &deriv[i], &mut grads.bias[i]);
             }
             gemm_at_b(
                 rows,
@@ -273,17 +298,38 @@ impl Mlp {
                 0.0,
                 &mut grads.weight[i],
             );
-            let gb = &mut grads.bias[i];
-            gb.iter_mut().for_each(|x| *x = 0.0);
-            for row in cur.chunks_exact(l.out_dim) {
-                for (b, &g) in gb.iter_mut().zip(row) {
-                    *b += g;
-                }
-            }
             if i > 0 {
                 nxt.resize(rows * l.in_dim, 0.0);
                 gemm_a_bt(rows, l.out_dim, l.in_dim, cur, &l.weight, nxt);
                 std::mem::swap(&mut cur, &mut nxt);
+            }
+        }
+    }
+}
+
+simd_dispatch! {
+    /// `sums[j] = Σ_r g[r, j]` over the rows of `g` (`rows × sums.len()`), vectorised
+    /// across columns (the same bits in every build).
+    fn column_sums(g: &[f32], sums: &mut [f32]) {
+        sums.iter_mut().for_each(|x| *x = 0.0);
+        for row in g.chunks_exact(sums.len().max(1)) {
+            for (s, &v) in sums.iter_mut().zip(row) {
+                *s += v;
+            }
+        }
+    }
+}
+
+simd_dispatch! {
+    /// `g *= d` element-wise, then `sums[j] = Σ_r g[r, j]`, in one pass (the same bits in
+    /// every build).
+    fn scale_column_sums(g: &mut [f32], d: &[f32], sums: &mut [f32]) {
+        sums.iter_mut().for_each(|x| *x = 0.0);
+        let w = sums.len().max(1);
+        for (row, dr) in g.chunks_exact_mut(w).zip(d.chunks_exact(w)) {
+            for ((s, v), &dv) in sums.iter_mut().zip(row).zip(dr) {
+                *v *= dv;
+                *s += *v;
             }
         }
     }
@@ -302,6 +348,112 @@ mod tests {
         let mut b = a.clone();
         mlp.forward(rows, x, &mut a, &mut b, &mut out);
         out.iter().zip(w).map(|(&o, &w)| (o * w) as f64).sum()
+    }
+
+    /// The unfused training pass this module used before the activation pass stored the
+    /// derivative: sgemm, bias, a copy and the activation per layer forward; the
+    /// derivative recomputed from the pre-activation and the bias gradient as a second
+    /// pass backward. Returns the output and the gradients.
+    fn unfused_pass(mlp: &Mlp, rows: usize, x: &[f32], d_out: &[f32]) -> (Vec<f32>, MlpBuffers) {
+        use super::super::activation::{activate, activation_grad};
+        let n = mlp.layers.len();
+        let mut inputs = vec![x[..rows * mlp.in_dim()].to_vec()];
+        let mut pre = vec![];
+        for l in &mlp.layers {
+            let mut z = vec![0.0; rows * l.out_dim];
+            gemm(
+                rows,
+                l.in_dim,
+                l.out_dim,
+                inputs.last().unwrap(),
+                &l.weight,
+                0.0,
+                &mut z,
+            );
+            bias_activation(&mut z, &l.bias, Activation::Identity);
+            let mut a = z.clone();
+            activate(&mut a, l.activation);
+            pre.push(z);
+            inputs.push(a);
+        }
+        let mut g = MlpBuffers::zeros_like(mlp);
+        let mut cur = d_out.to_vec();
+        for i in (0..n).rev() {
+            let l = &mlp.layers[i];
+            if l.activation != Activation::Identity {
+                activation_grad(&mut cur, &pre[i], &inputs[i + 1], l.activation);
+            }
+            gemm_at_b(
+                rows,
+                l.in_dim,
+                l.out_dim,
+                &inputs[i],
+                &cur,
+                0.0,
+                &mut g.weight[i],
+            );
+            for row in cur.chunks_exact(l.out_dim) {
+                for (b, &v) in g.bias[i].iter_mut().zip(row) {
+                    *b += v;
+                }
+            }
+            let mut nxt = vec![0.0; rows * l.in_dim];
+            gemm_a_bt(rows, l.out_dim, l.in_dim, &cur, &l.weight, &mut nxt);
+            cur = nxt;
+        }
+        (inputs.pop().unwrap(), g)
+    }
+
+    /// The fused training pass (activation and its derivative in one pass, the derivative
+    /// and the bias gradient in one pass) gives the unfused pass's outputs bit for bit and
+    /// its gradients bit for bit on the generic path; the AVX paths' exponential uses
+    /// fused multiply-adds, so there the derivative may differ in the last bits. Several
+    /// row counts (vector tails) and every activation; also run on every lower path by
+    /// `determinism_holds_on_every_lower_path`.
+    #[test]
+    fn training_pass_matches_the_unfused_path() {
+        use super::super::dispatch::{isa, Isa};
+        for act in [Activation::Silu, Activation::Tanh, Activation::Relu] {
+            for rows in [1usize, 7, 64, 131] {
+                let mut rng = ChaCha8Rng::seed_from_u64(rows as u64);
+                let mut mlp = Mlp::new(&[5, 24, 19, 6], act, &mut rng);
+                for l in &mut mlp.layers {
+                    l.bias
+                        .iter_mut()
+                        .for_each(|b| *b = rng.random_range(-0.5..0.5));
+                }
+                let x: Vec<f32> = (0..rows * 5).map(|_| rng.random_range(-2.0..2.0)).collect();
+                let d: Vec<f32> = (0..rows * 6).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let (out, want) = unfused_pass(&mlp, rows, &x, &d);
+                let mut cache = TrainCache::default();
+                let mut g = MlpBuffers::zeros_like(&mlp);
+                // Twice through one cache: the second pass reuses grown buffers.
+                for _ in 0..2 {
+                    mlp.forward_train(rows, &x, &mut cache);
+                    let mut dd = d.clone();
+                    mlp.backward(&mut cache, &mut dd, &mut g);
+                    assert_eq!(dd, d, "d_out is left unchanged");
+                }
+                assert_eq!(cache.out, out, "{act:?}, {rows} rows: outputs");
+                let pairs = want
+                    .weight
+                    .iter()
+                    .chain(&want.bias)
+                    .zip(g.weight.iter().chain(&g.bias));
+                for (w, h) in pairs {
+                    if isa() == Isa::Generic {
+                        assert_eq!(w, h, "{act:?}, {rows} rows: generic gradients");
+                    }
+                    let scale = w.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+                    for (a, b) in w.iter().zip(h) {
+                        assert!(
+                            (a - b).abs() <= 1e-5 * scale,
+                            "{act:?}, {rows} rows: gradient {a} vs {b}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     /// Backward pass against central finite differences for every activation, on a

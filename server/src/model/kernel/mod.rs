@@ -32,7 +32,7 @@ pub mod mlp;
 pub mod noise;
 pub mod packed;
 
-pub use activation::{activate, activation_grad, bias_activation};
+pub use activation::{activate, activation_grad, bias_activation, bias_activation_deriv};
 pub use adamw::AdamW;
 pub use approx::{
     exp_approx, exp_approx_with, ln_approx, ln_in_place, normal_quantile, sigmoid, softplus,
