@@ -1,11 +1,13 @@
 //! CWYC through the real `foresightd` over Zenoh, driven by `foresight run --env warehouse`.
 //!
-//! - **Learning while serving.** A small CWYC agent learns from the trials the simulator
-//!   client runs (the daemon picks each final task and goal, acts with the active
-//!   sub-task's skill, and trains in its trainer while the client goes on): its competence
-//!   ends above what uniformly random actions reach on the same seeds.
+//! - **Learning while serving.** A small CWYC agent learns locomotion (`--task 0`: every
+//!   trial's final task is the robot's position, its goal drawn by the client) on the small
+//!   Warehouse of the experiment's preset from the trials the simulator client runs (the
+//!   daemon acts with the active sub-task's skill and trains in its trainer while the client
+//!   goes on): its success ends clearly above what uniformly random actions reach on the
+//!   same resets and goals.
 //! - **Crash safety.** `kill -9` while the trainer runs, restart: the agent comes back with
-//!   the learner of its last checkpoint (trials, competence) and learns on.
+//!   the learner of its last checkpoint (trials, success rates) and learns on.
 //! - **Bad input** gets clear codes: a CWYC spec on an environment without task spaces, a
 //!   goal for a task that does not exist, a goal of the wrong length; the daemon serves on.
 
@@ -16,26 +18,43 @@ use foresight_proto::{
     encode, ActReply, ActRequest, AgentSpec, Controller, CwycSpec, ErrorCode, ErrorReply,
     EventKind, Goal,
 };
+use foresight_server::cwyc::{CwycConfig, Learner};
 use foresight_server::trainer::cwyc_fit::cwyc_checkpoints;
 use foresight_testkit::{copy_dir, foresight_cli, free_port, Daemon, Peer};
 use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
-const STEPS: u32 = 100;
-const ENV: &str = "warehouse:max_steps=100";
+const STEPS: u32 = 50;
+const ENV: &str = "warehouse:arena=4,grab=1,max_steps=50";
 const PATIENCE: Duration = Duration::from_secs(60);
+/// Trials per round and rounds of learning.
+const PER_ROUND: u32 = 30;
+const ROUNDS: u32 = 5;
 
-/// Small networks and few updates per trial, so that a few hundred trials fit in a test.
-const CONFIG: &str = r#"
+/// Small networks (the experiment's SAC 2 × 64 at lr 1e-3) and few updates per trial, so
+/// that the rounds fit in about a CPU-minute.
+const CWYC: &str = r#"{"sac":{"layer_size":64,"lr":0.001,"buffer_size":20000,"train_iterations":100},"surprise":{"layers":2,"layer_size":32,"train_iterations":20,"warmup":50},"goals":{"train_iterations":10}}"#;
+
+fn config(seed: u64) -> String {
+    format!(
+        r#"
 trainer_nice = 0
 compute_threads = 1
 [[agents]]
 name = "cwyc"
-env = "warehouse:max_steps=100"
-seed = 3
-cwyc = { trial_steps = 100, checkpoint_every_trials = 10, mastery = 0.5, config = '{"sac":{"layer_size":64,"train_iterations":60},"surprise":{"layers":2,"layer_size":32,"train_iterations":20,"warmup":50},"goals":{"train_iterations":10}}' }
-"#;
+env = "{ENV}"
+seed = {seed}
+cwyc = {{ trial_steps = {STEPS}, checkpoint_every_trials = 10, mastery = 0.5, config = '{CWYC}' }}
+"#
+    )
+}
 
-/// `foresight run` of `episodes` trials from `seed`; the JSON lines it printed.
+/// The daemon's agent seed (`FORESIGHT_CWYC_SEED` overrides it, to check other seeds).
+fn seed() -> u64 {
+    std::env::var("FORESIGHT_CWYC_SEED").map_or(3, |s| s.parse().expect("a seed"))
+}
+
+/// `foresight run --task 0` of `episodes` trials from `seed`; the JSON lines it printed.
 fn run(daemon: &Daemon, episodes: u32, seed: u64) -> Vec<serde_json::Value> {
     let out = Command::new(foresight_cli())
         .args([
@@ -45,7 +64,7 @@ fn run(daemon: &Daemon, episodes: u32, seed: u64) -> Vec<serde_json::Value> {
             "60000",
             "--json",
         ])
-        .args(["run", "--env", ENV, "--agent", "cwyc"])
+        .args(["run", "--env", ENV, "--agent", "cwyc", "--task", "0"])
         .args([
             "--episodes",
             &episodes.to_string(),
@@ -65,6 +84,13 @@ fn run(daemon: &Daemon, episodes: u32, seed: u64) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// Trials of a run's lines that reached their goal, of how many.
+fn reached(lines: &[serde_json::Value]) -> (u32, u32) {
+    let done: Vec<&serde_json::Value> = lines.iter().filter(|l| l["type"] == "trial").collect();
+    let ok = done.iter().filter(|l| l["success"] == true).count();
+    (ok as u32, done.len() as u32)
+}
+
 /// Waits until the agent has learned from `trials` trials.
 fn wait_learned(peer: &Peer, trials: u64) -> foresight_proto::CwycStatus {
     let until = Instant::now() + Duration::from_secs(300);
@@ -82,87 +108,81 @@ fn wait_learned(peer: &Peer, trials: u64) -> foresight_proto::CwycStatus {
     }
 }
 
-/// The competence (mean success rate over the tasks) of uniformly random actions on the
-/// same resets, every task tried on every seed with a goal the environment draws.
-fn random_competence(seeds: std::ops::Range<u64>) -> (f32, Vec<f32>) {
+/// The share of locomotion trials that uniformly random actions solve on the resets and
+/// goals `foresight run --task 0` uses for `seeds`.
+fn random_success(seeds: std::ops::Range<u64>) -> f32 {
     let mut env = foresight_envs::make(ENV).unwrap();
-    let k = env.task_spaces().len();
-    let mut rates = vec![0.0f32; k];
+    let space = env.task_spaces()[0].clone();
     let mut next = vec![0.0; env.obs_dim()];
+    let mut ok = 0u32;
     for seed in seeds.clone() {
-        for (t, space) in env.task_spaces().into_iter().enumerate() {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed * 31 + t as u64);
-            let mut obs = env.reset(seed);
-            let mut goal = vec![0.0; space.dims.len()];
-            env.sample_goal(t, &obs, &mut rng, &mut goal);
-            for _ in 0..STEPS {
-                let a: [f32; 2] = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
-                env.step_into(&a, &mut next);
-                obs.copy_from_slice(&next);
-                let d2: f32 = space
-                    .dims
-                    .iter()
-                    .zip(&goal)
-                    .map(|(&d, g)| (obs[d] - g).powi(2))
-                    .sum();
-                if d2.sqrt() <= 1.0 {
-                    rates[t] += 1.0;
-                    break;
-                }
+        let mut obs = env.reset(seed);
+        let mut goal = vec![0.0; space.dims.len()];
+        env.sample_goal(
+            0,
+            &obs,
+            &mut rand::rngs::StdRng::seed_from_u64(seed),
+            &mut goal,
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        for _ in 0..STEPS {
+            let d2: f32 = space
+                .dims
+                .iter()
+                .zip(&goal)
+                .map(|(&d, g)| (obs[d] - g).powi(2))
+                .sum();
+            if d2.sqrt() <= 1.0 {
+                ok += 1;
+                break;
             }
+            let a: [f32; 2] = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+            env.step_into(&a, &mut next);
+            obs.copy_from_slice(&next);
         }
     }
-    let n = (seeds.end - seeds.start) as f32;
-    rates.iter_mut().for_each(|r| *r /= n);
-    (rates.iter().sum::<f32>() / k as f32, rates)
+    ok as f32 / (seeds.end - seeds.start) as f32
 }
 
-/// Ignored until calibrated: on the full Warehouse this small agent reached no goal in its
-/// first 200 served trials (competence 0.000 after rounds 0–4), so the learning assertion
-/// cannot hold yet; run it with `--run-ignored all`.
 #[test]
-#[ignore = "served CWYC reaches no goal on the full Warehouse within the test's trials"]
 fn cwyc_learns_while_serving_resumes_after_kill_9_and_refuses_bad_goals() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
-    let mut daemon = Daemon::start(CONFIG, &data, free_port());
+    let mut daemon = Daemon::start(&config(seed()), &data, free_port());
     let peer = Peer::connect(&daemon.endpoint);
     let events = peer.events("cwyc");
 
     // Learning while serving, in rounds (the client does not wait for the trainer; between
     // rounds the test lets it catch up so each round acts on what was learned).
-    let (rounds, per_round) = (6u32, 40u32);
     let mut trials = 0u64;
-    let mut first_round_successes = 0u32;
-    let mut last_round_successes = 0u32;
-    for round in 0..rounds {
-        let lines = run(&daemon, per_round, (round * per_round) as u64);
-        let done: Vec<&serde_json::Value> = lines.iter().filter(|l| l["type"] == "trial").collect();
-        assert_eq!(done.len(), per_round as usize);
-        let successes = done.iter().filter(|l| l["success"] == true).count() as u32;
-        if round == 0 {
-            first_round_successes = successes;
-        }
-        last_round_successes = successes;
-        trials += per_round as u64;
+    let mut per_round = Vec::new();
+    for round in 0..ROUNDS {
+        let lines = run(&daemon, PER_ROUND, (round * PER_ROUND) as u64);
+        let (ok, n) = reached(&lines);
+        assert_eq!(n, PER_ROUND);
+        per_round.push(ok);
+        trials += PER_ROUND as u64;
         let c = wait_learned(&peer, trials);
         eprintln!(
-            "round {round}: {successes}/{per_round} reached · competence {:.3} · rates {:?} · p {:?}",
-            c.competence, c.success_rates, c.probabilities
+            "round {round}: {ok}/{PER_ROUND} reached · locomotion success rate {:.2} · {} steps",
+            c.success_rates[0], c.env_steps
         );
     }
     let learned = wait_learned(&peer, trials);
-    let (random, random_rates) = random_competence(0..(rounds * per_round) as u64);
+    let random = random_success(0..(ROUNDS * PER_ROUND) as u64);
+    let last = *per_round.last().unwrap() as f32 / PER_ROUND as f32;
     eprintln!(
-        "served CWYC: competence {:.3} {:?}; random actions on the same seeds: {random:.3} {random_rates:?}; \
-         trials reached: first round {first_round_successes}, last {last_round_successes}",
-        learned.competence, learned.success_rates
+        "served CWYC: last round {last:.2}, success rate {:.2}; random actions on the same \
+         resets and goals: {random:.3}; per round {per_round:?}",
+        learned.success_rates[0]
     );
+    // 30 trials: a rate of 0.4 is about four binomial deviations above a random level
+    // near 0.1, and learning shows in the last round against the first.
     assert!(
-        learned.competence > random + 0.05,
-        "competence {:.3} is not above the random level {random:.3}",
-        learned.competence
+        last >= random + 0.3 && per_round[ROUNDS as usize - 1] > per_round[0],
+        "served locomotion {last:.2} is not clearly above the random level {random:.3}: {per_round:?}"
     );
+    assert!(learned.success_rates[0] >= random + 0.3, "{learned:?}");
     assert_eq!(learned.trials, trials);
     assert!(learned.skill_updates > 0);
     let p: f32 = learned.probabilities.iter().sum();
@@ -170,13 +190,13 @@ fn cwyc_learns_while_serving_resumes_after_kill_9_and_refuses_bad_goals() {
     assert_eq!(learned.planner.len(), 5 * 6);
     let st = peer.status("cwyc");
     assert!(st.acts > 0 && st.transitions > 0);
-    if learned.mastered.iter().any(|&m| m) {
+    if learned.mastered[0] {
         assert!(
             events
                 .all()
                 .iter()
                 .any(|e| e.kind == EventKind::TaskMastered),
-            "a task is mastered but no event announced it"
+            "locomotion is mastered but no event announced it"
         );
     }
 
@@ -190,8 +210,8 @@ fn cwyc_learns_while_serving_resumes_after_kill_9_and_refuses_bad_goals() {
             "60000",
             "--json",
         ])
-        .args(["run", "--env", ENV, "--agent", "cwyc", "--episodes", "40"])
-        .args(["--seed", "5000"])
+        .args(["run", "--env", ENV, "--agent", "cwyc", "--task", "0"])
+        .args(["--episodes", "40", "--seed", "5000"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -228,22 +248,36 @@ fn cwyc_learns_while_serving_resumes_after_kill_9_and_refuses_bad_goals() {
     let peer = Peer::connect(&daemon.endpoint);
     let back = peer.status("cwyc").cwyc.expect("a CWYC status");
     eprintln!(
-        "killed at {} trials learned; checkpoint of {on_disk}; back with {} trials, competence {:.3}",
-        before_kill.trials, back.trials, back.competence
+        "killed at {} trials learned (success rate {:.2}); checkpoint of {on_disk}; back with {} \
+         trials, success rate {:.2}",
+        before_kill.trials, before_kill.success_rates[0], back.trials, back.success_rates[0]
     );
     assert_eq!(
         back.trials, on_disk,
         "the last checkpoint's learner is served"
     );
+    // The success window is part of the checkpoint: it is back as it was saved.
+    let saved_rate = {
+        let env = foresight_envs::make(ENV).unwrap();
+        let cfg: CwycConfig = serde_json::from_str(CWYC).unwrap();
+        let mut l = Learner::new(env.as_ref(), &cfg, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+        l.load_state(&ck.learner).unwrap();
+        l.success_rates()[0]
+    };
     assert!(
-        back.competence > random,
-        "competence after restart {:.3} fell to the random level {random:.3}",
-        back.competence
+        (back.success_rates[0] - saved_rate).abs() < 1e-6 && back.success_rates[0] >= random + 0.3,
+        "success rate after restart {:.2}, at the checkpoint {saved_rate:.2}, random {random:.3}",
+        back.success_rates[0]
     );
-    // It learns on from there.
-    run(&daemon, 10, 9000);
-    let on = wait_learned(&peer, on_disk + 10);
-    assert!(on.trials >= on_disk + 10);
+    // It learns on from there, and acts with what it had learned.
+    let (ok, n) = reached(&run(&daemon, PER_ROUND, 9000));
+    let on = wait_learned(&peer, on_disk + PER_ROUND as u64);
+    eprintln!("after the restart: {ok}/{n} reached");
+    assert!(on.trials >= on_disk + PER_ROUND as u64);
+    assert!(
+        ok as f32 / n as f32 >= random + 0.3,
+        "after the restart {ok}/{n} reached, random {random:.3}"
+    );
 
     bad_input_gets_clear_codes(&peer);
     // The daemon serves on.
