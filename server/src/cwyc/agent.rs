@@ -364,7 +364,7 @@ pub struct Learner {
     env_steps: u64,
     trials: u64,
     published: u64,
-    /// Draws the hindsight goals (not checkpointed, like the replay it feeds).
+    /// Draws the hindsight goals.
     her_rng: ChaCha8Rng,
 }
 
@@ -633,9 +633,11 @@ impl Learner {
 }
 
 /// What a checkpoint of a [`Learner`] holds: every network's weights and every
-/// statistic (success rates, scheduler, planner, surprise moments, counters). Optimiser
-/// moments and replay buffers are left out: after a restore the skills go on from their
-/// weights with fresh Adam moments and refill their replay from new trials.
+/// statistic (success rates, scheduler, planner, surprise moments and gate, counters, the
+/// hindsight RNG). Optimiser moments and replay buffers are left out (they are the bulk: a
+/// skill's replay holds up to `buffer_size` transitions): after a restore the skills go on
+/// from their weights with fresh Adam moments and refill their replay from new trials, so
+/// the first updates after a restore differ from an uninterrupted learner's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LearnerState {
     /// Per skill: its networks (π, Q₁, Q₂, V, target V) and update count.
@@ -654,6 +656,10 @@ pub struct LearnerState {
     pub goal_nets: Vec<Vec<f32>>,
     /// Environment steps, trials and publications so far.
     pub counters: (u64, u64, u64),
+    /// The forward model's gate: updates, last loss, settled.
+    pub model_gate: (u64, Option<f32>, bool),
+    /// The hindsight RNG: seed, stream and word position.
+    pub her_rng: ([u8; 32], u64, u128),
 }
 
 impl Learner {
@@ -668,6 +674,12 @@ impl Learner {
             planner: self.planner.state(),
             goal_nets: self.goal_nets.iter().map(|g| g.params().to_vec()).collect(),
             counters: (self.env_steps, self.trials, self.published),
+            model_gate: self.model.gate_state(),
+            her_rng: (
+                self.her_rng.get_seed(),
+                self.her_rng.get_stream(),
+                self.her_rng.get_word_pos(),
+            ),
         }
     }
 
@@ -691,6 +703,11 @@ impl Learner {
             g.load_params(p)?;
         }
         (self.env_steps, self.trials, self.published) = s.counters;
+        self.model.load_gate_state(s.model_gate);
+        let mut her = ChaCha8Rng::from_seed(s.her_rng.0);
+        her.set_stream(s.her_rng.1);
+        her.set_word_pos(s.her_rng.2);
+        self.her_rng = her;
         Ok(())
     }
 }
@@ -1197,6 +1214,62 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A learner restored from its checkpoint takes the next trial as the uninterrupted one
+    /// does: the same final task, chain, goal and actions, and the same books afterwards
+    /// (the settled surprise gate and the hindsight RNG included). Replay and optimiser
+    /// moments are not checkpointed, so only training after the restore may differ.
+    #[test]
+    fn a_restored_learner_takes_the_next_trial_like_the_uninterrupted_one() {
+        let mut env = foresight_envs::make("warehouse:max_steps=40").unwrap();
+        let mut cfg = tiny();
+        cfg.surprise.settle_updates = 20;
+        let mut agent = CwycAgent::new(env.as_ref(), &cfg, 5).unwrap();
+        let mut seed = 0;
+        while !agent.learner.model.settled() && seed < 100 {
+            agent.run_trial(env.as_mut(), seed);
+            agent.train();
+            seed += 1;
+        }
+        assert!(
+            agent.learner.model.settled(),
+            "the forward model never settled"
+        );
+        let ck = agent.learner.state();
+        let mut restored =
+            Learner::new(env.as_ref(), &cfg, &mut ChaCha8Rng::seed_from_u64(99)).unwrap();
+        assert!(!restored.model.settled());
+        assert_ne!(restored.state(), ck);
+        restored.load_state(&ck).unwrap();
+        assert_eq!(restored.state(), ck);
+        assert!(restored.model.settled());
+
+        let mut learners = [&mut agent.learner, &mut restored];
+        let mut reports = Vec::new();
+        let mut actions = Vec::new();
+        for l in learners.iter_mut() {
+            let snap = l.snapshot();
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let mut obs = env.reset(1234);
+            let mut trial =
+                snap.begin_trial(&obs, 40, &mut rng, |t, o, r, g| env.sample_goal(t, o, r, g));
+            let (mut act, mut next) = (vec![0.0; 2], vec![0.0; obs.len()]);
+            let mut acts = Vec::new();
+            while !trial.outcome().over() {
+                snap.act(&trial, &obs, &mut rng, &mut ActScratch::default(), &mut act);
+                env.step_into(&act, &mut next);
+                trial.record(&obs, &act, &next);
+                snap.advance(&mut trial, &next, false);
+                acts.extend_from_slice(&act);
+                obs.copy_from_slice(&next);
+            }
+            actions.push(acts);
+            reports.push(l.end_trial(trial));
+        }
+        assert_eq!(actions[0], actions[1]);
+        assert_eq!(reports[0], reports[1]);
+        assert_eq!(learners[0].state(), learners[1].state());
     }
 
     #[test]

@@ -305,6 +305,19 @@ impl ForwardModel {
         w.load_into(&mut self.mlp)
     }
 
+    /// What decides the surprise gate: updates done, the last mean training loss, and
+    /// whether the model has settled (checkpoints keep it, so a restart does not re-gate).
+    pub fn gate_state(&self) -> (u64, Option<f32>, bool) {
+        (self.updates, self.last_loss, self.settled)
+    }
+
+    /// Restores what [`ForwardModel::gate_state`] returned.
+    pub fn load_gate_state(&mut self, (updates, last_loss, settled): (u64, Option<f32>, bool)) {
+        self.updates = updates;
+        self.last_loss = last_loss;
+        self.settled = settled;
+    }
+
     /// Stores a transition for training.
     pub fn push(&mut self, obs: &[f32], act: &[f32], next_obs: &[f32]) {
         let w = self.row_len();

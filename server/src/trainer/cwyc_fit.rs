@@ -1,5 +1,6 @@
 //! The CWYC job: takes the trials the act side finished (with their transitions, durably
-//! stored), feeds each to the [`Learner`] and trains it after each (Alg. 1 lines 9–18),
+//! stored; at most [`TRIALS_PER_RUN`] a run), feeds each to the [`Learner`] and trains it
+//! after each (Alg. 1 lines 9–18),
 //! checkpoints the learner every `cwyc.checkpoint_every_trials` trials (under `cwyc/`,
 //! atomically, through [`CheckpointDir`]), then publishes the new acting snapshot and
 //! status and announces tasks whose success rate reached the mastery level
@@ -8,7 +9,8 @@
 //! Acting reads only the published snapshot, so a long job never holds up an act. After a
 //! crash the agent resumes from the last checkpoint: the trials learned since are lost
 //! (their transitions stay in the replay log), and so are the optimiser moments and replay
-//! buffers, which checkpoints leave out ([`LearnerState`]).
+//! buffers, which checkpoints leave out ([`LearnerState`]); the surprise gate and the
+//! hindsight RNG come back with the rest.
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -25,10 +27,16 @@ use crate::cwyc_serve::CwycServed;
 use crate::fsutil::write_atomic;
 use crate::model::checkpoint::{CheckpointDir, CheckpointError, CheckpointFormat};
 
+/// Trials one run of the job learns at most: a run publishes, checkpoints and announces when
+/// it ends, so a backlog is learned in several short runs, not one long one.
+pub const TRIALS_PER_RUN: usize = 4;
+
 /// Sub-directory of an agent's directory holding its CWYC checkpoints.
 pub const CWYC_DIR: &str = "cwyc";
 const STATE_FILE: &str = "learner.bin";
 const META_FILE: &str = "cwyc.json";
+/// The layout of `learner.bin`; a checkpoint of another layout is refused.
+const FORMAT: &str = "foresight-cwyc-2";
 
 /// One checkpoint: the learner, the RNG it trains with, and which tasks were announced as
 /// mastered.
@@ -77,7 +85,7 @@ impl CheckpointFormat for CwycFormat {
             .map_err(std::io::Error::other)?;
         write_atomic(&dir.join(STATE_FILE), &bytes)?;
         let meta = Meta {
-            format: "foresight-cwyc-1".into(),
+            format: FORMAT.into(),
             tasks: v.mastered.len(),
             trials: v.learner.counters.1,
             env_steps: v.learner.counters.0,
@@ -91,6 +99,12 @@ impl CheckpointFormat for CwycFormat {
     fn load(&self, dir: &Path) -> std::io::Result<CwycCheckpoint> {
         let meta: Meta = serde_json::from_slice(&std::fs::read(dir.join(META_FILE))?)
             .map_err(std::io::Error::other)?;
+        if meta.format != FORMAT {
+            return Err(std::io::Error::other(format!(
+                "checkpoint format {} is not {FORMAT}",
+                meta.format
+            )));
+        }
         let bytes = std::fs::read(dir.join(STATE_FILE))?;
         if bytes.len() as u64 != meta.bytes || crc32fast::hash(&bytes) != meta.crc32 {
             return Err(std::io::Error::other("learner.bin does not match its CRC"));
@@ -221,7 +235,7 @@ impl LearningJob for CwycFit {
     }
 
     fn run(&mut self, ctx: &JobContext) -> Result<JobReport, TrainError> {
-        let trials = self.served.take_finished();
+        let trials = self.served.take_finished_at_most(TRIALS_PER_RUN);
         let n = trials.len();
         let mut guard = self.shared.state.lock().expect("cwyc state");
         let st = &mut *guard;
