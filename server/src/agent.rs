@@ -324,7 +324,8 @@ impl Agent {
         let cwyc = match &spec.cwyc {
             None => None,
             Some(c) => {
-                let (served, job, problems) = open_cwyc(&spec, c, dir)?;
+                let (served, job, problems) =
+                    open_cwyc(&spec, c, dir, hosting.max_live_episodes as usize)?;
                 startup.extend(problems);
                 jobs.push(job);
                 Some(served)
@@ -901,8 +902,14 @@ type OpenedCwyc = (
 
 /// Opens an agent's CWYC side: the learner of the last good checkpoint in `dir` (or a new
 /// one seeded from the spec), its snapshot served, and the job that learns from finished
-/// trials. Returns the problems found, as events.
-fn open_cwyc(spec: &AgentSpec, c: &CwycSpec, dir: &Path) -> Result<OpenedCwyc, ProtoError> {
+/// trials; at most `max_episodes` live episodes keep trials. Returns the problems found, as
+/// events.
+fn open_cwyc(
+    spec: &AgentSpec,
+    c: &CwycSpec,
+    dir: &Path,
+    max_episodes: usize,
+) -> Result<OpenedCwyc, ProtoError> {
     let invalid = |m: String| ProtoError::new(ErrorCode::InvalidSpec, m);
     let cfg = crate::cwyc_serve::parse_config(c)?;
     let name = spec.env.as_deref().unwrap_or_default();
@@ -940,7 +947,8 @@ fn open_cwyc(spec: &AgentSpec, c: &CwycSpec, dir: &Path) -> Result<OpenedCwyc, P
         env.max_episode_steps()
     };
     let trials = learner.trials();
-    let served = Arc::new(CwycServed::new(snap, status, env, t_max, trials));
+    let served =
+        Arc::new(CwycServed::new(snap, status, env, t_max, trials).with_max_episodes(max_episodes));
     let job = CwycFit::new(
         served.clone(),
         learner,

@@ -8,6 +8,10 @@
 //! It locks only the small table of live trials, never the learner. Transitions, once on
 //! disk, are recorded into the trial that acted at their step; a trial that is over and has
 //! all its transitions goes to the trainer's inbox.
+//!
+//! The table holds at most `limits.max_live_episodes` episodes: a new episode beyond it
+//! evicts the least recently acted one (its trials are dropped, their transitions stay on
+//! disk), so clients inventing episode ids cannot grow the daemon's memory.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -55,6 +59,8 @@ struct EpisodeTrials {
     closed: Vec<(u32, u64, Trial)>,
     /// The last step acted on.
     last_step: u32,
+    /// When it last acted (the table's clock), for eviction.
+    last_used: u64,
 }
 
 /// What the act path and the ingest path share.
@@ -63,6 +69,10 @@ struct Table {
     episodes: HashMap<u64, EpisodeTrials>,
     /// Trials complete with their transitions, for the trainer.
     inbox: Vec<Trial>,
+    /// Counts acts: the recency of an episode.
+    clock: u64,
+    /// Episodes evicted so far.
+    evicted: u64,
 }
 
 /// A CWYC agent's serving side (see the [module docs](self)).
@@ -74,7 +84,13 @@ pub struct CwycServed {
     env: Box<dyn Env>,
     t_max: u32,
     trials: AtomicU64,
+    /// Most episodes in the table.
+    max_episodes: usize,
 }
+
+/// Episodes a [`CwycServed`] keeps unless told otherwise (the default
+/// `limits.max_live_episodes`).
+pub const DEFAULT_MAX_EPISODES: usize = 64;
 
 impl CwycServed {
     /// Serving `snapshot` for `env`; trials of at most `t_max` steps, numbered from
@@ -93,7 +109,19 @@ impl CwycServed {
             env,
             t_max,
             trials: AtomicU64::new(trials_before),
+            max_episodes: DEFAULT_MAX_EPISODES,
         }
+    }
+
+    /// Keeps at most `max` episodes' trials (at least one).
+    pub fn with_max_episodes(mut self, max: usize) -> Self {
+        self.max_episodes = max.max(1);
+        self
+    }
+
+    /// Episodes evicted by the cap so far.
+    pub fn evicted(&self) -> u64 {
+        self.table.lock().expect("cwyc table").evicted
     }
 
     /// Serves a new snapshot and status (the trainer job, after learning).
@@ -114,7 +142,14 @@ impl CwycServed {
 
     /// Takes the trials ready for learning.
     pub fn take_finished(&self) -> Vec<Trial> {
-        std::mem::take(&mut self.table.lock().expect("cwyc table").inbox)
+        self.take_finished_at_most(usize::MAX)
+    }
+
+    /// Takes the oldest `n` trials ready for learning (or all, if fewer).
+    pub fn take_finished_at_most(&self, n: usize) -> Vec<Trial> {
+        let mut table = self.table.lock().expect("cwyc table");
+        let n = n.min(table.inbox.len());
+        table.inbox.drain(..n).collect()
     }
 
     /// Whether trials wait for the trainer.
@@ -140,11 +175,26 @@ impl CwycServed {
         let obs = &req.observation;
         let mut table = self.table.lock().expect("cwyc table");
         let table = &mut *table;
+        table.clock += 1;
+        if !table.episodes.contains_key(&req.episode) {
+            while table.episodes.len() >= self.max_episodes {
+                let oldest = table
+                    .episodes
+                    .iter()
+                    .min_by_key(|(_, e)| e.last_used)
+                    .map(|(&id, _)| id)
+                    .expect("a full table has an episode");
+                table.episodes.remove(&oldest);
+                table.evicted += 1;
+            }
+        }
         let ep = table.episodes.entry(req.episode).or_insert(EpisodeTrials {
             current: None,
             closed: Vec::new(),
             last_step: req.step,
+            last_used: 0,
         });
+        ep.last_used = table.clock;
         let mut reached = false;
         // The observation closes the step before it: advance the acting trial.
         if req.step > ep.last_step {
@@ -352,6 +402,42 @@ mod tests {
             assert!(!rep.success);
         }
         assert_eq!(learner.env_steps(), 12);
+    }
+
+    /// Acts on ever new episode ids keep the table at its cap: the least recently acted
+    /// episode goes first, an episode acting on stays, and an evicted one begins afresh.
+    #[test]
+    fn invented_episode_ids_cannot_grow_the_table() {
+        let (s, _) = served(10_000);
+        let s = s.with_max_episodes(4);
+        let mut env = foresight_envs::make("warehouse").unwrap();
+        let obs = env.reset(3);
+        let mut act = vec![0.0; 2];
+        // Episode 0's goal is never reached: its trial lasts.
+        let mut req = ActRequest::new(0, 0, obs.clone());
+        req.goal = Some(Goal {
+            task: 0,
+            values: vec![9.0, 9.0],
+        });
+        let first = s.act(&req, 0, &mut act).unwrap();
+        for id in 1..1000u64 {
+            s.act(&ActRequest::new(id, 0, obs.clone()), id, &mut act)
+                .unwrap();
+            // Episode 0 acts on, so it stays the most recent but one.
+            let again = s
+                .act(&ActRequest::new(0, id as u32, obs.clone()), id, &mut act)
+                .unwrap();
+            assert_eq!(again.trial, first.trial, "episode 0 was evicted at {id}");
+            assert!(s.live_episodes() <= 4);
+        }
+        assert_eq!(s.live_episodes(), 4);
+        assert_eq!(s.evicted(), 999 - 3);
+        // Episode 1 went long ago: its next step begins a new trial.
+        let back = s
+            .act(&ActRequest::new(1, 1, obs.clone()), 1, &mut act)
+            .unwrap();
+        assert_eq!(back.trial_step, 0);
+        assert!(back.trial > first.trial);
     }
 
     /// An observation at the final goal answers `reached` and ends the trial; the next

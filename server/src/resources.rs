@@ -44,6 +44,10 @@ pub struct SpecCost {
     pub model_bytes: u64,
     /// Bytes of the retained replay buffer and the copy a training job makes of it.
     pub replay_bytes: u64,
+    /// Bytes of a CWYC agent's learner (its `cwyc` section): skills, forward model and goal
+    /// networks with their optimiser state and the acting snapshot, and their replay
+    /// buffers and goal-network samples at capacity; 0 without a `cwyc` section.
+    pub cwyc_bytes: u64,
     /// Threads of the agent's own (training) pool.
     pub threads: u32,
 }
@@ -142,6 +146,7 @@ impl SpecCost {
             episode_bytes: to_u64(episode_bytes),
             model_bytes: to_u64(model_bytes),
             replay_bytes: to_u64(replay_bytes),
+            cwyc_bytes: spec.cwyc.as_ref().map_or(0, |c| cwyc_bytes(spec, c)),
             threads: spec.training.threads,
         }
     }
@@ -151,9 +156,58 @@ impl SpecCost {
     pub fn agent_bytes(&self, steps: u32, live: u32) -> u64 {
         self.model_bytes
             .saturating_add(self.replay_bytes)
+            .saturating_add(self.cwyc_bytes)
             .saturating_add(self.workspace_bytes.saturating_mul(steps.max(1) as u64))
             .saturating_add(self.episode_bytes.saturating_mul(live as u64))
     }
+}
+
+/// Parameters of a fully connected network `input → hidden × layers → output`.
+fn mlp_params(input: f64, hidden: f64, layers: f64, output: f64) -> f64 {
+    if layers == 0.0 {
+        return input * output + output;
+    }
+    input * hidden + hidden + (layers - 1.0) * (hidden * hidden + hidden) + hidden * output + output
+}
+
+/// Prices a CWYC learner from its configuration and the environment's task spaces (an
+/// unparsable configuration is priced at 0 here: it is refused as an invalid spec).
+fn cwyc_bytes(spec: &AgentSpec, c: &foresight_proto::CwycSpec) -> u64 {
+    let Ok(cfg) = crate::cwyc_serve::parse_config(c) else {
+        return 0;
+    };
+    let dims: Vec<usize> = spec
+        .env
+        .as_deref()
+        .and_then(|e| foresight_envs::make(e).ok())
+        .map(|e| e.task_spaces().iter().map(|t| t.dims.len()).collect())
+        .unwrap_or_default();
+    let (n, a) = (spec.obs_dim as f64, spec.act_dim as f64);
+    let k = dims.len() as f64;
+    // Weights, gradients, two Adam moments, the acting snapshot and the checkpoint copy.
+    const COPIES: f64 = 6.0;
+    let s = &cfg.sac;
+    let (h, l) = (s.layer_size as f64, s.layers as f64);
+    let mut floats = 0.0;
+    for &g in &dims {
+        let x = n + g as f64;
+        // π, Q₁, Q₂, V and the target V.
+        let params = mlp_params(x, h, l, 2.0 * a)
+            + 2.0 * mlp_params(x + a, h, l, 1.0)
+            + 2.0 * mlp_params(x, h, l, 1.0);
+        // A replay row: input and next input, action, reward, done.
+        floats += COPIES * params + s.buffer_size as f64 * (2.0 * x + a + 2.0);
+    }
+    let m = &cfg.surprise;
+    floats += COPIES * mlp_params(n + a, m.layer_size as f64, m.layers as f64, n)
+        + m.buffer_size as f64 * (2.0 * n + a);
+    let g = &cfg.goals;
+    // One network per task pair: three weights per coordinate pair and γ, and its samples.
+    floats += k
+        * k
+        * (COPIES * (3.0 * n * n + 1.0)
+            + (g.positive_capacity as f64 + g.negative_capacity as f64) * n);
+    to_u64(floats * 4.0)
 }
 
 fn to_u64(x: f64) -> u64 {
@@ -323,7 +377,11 @@ impl Limits {
         if bytes > self.max_agent_bytes {
             return Err(OverLimit {
                 limit: "max_agent_bytes",
-                fields: "model size, training.max_transitions, planner population/horizon/elites, particles",
+                fields: if cost.cwyc_bytes > bytes / 2 {
+                    "cwyc.config: sac.buffer_size/layer_size/layers, surprise.buffer_size, goals capacities"
+                } else {
+                    "model size, training.max_transitions, planner population/horizon/elites, particles"
+                },
                 cost: bytes as f64,
                 max: self.max_agent_bytes as f64,
             });
@@ -467,6 +525,39 @@ mod tests {
                 "{kind:?} budget {budget}: priced {priced} B, holds {real} B"
             );
         }
+    }
+
+    /// A CWYC section is priced by its networks and replay capacities: the defaults fit, a
+    /// replay of 10⁸ transitions per skill is refused by the memory limit naming the CWYC
+    /// fields, and the figure grows with the capacity.
+    #[test]
+    fn a_cwyc_section_is_priced_by_its_networks_and_buffers() {
+        let mut s = crate::agent::resolve_spec(AgentSpec::for_env("w", "warehouse")).unwrap();
+        s.cwyc = Some(foresight_proto::CwycSpec::default());
+        let limits = Limits::default();
+        let default = limits.check_spec(&s).expect("the default CWYC agent fits");
+        // Five skills of 10⁶ transitions of (2·(obs + goal) + act + 2) floats at least.
+        let row = (2 * (s.obs_dim + 2) + s.act_dim + 2) as u64 * 4;
+        assert!(default.cwyc_bytes >= 5 * 1_000_000 * row, "{default:?}");
+        assert!(default.cwyc_bytes < 2 * 5 * 1_000_000 * row, "{default:?}");
+        s.cwyc = Some(foresight_proto::CwycSpec {
+            config: r#"{"sac": {"buffer_size": 100000000}}"#.into(),
+            ..Default::default()
+        });
+        let e = limits.check_spec(&s).unwrap_err();
+        assert_eq!(e.limit, "max_agent_bytes");
+        assert!(e.to_string().contains("sac.buffer_size"), "{e}");
+        assert_eq!(
+            ProtoError::from(e).code,
+            ErrorCode::OverLimit,
+            "refused with the resource-limit code"
+        );
+        // Wide networks alone are priced too.
+        s.cwyc = Some(foresight_proto::CwycSpec {
+            config: r#"{"sac": {"buffer_size": 10, "layer_size": 65536, "layers": 3}}"#.into(),
+            ..Default::default()
+        });
+        assert_eq!(limits.check_spec(&s).unwrap_err().limit, "max_agent_bytes");
     }
 
     #[test]
