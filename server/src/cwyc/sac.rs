@@ -162,6 +162,10 @@ impl SacActor {
         s: &mut ActScratch,
         out: &mut [f32],
     ) {
+        self.view().act(obs, goal, deterministic, rng, s, out)
+    }
+
+    fn view(&self) -> ActorView<'_> {
         ActorView {
             pi: &self.pi,
             obs: &self.obs,
@@ -171,7 +175,6 @@ impl SacActor {
             layer_size: self.layer_size,
             log_std: self.log_std,
         }
-        .act(obs, goal, deterministic, rng, s, out)
     }
 }
 
@@ -395,6 +398,10 @@ impl SacSkill {
         s: &mut ActScratch,
         out: &mut [f32],
     ) {
+        self.view().act(obs, goal, deterministic, rng, s, out)
+    }
+
+    fn view(&self) -> ActorView<'_> {
         ActorView {
             pi: &self.pi,
             obs: &self.obs,
@@ -404,7 +411,6 @@ impl SacSkill {
             layer_size: self.cfg.layer_size,
             log_std: (self.cfg.log_std_min, self.cfg.log_std_max),
         }
-        .act(obs, goal, deterministic, rng, s, out)
     }
 
     /// The skill's networks and update count, for a checkpoint (optimiser moments and the
@@ -442,14 +448,15 @@ impl SacSkill {
     /// A copy of the acting part alone (the policy network and its scalings), for the
     /// snapshot acting reads while this skill trains.
     pub fn actor(&self) -> SacActor {
+        let v = self.view();
         SacActor {
-            pi: self.pi.clone(),
-            obs: self.obs.clone(),
-            goal: self.goal.clone(),
-            act_low: self.act_low.clone(),
-            act_high: self.act_high.clone(),
-            layer_size: self.cfg.layer_size,
-            log_std: (self.cfg.log_std_min, self.cfg.log_std_max),
+            pi: v.pi.clone(),
+            obs: v.obs.clone(),
+            goal: v.goal.clone(),
+            act_low: v.act_low.to_vec(),
+            act_high: v.act_high.to_vec(),
+            layer_size: v.layer_size,
+            log_std: v.log_std,
         }
     }
 
