@@ -153,30 +153,30 @@ pub(crate) fn time_interleaved(
     (stats(tf), stats(tg))
 }
 
-/// CPU time of the calling thread, seconds (`/proc/thread-self/schedstat`: nanoseconds
-/// on the CPU), or `None` where the kernel does not provide it. Unlike wall-clock time it
-/// does not count time the thread waited for a CPU, so it measures the work itself on a
-/// host shared with other load.
+/// CPU time of the calling thread, seconds (`CLOCK_THREAD_CPUTIME_ID`), or `None` where
+/// the clock is missing. Unlike wall-clock time it does not count time the thread waited
+/// for a CPU, so it measures the work itself on a host shared with other load.
 pub(crate) fn thread_cpu_seconds() -> Option<f64> {
-    schedstat_seconds("/proc/thread-self/schedstat")
+    cpu_clock(libc::CLOCK_THREAD_CPUTIME_ID)
 }
 
-/// CPU time of all threads of this process, seconds (the sum of every task's
-/// `schedstat`), or `None` where the kernel does not provide it.
+/// CPU time of all threads of this process, seconds (`CLOCK_PROCESS_CPUTIME_ID`), or
+/// `None` where the clock is missing.
 pub(crate) fn process_cpu_seconds() -> Option<f64> {
-    let mut total = 0.0;
-    for task in std::fs::read_dir("/proc/self/task").ok()? {
-        let path = task.ok()?.path().join("schedstat");
-        // A thread that exited between listing and reading has no time left to count.
-        total += schedstat_seconds(path.to_str()?).unwrap_or(0.0);
-    }
-    Some(total)
+    cpu_clock(libc::CLOCK_PROCESS_CPUTIME_ID)
 }
 
-fn schedstat_seconds(path: &str) -> Option<f64> {
-    let s = std::fs::read_to_string(path).ok()?;
-    let ns: u64 = s.split_whitespace().next()?.parse().ok()?;
-    Some(ns as f64 * 1e-9)
+/// `clock_gettime(id)` in seconds. The kernel brings the running tasks' times up to date
+/// on each read (nanosecond resolution), unlike `/proc/*/schedstat`, which lags by up to a
+/// scheduler tick.
+fn cpu_clock(id: libc::clockid_t) -> Option<f64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec for the duration of the call.
+    let rc = unsafe { libc::clock_gettime(id, &mut ts) };
+    (rc == 0).then(|| ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
 }
 
 /// Like [`time_interleaved`], but each repetition is measured by `clock` (a CPU-time
