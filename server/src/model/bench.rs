@@ -125,12 +125,15 @@ pub(crate) fn time<F: FnMut()>(min_seconds: f64, mut f: F) -> (f64, f64, usize) 
     (t[0], t[t.len() / 2], t.len())
 }
 
+/// Best seconds, median seconds and repetitions of one timed function.
+pub(crate) type Timing = (f64, f64, usize);
+
 /// Times `f` and `g` in alternation; returns (best, median, repetitions) of each.
 pub(crate) fn time_interleaved(
     min_seconds: f64,
     f: &mut dyn FnMut(),
     g: &mut dyn FnMut(),
-) -> ((f64, f64, usize), (f64, f64, usize)) {
+) -> (Timing, Timing) {
     f();
     g();
     let (mut tf, mut tg) = (Vec::new(), Vec::new());
@@ -176,7 +179,7 @@ fn cpu_clock(id: libc::clockid_t) -> Option<f64> {
     };
     // SAFETY: `ts` is a valid, writable timespec for the duration of the call.
     let rc = unsafe { libc::clock_gettime(id, &mut ts) };
-    (rc == 0).then(|| ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
+    (rc == 0).then_some(ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
 }
 
 /// Like [`time_interleaved`], but each repetition is measured by `clock` (a CPU-time
@@ -186,7 +189,7 @@ pub(crate) fn time_interleaved_by(
     min_seconds: f64,
     f: &mut dyn FnMut(),
     g: &mut dyn FnMut(),
-) -> Option<((f64, f64, usize), (f64, f64, usize))> {
+) -> Option<(Timing, Timing)> {
     clock()?;
     f();
     g();
