@@ -944,11 +944,12 @@ fn aleatoric_at_the_sampled_particles() {
     }
 }
 
-/// The thread-count and split independence of predictions and rollouts, and the packing's
-/// dispatch, hold on every lower path this CPU has too: the test binary re-runs those
-/// tests with `FORESIGHT_ISA` forced to each (AVX2 and generic on an AVX-512 machine,
-/// generic on an AVX2 one). The packed kernels' equivalence is checked in-process for
-/// every kernel the CPU has (`packed_forward_matches_sgemm_and_f64_on_every_kernel`).
+/// The thread-count and split independence of predictions, rollouts and training, the
+/// fused training pass's equivalence and the packing's dispatch hold on every lower path
+/// this CPU has too: the test binary re-runs those tests with `FORESIGHT_ISA` forced to
+/// each (AVX2 and generic on an AVX-512 machine, generic on an AVX2 one). The packed
+/// kernels' equivalence is checked in-process for every kernel the CPU has
+/// (`packed_forward_matches_sgemm_and_f64_on_every_kernel`).
 #[test]
 fn determinism_holds_on_every_lower_path() {
     use super::kernel::dispatch::ISA_ENV;
@@ -960,6 +961,8 @@ fn determinism_holds_on_every_lower_path() {
         "model::tests::results_do_not_depend_on_thread_count",
         "model::tests::rollout_tasks_do_not_depend_on_thread_count",
         "model::kernel::packed::tests::packing_follows_the_dispatched_path",
+        "model::tests::training_is_reproducible",
+        "model::kernel::mlp::tests::training_pass_matches_the_unfused_path",
     ];
     for lower in [Isa::Avx2, Isa::Generic].into_iter().filter(|&l| l < isa()) {
         let out = std::process::Command::new(std::env::current_exe().unwrap())
