@@ -167,16 +167,8 @@ fn percentile(sorted: &[u64], q: f64) -> u64 {
 
 /// Runs the benchmark (see the module docs).
 pub async fn run(opts: AdversarialOptions) -> anyhow::Result<AdversarialReport> {
-    let port = {
-        let l = std::net::TcpListener::bind("127.0.0.1:0")?;
-        l.local_addr()?.port()
-    };
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let data_dir = std::env::temp_dir().join(format!(
-        "foresight-bench-adversarial-{}-{port}",
-        std::process::id()
-    ));
-    let _ = std::fs::remove_dir_all(&data_dir);
+    let scratch = crate::Scratch::new("adversarial")?;
+    let endpoint = scratch.endpoint.clone();
     let mut good = AgentSpec::for_env("good", "pendulum");
     good.planner = PlannerSpec {
         kind: PlannerKind::Icem,
@@ -186,7 +178,7 @@ pub async fn run(opts: AdversarialOptions) -> anyhow::Result<AdversarialReport> 
     };
     let daemon = Daemon::start(DaemonConfig {
         listen: vec![endpoint.clone()],
-        data_dir: data_dir.clone(),
+        data_dir: scratch.data_dir.clone(),
         compute_threads: opts.compute_threads,
         limits: opts.limits,
         agents: vec![good],
@@ -195,7 +187,6 @@ pub async fn run(opts: AdversarialOptions) -> anyhow::Result<AdversarialReport> 
     .await?;
     let out = measure(&opts, &endpoint).await;
     daemon.shutdown(Duration::from_secs(60)).await?;
-    let _ = std::fs::remove_dir_all(&data_dir);
     out
 }
 

@@ -25,7 +25,7 @@ use foresight_server::service::{Daemon, DaemonConfig};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use crate::free_port;
+use crate::Scratch;
 
 /// What to measure.
 #[derive(Debug, Clone, Serialize)]
@@ -99,16 +99,8 @@ pub struct Report {
 /// behind.
 pub async fn run(opts: BenchCwycOptions) -> anyhow::Result<Report> {
     let sac = sac_rate(opts.sac_updates)?;
-    let port = free_port()?;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let data_dir = std::env::temp_dir().join(format!(
-        "foresight-bench-cwyc-{}-{port}",
-        std::process::id()
-    ));
-    let _ = std::fs::remove_dir_all(&data_dir);
-    let result = served(&opts, &endpoint, &data_dir).await;
-    let _ = std::fs::remove_dir_all(&data_dir);
-    let (idle, busy) = result?;
+    let scratch = Scratch::new("cwyc")?;
+    let (idle, busy) = served(&opts, &scratch.endpoint, &scratch.data_dir).await?;
     let ratio = busy.act_p99_us as f64 / idle.act_p99_us.max(1) as f64;
     Ok(Report {
         options: opts,

@@ -36,13 +36,8 @@ pub async fn act_rows(
     hidden_layers: u32,
     hidden_width: u32,
 ) -> anyhow::Result<Vec<ActRow>> {
-    let port = crate::free_port()?;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let data_dir = std::env::temp_dir().join(format!(
-        "foresight-bench-policy-{}-{port}",
-        std::process::id()
-    ));
-    let _ = std::fs::remove_dir_all(&data_dir);
+    let scratch = crate::Scratch::new("policy")?;
+    let endpoint = scratch.endpoint.clone();
     let mut spec = AgentSpec::for_env("bench-policy", "pendulum");
     spec.policy = Some(PolicySpec {
         hidden_layers,
@@ -51,7 +46,7 @@ pub async fn act_rows(
     });
     let daemon = Daemon::start(DaemonConfig {
         listen: vec![endpoint.clone()],
-        data_dir: data_dir.clone(),
+        data_dir: scratch.data_dir.clone(),
         agents: vec![spec],
         ..DaemonConfig::default()
     })
@@ -102,6 +97,5 @@ pub async fn act_rows(
     }
     .await;
     daemon.shutdown(Duration::from_secs(30)).await?;
-    let _ = std::fs::remove_dir_all(&data_dir);
     result
 }

@@ -43,7 +43,7 @@ use foresight_server::store::{FsyncMode, ReplayStore, SharedStore, StoreConfig};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::free_port;
+use crate::Scratch;
 use foresight_client::{Client, ClientConfig};
 
 /// What to measure.
@@ -276,16 +276,8 @@ fn pendulum_transition(i: u32) -> Transition {
 /// Runs the benchmark (see the module docs). Takes a few tens of seconds with the
 /// defaults; needs no running daemon and leaves nothing behind.
 pub async fn run(opts: BenchServeOptions) -> anyhow::Result<Report> {
-    let port = free_port()?;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let data_dir = std::env::temp_dir().join(format!(
-        "foresight-bench-serve-{}-{port}",
-        std::process::id()
-    ));
-    let _ = std::fs::remove_dir_all(&data_dir);
-    let result = run_in(&opts, &endpoint, &data_dir).await;
-    let _ = std::fs::remove_dir_all(&data_dir);
-    result
+    let scratch = Scratch::new("serve")?;
+    run_in(&opts, &scratch.endpoint, &scratch.data_dir).await
 }
 
 async fn run_in(

@@ -22,6 +22,42 @@ pub fn free_port() -> anyhow::Result<u16> {
         .port())
 }
 
+/// A loopback endpoint on a free port and an empty scratch data directory for a daemon a
+/// benchmark embeds (`foresight-bench-NAME-PID-PORT` under the temporary directory); the
+/// directory is removed when this is dropped, so a benchmark leaves nothing behind even
+/// when it fails.
+pub struct Scratch {
+    /// The port of [`Scratch::endpoint`].
+    pub port: u16,
+    /// `tcp/127.0.0.1:PORT`.
+    pub endpoint: String,
+    /// The data directory (absent until the daemon creates it).
+    pub data_dir: std::path::PathBuf,
+}
+
+impl Scratch {
+    /// A free port and the (emptied) directory for benchmark `name`.
+    pub fn new(name: &str) -> anyhow::Result<Self> {
+        let port = free_port()?;
+        let data_dir = std::env::temp_dir().join(format!(
+            "foresight-bench-{name}-{}-{port}",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&data_dir);
+        Ok(Self {
+            port,
+            endpoint: format!("tcp/127.0.0.1:{port}"),
+            data_dir,
+        })
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.data_dir);
+    }
+}
+
 /// The `q` quantile of sorted `v` (0 when empty).
 pub(crate) fn pct(v: &[u64], q: f64) -> u64 {
     v.get(((v.len() as f64 - 1.0) * q).round() as usize)
