@@ -36,7 +36,14 @@
 //! and in the thesis' Fetch Pick&Place too only APEX learns. APEX's policy lags its
 //! teacher at this size: 2 teacher episodes per iteration (the thesis uses 25 on Fetch)
 //! give a few hundred labels, and the policy's mean must close the gripper within the
-//! 3.5 cm grasp window; a 1000-step fit per call did not close the gap.
+//! 3.5 cm grasp window; a 1000-step fit per call did not close the gap. The warm start
+//! replaces iCEM's initial mean with the policy's sequence at every step. Initialising
+//! the mean from the policy only at an episode's first step (the shifted mean afterwards)
+//! measured worse (seeds 0–5, last-half success of the teacher 0.28 against 0.50), its
+//! teacher failing for good once a trained but failing policy seeds the mean. Without
+//! the mean initialisation (policy sample, shift and KL kept) the teacher does not
+//! collapse (0.56) but the policy alone does worse (0.17 against 0.33; 0.22 with Table
+//! C.5's 3 × 128 network and 1000 fit steps), and Table C.4 sets the warm start.
 
 use std::collections::BTreeMap;
 use std::path::Path;
