@@ -524,6 +524,7 @@ impl Learner {
         self.env_steps += steps as u64;
         self.trials += 1;
         self.competence.record(trial.final_task, success);
+        self.mark_solved();
         let tr = Trajectory {
             obs: &trial.obs[..running.len() * n],
             last: &last_obs,
@@ -590,6 +591,15 @@ impl Learner {
             surprised: trial_surprised,
             last_obs,
         }
+    }
+
+    /// Tells the planner which tasks may be predecessors: those solved as a final task within
+    /// their last `Z` attempts.
+    fn mark_solved(&mut self) {
+        let solved: Vec<bool> = (0..self.dims.len())
+            .map(|t| self.competence.success_rate(t) > 0.0)
+            .collect();
+        self.planner.set_solved(&solved);
     }
 
     /// Trains every component between trials (Alg. 1 lines 15–18): each skill with data,
@@ -723,6 +733,7 @@ impl Learner {
         self.detector.load_state(&s.detector)?;
         self.competence
             .load_state(&s.competence.0, &s.competence.1)?;
+        self.mark_solved();
         self.scheduler
             .load_state(&s.scheduler.0, &s.scheduler.1, s.scheduler.2)?;
         self.planner

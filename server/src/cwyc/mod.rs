@@ -21,7 +21,9 @@
 //! normalised over tasks, which kept a mastered task's jitter on top). The scheduler adds
 //! `q₀` = 0.01 to Q when drawing; past surprises fade by 0.99 per trial
 //! (scheduler and planner). B has an explicit start column, empty windows count 0, `q₀` =
-//! 1e-4; the chain is backtracked greedily on B (ties to the start), and a sub-task whose
+//! 1e-4; the chain is backtracked greedily on B (ties to the start; the ε-draw is uniform
+//! among the candidates: the start and the tasks solved as a final task within their last
+//! `Z` attempts, `solved_predecessors_only`), and a sub-task whose
 //! sub-goal already holds when it becomes active leaves the chain (`skip_reached`: else a
 //! hovering drone or an unmoved anvil counts as solved and B learns it as a prerequisite).
 //! Surprise moments are exact for 10⁴ derivatives, then exponential; none before 100.

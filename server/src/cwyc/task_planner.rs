@@ -9,8 +9,13 @@
 //! `Q` are 0). `B_{k,ℓ} = Q_{k,ℓ} / Σ_m Q_{k,m}` (eq. 3.12).
 //!
 //! The chain for a final task `T*` is backtracked: from `k = T*` take the predecessor with
-//! the largest `B_{k,ℓ}` among `S` and the tasks not yet in the chain (ties go to `S`, then
-//! the lower task), or with probability `sampling_eps` one drawn ∝ `B_{k,ℓ}`; stop at `S`.
+//! the largest `B_{k,ℓ}` among the candidates (ties go to `S`, then the lower task), or with
+//! probability `sampling_eps` a candidate drawn uniformly (ε-greedy; `sampling_proportional`
+//! draws ∝ `B_{k,ℓ}` instead); stop at `S`. The candidates are `S` and the tasks not yet in
+//! the chain that have been solved as a final task lately ([`TaskPlanner::set_solved`], with
+//! `solved_predecessors_only`): a task the agent cannot solve yet cannot prepare another one,
+//! and an uncontrollable task (the drone) that a sub-goal happened to catch once would
+//! otherwise hold a row whose start column only has the failures of an untrained skill.
 //! The chain is returned in execution order and ends with `T*`.
 
 use std::collections::VecDeque;
@@ -28,8 +33,12 @@ pub struct PlannerConfig {
     pub window: usize,
     /// h: weight per trial of a past surprise.
     pub surprise_history_weighting: f32,
-    /// Probability of a predecessor drawn ∝ B instead of the best one.
+    /// Probability of a predecessor drawn at random instead of the best one.
     pub sampling_eps: f32,
+    /// Draw the random predecessor ∝ B (else uniformly among the candidates).
+    pub sampling_proportional: bool,
+    /// Only tasks marked solved ([`TaskPlanner::set_solved`]) may be predecessors.
+    pub solved_predecessors_only: bool,
     /// q₀ added to every Q.
     pub q_floor: f32,
     /// Longest chain (tasks, including the final one); 0 means the number of tasks.
@@ -43,6 +52,8 @@ impl Default for PlannerConfig {
             window: 100,
             surprise_history_weighting: 0.99,
             sampling_eps: 0.05,
+            sampling_proportional: false,
+            solved_predecessors_only: true,
             q_floor: 1e-4,
             max_chain: 0,
         }
@@ -61,6 +72,8 @@ pub struct TaskPlanner {
     values: Vec<VecDeque<f32>>,
     last_surprise: Vec<Option<u64>>,
     trial: u64,
+    /// Per task: may precede another (see [`TaskPlanner::set_solved`]).
+    solved: Vec<bool>,
 }
 
 impl TaskPlanner {
@@ -106,7 +119,23 @@ impl TaskPlanner {
                 .collect(),
             last_surprise: vec![None; cells],
             trial: 0,
+            solved: vec![!cfg.solved_predecessors_only; tasks],
         }
+    }
+
+    /// Marks which tasks are solved (the learner: success rate as a final task > 0); with
+    /// `solved_predecessors_only` only these may be predecessors in a chain.
+    pub fn set_solved(&mut self, solved: &[bool]) {
+        if self.cfg.solved_predecessors_only {
+            for (s, &v) in self.solved.iter_mut().zip(solved) {
+                *s = v;
+            }
+        }
+    }
+
+    /// Whether `task` may be a predecessor now.
+    pub fn may_precede(&self, task: usize) -> bool {
+        self.solved.get(task).copied().unwrap_or(false)
     }
 
     fn col(pred: usize) -> usize {
@@ -200,10 +229,21 @@ impl TaskPlanner {
         let mut cur = final_task;
         while chain.len() < max {
             let cands: Vec<usize> = std::iter::once(START)
-                .chain((0..self.k).filter(|t| !chain.contains(t)))
+                .chain((0..self.k).filter(|&t| !chain.contains(&t) && self.solved[t]))
                 .collect();
             let w: Vec<f32> = cands.iter().map(|&c| self.b(cur, c)).collect();
-            let pick = if rng.random_range(0.0..1.0) < self.cfg.sampling_eps {
+            let pick = if rng.random_range(0.0..1.0) >= self.cfg.sampling_eps {
+                // First maximum: S before tasks, lower tasks first.
+                let mut best = 0;
+                for i in 1..w.len() {
+                    if w[i] > w[best] {
+                        best = i;
+                    }
+                }
+                best
+            } else if !self.cfg.sampling_proportional {
+                rng.random_range(0..cands.len())
+            } else {
                 let total: f32 = w.iter().sum();
                 let mut u = rng.random_range(0.0..1.0) * total;
                 let mut idx = cands.len() - 1;
@@ -215,15 +255,6 @@ impl TaskPlanner {
                     u -= x;
                 }
                 idx
-            } else {
-                // First maximum: S before tasks, lower tasks first.
-                let mut best = 0;
-                for i in 1..w.len() {
-                    if w[i] > w[best] {
-                        best = i;
-                    }
-                }
-                best
             };
             if cands[pick] == START {
                 break;
@@ -251,6 +282,7 @@ mod tests {
     fn greedy() -> PlannerConfig {
         PlannerConfig {
             sampling_eps: 0.0,
+            solved_predecessors_only: false,
             ..PlannerConfig::default()
         }
     }
@@ -323,6 +355,7 @@ mod tests {
             4,
             &PlannerConfig {
                 sampling_eps: 1.0,
+                solved_predecessors_only: false,
                 ..PlannerConfig::default()
             },
         );
@@ -337,5 +370,82 @@ mod tests {
             seen.insert(c);
         }
         assert!(seen.len() > 2, "{seen:?}");
+    }
+
+    /// Only solved tasks precede: with `B_{1,0}` high but task 0 unsolved the chain for 1 is
+    /// 1 alone, greedy or not; once 0 is solved it is 0 → 1. Unsolved tasks never appear.
+    #[test]
+    fn only_solved_tasks_precede() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let mut p = TaskPlanner::new(3, &PlannerConfig::default());
+        p.record(START, 1, 100, 100);
+        p.record(0, 1, 20, 100);
+        p.record(2, 0, 10, 100);
+        p.end_trial(&[]);
+        assert!(p.b(1, 0) > 0.99);
+        assert!(!p.may_precede(0));
+        for _ in 0..200 {
+            assert_eq!(p.chain(1, &mut rng), vec![1]);
+        }
+        p.set_solved(&[true, false, false]);
+        assert!(p.may_precede(0) && !p.may_precede(2));
+        let mut with_0 = 0;
+        for _ in 0..1000 {
+            let c = p.chain(1, &mut rng);
+            assert!(c == vec![0, 1] || c == vec![1], "{c:?}");
+            // Greedy picks 0 (then S for 0, since 2 is unsolved); ε = 0.05 draws S or 0
+            // uniformly, so [1] comes about 2.5 % of the time.
+            with_0 += (c == vec![0, 1]) as usize;
+        }
+        assert!((950..=995).contains(&with_0), "{with_0}");
+        // Without the rule every task may precede from the start.
+        let free = TaskPlanner::new(
+            3,
+            &PlannerConfig {
+                solved_predecessors_only: false,
+                ..PlannerConfig::default()
+            },
+        );
+        assert!((0..3).all(|t| free.may_precede(t)));
+    }
+
+    /// ε-greedy draws uniformly among the candidates: with `B_{2,0}` ≈ 1 and ε = 1, S, 0 and
+    /// 1 each come first about a third of the time; drawn ∝ B (`sampling_proportional`), S
+    /// and 1 almost never.
+    #[test]
+    fn epsilon_draws_uniformly_among_candidates() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for proportional in [false, true] {
+            let mut p = TaskPlanner::new(
+                3,
+                &PlannerConfig {
+                    sampling_eps: 1.0,
+                    sampling_proportional: proportional,
+                    ..PlannerConfig::default()
+                },
+            );
+            p.set_solved(&[true, true, true]);
+            p.record(START, 2, 100, 100);
+            p.record(0, 2, 10, 100);
+            p.end_trial(&[]);
+            // Q = (1e-4, 0.9 + 1e-4, 1e-4): B_{2,0} = 0.9001 / 0.9003.
+            assert!((p.b(2, 0) - 0.9001 / 0.9003).abs() < 1e-6);
+            let mut first = [0usize; 3]; // S, 0, 1 as the predecessor of 2
+            let n = 3000;
+            for _ in 0..n {
+                let c = p.chain(2, &mut rng);
+                assert_eq!(*c.last().unwrap(), 2);
+                match c.len().checked_sub(2).map(|i| c[i]) {
+                    None => first[0] += 1,
+                    Some(pred) => first[pred + 1] += 1,
+                }
+            }
+            let f: Vec<f32> = first.iter().map(|&c| c as f32 / n as f32).collect();
+            if proportional {
+                assert!(f[1] > 0.99, "{f:?}");
+            } else {
+                assert!(f.iter().all(|x| (x - 1.0 / 3.0).abs() < 0.04), "{f:?}");
+            }
+        }
     }
 }
