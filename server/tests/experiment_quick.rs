@@ -157,12 +157,13 @@ fn apex_orderings_hold_and_resume(root: &std::path::Path) {
     assert_eq!(again.headline, s.headline);
 }
 
-/// `experiment cwyc` at quick size (one seed per method): CWYC with the oracle's task
-/// structure ends above flat SAC (learned CWYC does not yet at this size, see the module
-/// docs), the scheduler moves probability to locomotion while it progresses and away from
-/// the drone (never any progress), the ceiling of the preset is measured (no goal is reached by
-/// chance), and a rerun reuses every cell.
-fn cwyc_oracle_beats_flat_sac_and_resumes(root: &std::path::Path) {
+/// `experiment cwyc` at quick size (one seed per method): CWYC and CWYC with the oracle's
+/// task structure end above flat SAC at the same steps; CWYC's scheduler moves its
+/// probability to locomotion while locomotion's success rises, gives most of it back once
+/// locomotion stops progressing, and keeps the drone (never any progress) below the uniform
+/// share; the ceiling of the preset is measured (no goal is reached by chance), and a rerun
+/// reuses every cell.
+fn cwyc_beats_flat_sac_and_resumes(root: &std::path::Path) {
     let dir = root.join("cwyc");
     let opts = quick(&dir);
     let t = std::time::Instant::now();
@@ -170,28 +171,27 @@ fn cwyc_oracle_beats_flat_sac_and_resumes(root: &std::path::Path) {
     println!("{}({:.0} s)", s.table, t.elapsed().as_secs_f64());
     let h = &s.headline;
     let comp = |m: &str| h[m]["final_competence"].as_f64().unwrap();
-    assert!(
-        comp("cwyc_oracle") > comp("flat_sac"),
-        "CWYC-oracle {} vs flat SAC {}",
-        comp("cwyc_oracle"),
-        comp("flat_sac")
-    );
+    for m in ["cwyc", "cwyc_oracle"] {
+        assert!(
+            comp(m) > comp("flat_sac") + 0.05,
+            "{m} {} vs flat SAC {}",
+            comp(m),
+            comp("flat_sac")
+        );
+    }
     let chance = h["chance"].as_array().unwrap();
     assert!(chance.iter().all(|c| c.as_f64() == Some(0.0)), "{chance:?}");
     let ceiling = h["ceiling"].as_f64().unwrap();
     assert!((0.6..=0.8).contains(&ceiling), "ceiling {ceiling}");
-    // The scheduler (of the oracle run, whose skills progress within the quick size): it
-    // puts most of its probability on locomotion while locomotion's success rises, and the
-    // drone, which never progresses, ends below the uniform share.
     let cell = cwyc::Cwyc
         .cells(&opts)
         .into_iter()
-        .find(|c| c.method == "cwyc_oracle")
+        .find(|c| c.method == "cwyc")
         .unwrap();
     let out: cwyc::Outcome = {
         let file = dir
             .join("cells")
-            .join(format!("cwyc_oracle__{}steps__seed0.json", cell.steps));
+            .join(format!("cwyc__{}steps__seed0.json", cell.steps));
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
         serde_json::from_value(v["outcome"].clone()).unwrap()
@@ -203,12 +203,18 @@ fn cwyc_oracle_beats_flat_sac_and_resumes(root: &std::path::Path) {
         .position(|p| p.probabilities[0] > 2.0 / k as f32)
         .unwrap_or_else(|| panic!("locomotion never preferred: {:?}", out.points));
     assert!(
-        out.points[peak..]
-            .iter()
-            .any(|p| p.success[0] > out.points[0].success[0]),
+        out.points[peak].success[0] > out.points[peak - 1].success[0],
         "locomotion preferred without progress"
     );
     let last = out.points.last().unwrap();
+    assert!(
+        last.success[0] > 0.5
+            && last.probabilities[0] < out.points[peak].probabilities[0] - 0.2,
+        "locomotion learned ({}) and no longer progressing, yet its probability stays at {} (peak {})",
+        last.success[0],
+        last.probabilities[0],
+        out.points[peak].probabilities[0]
+    );
     assert!(
         last.probabilities[4] < 1.0 / k as f32,
         "{:?}",
@@ -234,7 +240,7 @@ fn every_experiment_holds_its_headline_and_all_resumes() {
     icem_beats_every_cem_variant_and_resumes(root.path());
     razer_runs_both_parts_and_resumes(root.path());
     apex_orderings_hold_and_resume(root.path());
-    cwyc_oracle_beats_flat_sac_and_resumes(root.path());
+    cwyc_beats_flat_sac_and_resumes(root.path());
     let all = experiment::run_all(&quick(root.path()), &Quiet).unwrap();
     assert!(
         all.iter().all(|s| s.cells_run == 0),
