@@ -27,8 +27,6 @@ pub fn free_port() -> anyhow::Result<u16> {
 /// directory is removed when this is dropped, so a benchmark leaves nothing behind even
 /// when it fails.
 pub struct Scratch {
-    /// The port of [`Scratch::endpoint`].
-    pub port: u16,
     /// `tcp/127.0.0.1:PORT`.
     pub endpoint: String,
     /// The data directory (absent until the daemon creates it).
@@ -45,7 +43,6 @@ impl Scratch {
         ));
         let _ = std::fs::remove_dir_all(&data_dir);
         Ok(Self {
-            port,
             endpoint: format!("tcp/127.0.0.1:{port}"),
             data_dir,
         })
