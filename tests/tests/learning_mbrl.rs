@@ -235,12 +235,13 @@ training = { every_transitions = 30, epochs = 300, patience = 300 }
 /// Within 30 driven episodes its mean return must beat −400 (random actions score about
 /// −1200; the planner teacher reaches −300 within about ten episodes).
 ///
-/// Not yet reliable, so ignored (run it with `--run-ignored all`): on the loaded 2-core
-/// host one run reached a mean of −278 at episode 30 (−427 at 27, −439 at 24), another
-/// only −823 at 30 (−543 at 27), its planner having learned later (episodes of −240 only
-/// from episode 17 instead of 10). About 9 minutes of wall-clock per run.
+/// The policy trains on the newest 2000 labels (`max_labels`, ten episodes): with a learned
+/// model the first episodes' labels come from a planner on a poor model. Measured on a
+/// 2-core AMD EPYC host: with the window the policy alone scored −162, −165, −163 after 18
+/// episodes and −212 after 21 (quiet host), −363 after 12 and −369 after 15 with two busy
+/// processes competing; with every label kept, −313 after 18 and −381 after 21. About a
+/// minute of wall-clock on a quiet host.
 #[test]
-#[ignore = "the policy reaches -400 within 30 episodes in one of two measured runs"]
 fn apex_policy_alone_swings_the_pendulum_up_within_30_episodes() {
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
@@ -253,7 +254,7 @@ seed = 7
 model = { ensemble = { members = 5, hidden_layers = 3, hidden_width = 64, particles = 5 } }
 planner = { kind = "icem", budget = 100, horizon = 25 }
 training = { every_transitions = 200, epochs = 50, patience = 5 }
-policy = { variant = "apex", hidden_layers = 2, hidden_width = 64, iterations = 500, batch_size = 256, learning_rate = 1e-3, train_every_labels = 200, planner_episodes = 2 }
+policy = { variant = "apex", hidden_layers = 2, hidden_width = 64, iterations = 500, batch_size = 256, learning_rate = 1e-3, train_every_labels = 200, planner_episodes = 2, max_labels = 2000 }
 "#;
     let mut daemon = Daemon::start(config, &tmp.path().join("data"), free_port());
     let started = Instant::now();
