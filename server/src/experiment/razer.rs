@@ -26,25 +26,34 @@
 //! **Warm-up.** Before its first episode each ensemble is fit on random-action rollouts
 //! (20 steps) from states drawn uniformly over the map's bounding box, on land or over the
 //! lava, standing in for the thesis' exploration phase (5.5.1), whose model its planning
-//! comparison (5.5.2) uses; the episodes then add the agent's own data.
+//! comparison (5.5.2) uses; the episodes then add the agent's own data. Every fit runs a
+//! fixed number of epochs on all the data (Table D.1: 25, no early stopping), the warm-up
+//! fit `warmup_epochs` (300). Measured on 400 warm-up rollouts (7364 transitions, quick
+//! ensemble), holding still for 20 steps from rest on a grid over the map: with early
+//! stopping (patience 5, stopped after 48 epochs) the model predicted the fall at none of
+//! the 204 lava points (also at 3 × 200); after 300 fixed epochs at 202 of them (and a
+//! false fall at 121 of 516 land points, mostly along the edges).
 //!
 //! **Full size** is the Table D.1 ensemble (5 × 6 × 400 SiLU, lr 2e-3, batch 512, 25 epochs
 //! per fit), 20 particles, iCEM at budget 100 and horizon 30, 400 warm-up rollouts, 20
 //! episodes of 80 steps, 5 seeds. Its network costs ≈ 80× the quick preset's per row and a
 //! step evaluates 5× the rows, so a cell is ≈ 10 CPU-hours on this kernel: the full run is
 //! hundreds of CPU-hours (it resumes per cell). **Quick** (`--quick`) is a stated smaller
-//! preset: 5 × 3 × 64, 5 particles, budget 50, 40 warm-up rollouts, 4 episodes, 1 seed
+//! preset: 5 × 3 × 64, 5 particles, budget 50, 400 warm-up rollouts, 4 episodes, 1 seed
 //! (`--seeds` for more).
 //!
-//! **Measured (AMD EPYC Zen 2, 2 shared cores; 2 seeds, 10–12 episodes, quick ensemble,
-//! H = 30):** neither method learns to cross. Without warm-up PETS died in 21 of 24
-//! episodes and RAZER (w_𝔄 = 0.5) in 19 of 24 (0.15: 20 of 24), none reached the goal; with
-//! 100 warm-up rollouts both died in every episode after the first, mostly in the lava
-//! beside the middle bridge. The ensemble does not learn the lava's edges (a discontinuous
-//! function of x, y) from this little data, so neither the expected cost nor 𝔄 sees the
-//! fall; the thesis' ordering (PETS 58 %, RAZER up to 96 %) is not reproduced at this size.
-//! The ground-truth counterpart, where the model knows the map, is reproduced by the
-//! `planning_razer` tests.
+//! **Measured (AMD EPYC Zen 2, 2 shared cores, quick ensemble, H = 30):** neither method
+//! learns to cross. With early-stopped fits (2 seeds, 10–12 episodes) PETS died in 21 of
+//! 24 episodes without warm-up and RAZER (w_𝔄 = 0.5) in 19 of 24; with 100 warm-up
+//! rollouts both died in every episode after the first, mostly in the lava beside the
+//! middle bridge: the model had not learned the fall. With the fixed-epoch fits above
+//! (3 seeds, 6 episodes) PETS died in 18 of 18 episodes, all on the middle bridge, and
+//! RAZER in 17 of 18, taking the upper bridge in 4 (seed 0) and falling off it; with 1000
+//! warm-up rollouts and 100 epochs per refit (2 seeds, 8 episodes) both stopped dying
+//! after their first deaths (PETS 4 deaths, RAZER 5) and stayed on the start platform: the
+//! model's false falls along the edges close every route. The thesis' ordering (PETS
+//! 58 %, RAZER up to 96 %) is not reproduced at this size. The ground-truth counterpart,
+//! where the model knows the map, is reproduced by the `planning_razer` tests.
 //!
 //! **Noisy pick-and-place, safety (the Pareto view).** The thesis runs this domain on the
 //! ground-truth simulator standing in for a learned model, and so does this part: the loose
@@ -95,8 +104,10 @@ pub struct BridgeCell {
     pub seed: u64,
     /// The ensemble (its `aleatoric_at` is the method's).
     pub ensemble: EnsembleSpec,
-    /// Epochs per fit.
+    /// Epochs per fit after an episode (fixed: no early stopping, as Table D.1).
     pub epochs: u32,
+    /// Epochs of the fit on the warm-up data, before the first episode.
+    pub warmup_epochs: u32,
     /// iCEM budget.
     pub budget: u32,
     /// Planning horizon.
@@ -199,7 +210,7 @@ pub struct Razer;
 
 /// The ThreeBridges cells of `method` for `seeds` seeds at full or quick size.
 pub fn bridge_cells(method: &str, seeds: u32, quick: bool) -> Vec<Cell> {
-    let (ensemble, epochs, budget, horizon, episodes, warmup) = if quick {
+    let (ensemble, epochs, budget, horizon, episodes, warmup, warmup_epochs) = if quick {
         let e = EnsembleSpec {
             members: 5,
             hidden_layers: 3,
@@ -207,9 +218,9 @@ pub fn bridge_cells(method: &str, seeds: u32, quick: bool) -> Vec<Cell> {
             particles: 5,
             ..EnsembleSpec::default()
         };
-        (e, 25, 50, 30, 4, 40)
+        (e, 25, 50, 30, 4, 400, 300)
     } else {
-        (EnsembleSpec::table_d1(), 25, 100, 30, 20, 400)
+        (EnsembleSpec::table_d1(), 25, 100, 30, 20, 400, 300)
     };
     let (w_a, w_e, at) = match method {
         "pets" => (0.0, 0.0, AleatoricAt::MeanPath),
@@ -228,6 +239,7 @@ pub fn bridge_cells(method: &str, seeds: u32, quick: bool) -> Vec<Cell> {
                     ..ensemble.clone()
                 },
                 epochs,
+                warmup_epochs,
                 budget,
                 horizon,
                 aleatoric_weight: w_a,
@@ -469,9 +481,13 @@ fn run_bridges(c: &BridgeCell) -> anyhow::Result<Outcome> {
     let mut real = foresight_envs::make(&c.env)?;
     let (mut obs, mut act, mut next) = (Vec::new(), Vec::new(), Vec::new());
     warmup(c, real.as_mut(), &mut obs, &mut act, &mut next);
-    let fit = |ens: &mut Ensemble, obs: &[f32], act: &[f32], next: &[f32], i: u64| {
+    let fit = |ens: &mut Ensemble, obs: &[f32], act: &[f32], next: &[f32], i: u64, epochs: u32| {
         let mut cfg = TrainConfig::from_spec(&c.ensemble);
-        cfg.max_epochs = c.epochs as usize;
+        cfg.max_epochs = epochs as usize;
+        // Fixed epochs on all the data: the lava's edges are a rare, discontinuous part of
+        // the dynamics that validation NLL does not see improving, so early stopping ends
+        // the fit before the model predicts the fall.
+        cfg.validation_fraction = 0.0;
         cfg.seed = c.seed * 1000 + i;
         ens.fit(
             &Transitions {
@@ -484,7 +500,7 @@ fn run_bridges(c: &BridgeCell) -> anyhow::Result<Outcome> {
         )
     };
     if !obs.is_empty() {
-        fit(&mut ens, &obs, &act, &next, 999)?;
+        fit(&mut ens, &obs, &act, &next, 999, c.warmup_epochs)?;
     }
     let mut episodes = Vec::new();
     for i in 0..c.episodes {
@@ -511,7 +527,7 @@ fn run_bridges(c: &BridgeCell) -> anyhow::Result<Outcome> {
             next.extend_from_slice(&ep.trajectory[k + 1]);
         }
         if i + 1 < c.episodes {
-            fit(&mut ens, &obs, &act, &next, i as u64)?;
+            fit(&mut ens, &obs, &act, &next, i as u64, c.epochs)?;
             ens.set_version(i as u64 + 1);
         }
     }
