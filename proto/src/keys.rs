@@ -9,6 +9,7 @@
 //! | `<p>/agents/<agent>/config` | queryable: [`ConfigPatch`](crate::ConfigPatch) or empty → [`AgentSpec`](crate::AgentSpec) |
 //! | `<p>/agents/<agent>/events` | publisher: [`Event`](crate::Event) |
 //! | `<p>/admin/agents` | queryable: [`AgentSpec`](crate::AgentSpec) → created spec; empty → [`AgentList`](crate::AgentList) |
+//! | `<p>/admin/daemons/<instance>/agents` | queryable: [`AgentSpec`](crate::AgentSpec) → created spec, on the daemon started with that `instance` |
 //! | `<p>/admin/delete` | queryable: [`DeleteAgent`](crate::DeleteAgent) → [`AgentList`](crate::AgentList) of the agents left |
 //!
 //! The daemon answers every query under `<p>/**`: a key that names no agent leaf or admin
@@ -103,8 +104,8 @@ impl Keys {
     pub fn events(&self, agent: &str) -> String {
         self.agent_key(agent, "events")
     }
-    /// `<p>/agents/*/<leaf>`: one leaf of every agent (the daemon declares these so that
-    /// queries to unknown agents get an `unknown_agent` error rather than silence).
+    /// `<p>/agents/*/<leaf>`: one leaf of every agent (the daemon subscribes to
+    /// `transitions` on it).
     pub fn any_agent(&self, leaf: &str) -> String {
         self.agent_key("*", leaf)
     }

@@ -703,7 +703,7 @@ pub struct AgentSpec {
 ///
 /// | field | type | default | meaning |
 /// | --- | --- | --- | --- |
-/// | `config` | `String` | `""` | the algorithm's hyper-parameters as JSON (the server's `CwycConfig`: `sac`, `surprise`, `progress`, `scheduler`, `planner`, `goals`, `delta`, `surprise_enabled`); fields left out take Table B.1's values, unknown ones are refused |
+/// | `config` | `String` | `""` | the algorithm's hyper-parameters as JSON (the server's `CwycConfig`: `sac`, `surprise`, `progress`, `scheduler`, `planner`, `goals`, `her`, `planning`, `delta`, `surprise_enabled`, `skip_reached`); fields left out take Table B.1's values, unknown ones are refused |
 /// | `trial_steps` | `u32` | 0 | steps per trial (0 = the environment's episode limit) |
 /// | `mastery` | `f32` | 0.8 | success rate at which a task counts as mastered (a `task_mastered` event) |
 /// | `checkpoint_every_trials` | `u32` | 10 | trials between checkpoints of the learned state |
@@ -1175,7 +1175,7 @@ impl Default for CostSpec {
 /// | `patience` | `u32` | 5 | early-stopping patience in epochs |
 /// | `validation_fraction` | `f32` | 0.1 | held-out share of the data |
 /// | `threads` | `u32` | 1 | threads of the training worker |
-/// | `max_transitions` | `u64` | 1 000 000 | retention: older episodes are dropped beyond this |
+/// | `max_transitions` | `u64` | 1 000 000 | retention: beyond this the transitions that arrived first are dropped |
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainingSpec {
