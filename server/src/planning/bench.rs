@@ -378,13 +378,4 @@ mod tests {
         );
         assert!(pets.table().contains("PETS (no mean path)"));
     }
-
-    /// The full benchmark: `cargo test --release -p foresight-server planning::bench --
-    /// --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn halfcheetah_sizes() {
-        let r = run(&Options::default()).unwrap();
-        println!("{}", r.table());
-    }
 }
