@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::baseline::Planning;
-use super::goal_proposal::targets;
+use super::goal_proposal::{acting_steps, targets};
 use super::her::{relabel, Trajectory};
 use super::net::MlpWeights;
 use super::sac::{reached, ActScratch, SacActor};
@@ -376,6 +376,15 @@ impl ActSnapshot {
     }
 }
 
+/// Per step and task (`T × K`): whether the task's entity moved from `obs[t]` to `next[t]`
+/// (`n` coordinates per observation).
+fn entity_moves(dims: &[Vec<usize>], n: usize, obs: &[f32], next: &[f32]) -> Vec<bool> {
+    obs.chunks(n)
+        .zip(next.chunks(n))
+        .flat_map(|(o, x)| dims.iter().map(|d| d.iter().any(|&i| o[i] != x[i])))
+        .collect()
+}
+
 /// Everything CWYC learns (see the [module docs](self)).
 pub struct Learner {
     cfg: CwycConfig,
@@ -556,21 +565,29 @@ impl Learner {
         }
         self.planner.end_trial(&pairs);
 
-        // Goal-network data for every pair whose first task ran (eq. 3.16–3.17).
+        // Goal-network data for every pair whose first task acted (eq. 3.16–3.17).
         let obs_hist = &trial.obs[..running.len() * n];
-        let mut ran: Vec<usize> = running.clone();
-        ran.sort_unstable();
-        ran.dedup();
+        let moved = entity_moves(&self.dims, n, obs_hist, &trial.next[..running.len() * n]);
         let mut r = Vec::new();
+        let mut acts = Vec::with_capacity(running.len());
         let mut surprise_k = Vec::with_capacity(running.len());
-        for &l in &ran {
+        for l in 0..k {
+            if !acting_steps(
+                l,
+                k,
+                &running,
+                &moved,
+                self.cfg.goals.credit_moved,
+                &mut acts,
+            ) {
+                continue;
+            }
             for tk in (0..k).filter(|&tk| tk != l) {
                 surprise_k.clear();
                 surprise_k.extend(
-                    running
-                        .iter()
+                    acts.iter()
                         .enumerate()
-                        .map(|(t, &run)| run == l && surprise_hist[t * k + tk]),
+                        .map(|(t, &a)| a && surprise_hist[t * k + tk]),
                 );
                 let switch = switches
                     .iter()
@@ -1066,16 +1083,30 @@ mod tests {
             }
         }
         l.planner.end_trial(&pairs);
-        let mut ran = running.clone();
-        ran.sort_unstable();
-        ran.dedup();
+        let steps_n = running.len();
+        let acts_for: Vec<Vec<bool>> = (0..k)
+            .map(|from| {
+                (0..steps_n)
+                    .map(|t| {
+                        let next = if t + 1 < steps_n {
+                            &obs_hist[(t + 1) * n..(t + 2) * n]
+                        } else {
+                            &o[..]
+                        };
+                        let moved = l.dims[from].iter().any(|&d| obs_hist[t * n + d] != next[d]);
+                        running[t] == from || l.cfg.goals.credit_moved && moved
+                    })
+                    .collect()
+            })
+            .collect();
         let mut r = Vec::new();
-        for &from in &ran {
+        for (from, acts) in acts_for.iter().enumerate() {
+            if !acts.contains(&true) {
+                continue;
+            }
             for tk in (0..k).filter(|&tk| tk != from) {
-                let surprise_k: Vec<bool> = running
-                    .iter()
-                    .enumerate()
-                    .map(|(t, &run)| run == from && surprise_hist[t * k + tk])
+                let surprise_k: Vec<bool> = (0..steps_n)
+                    .map(|t| acts[t] && surprise_hist[t * k + tk])
                     .collect();
                 let switch = switches
                     .iter()

@@ -38,6 +38,10 @@ pub struct GoalNetConfig {
     pub negative_capacity: usize,
     /// Ridge weight towards the current observation in the sub-goal problem.
     pub ridge: f32,
+    /// Whether a step counts for `G_{ℓ→k}` also when `ℓ`'s entity moved in it under
+    /// another skill (every Warehouse skill drives the robot), not only when `ℓ`'s skill ran
+    /// (the thesis' reading); see [`acting_steps`].
+    pub credit_moved: bool,
 }
 
 impl Default for GoalNetConfig {
@@ -51,6 +55,7 @@ impl Default for GoalNetConfig {
             positive_capacity: 1_000,
             negative_capacity: 100_000,
             ridge: 1e-3,
+            credit_moved: true,
         }
     }
 }
@@ -74,6 +79,29 @@ pub fn targets(
     out.iter()
         .position(|&r| r > 0.0)
         .map_or(out.len(), |p| p + 1)
+}
+
+/// The steps of a trial that act for task `l` (into `out`, one per step): those its skill
+/// ran (`running[t] == l`) and, with `credit_moved`, those in which its entity moved
+/// (`moved[t·K + l]`, `K` tasks). A surprise in task space `k` at such a step counts for
+/// `G_{l→k}` (eq. 3.16), and `G_{l→k}` takes the trial's data when any step acts for `l`
+/// (the return value).
+pub fn acting_steps(
+    l: usize,
+    k: usize,
+    running: &[usize],
+    moved: &[bool],
+    credit_moved: bool,
+    out: &mut Vec<bool>,
+) -> bool {
+    out.clear();
+    out.extend(
+        running
+            .iter()
+            .enumerate()
+            .map(|(t, &run)| run == l || credit_moved && moved[t * k + l]),
+    );
+    out.iter().any(|&a| a)
 }
 
 /// A ring of observations.
@@ -421,6 +449,30 @@ mod tests {
         // Nothing positive: all steps are negatives.
         assert_eq!(targets(None, true, &[false; 4], &mut r), 4);
         assert_eq!(r, vec![0.0; 4]);
+    }
+
+    /// Steps act for a task when its skill ran, or (with `credit_moved`) when its entity
+    /// moved under another skill: 4 steps, 3 tasks, skill 1 runs steps 0–1, skill 2 steps
+    /// 2–3; task 0's entity moves in steps 1 and 2, task 2's in step 3.
+    #[test]
+    fn steps_act_for_the_running_skill_and_the_moved_entities() {
+        let running = [1, 1, 2, 2];
+        #[rustfmt::skip]
+        let moved = [
+            false, true, false,
+            true, true, false,
+            true, false, true,
+            false, false, true,
+        ];
+        let mut out = Vec::new();
+        assert!(!acting_steps(0, 3, &running, &moved, false, &mut out));
+        assert_eq!(out, vec![false; 4]);
+        assert!(acting_steps(0, 3, &running, &moved, true, &mut out));
+        assert_eq!(out, vec![false, true, true, false]);
+        assert!(acting_steps(1, 3, &running, &moved, false, &mut out));
+        assert_eq!(out, vec![true, true, false, false]);
+        assert!(acting_steps(2, 3, &running, &moved, true, &mut out));
+        assert_eq!(out, vec![false, false, true, true]);
     }
 
     fn unit_net(n: usize) -> GoalNet {

@@ -26,6 +26,8 @@
 //! `Z` attempts, `solved_predecessors_only`), and a sub-task whose
 //! sub-goal already holds when it becomes active leaves the chain (`skip_reached`: else a
 //! hovering drone or an unmoved anvil counts as solved and B learns it as a prerequisite).
+//! A surprise in task space `k` counts for `G_{ℓ→k}` at steps where `ℓ`'s skill ran or
+//! `ℓ`'s entity moved (`goals.credit_moved`: every Warehouse skill drives the robot).
 //! Surprise moments are exact for 10⁴ derivatives, then exponential; none before 100.
 //! Networks see inputs scaled to [−1, 1] by the bounds; the skills' reward is eq. 3.2 over
 //! the half-range² (Q stays small). Sub-goals: exact least squares with ridge 1e-3 towards the current observation.
