@@ -34,16 +34,22 @@
 //! **Measured (quick, AMD EPYC Zen 2, 2 shared cores):** the preset's ceiling is 70.4 %
 //! (scripted: robot, forklift, anvil 100 %, cone 52 %, drone 0 %; random actions 0 %
 //! everywhere). At 10⁴ steps (50–85 trials) only locomotion is learned, so competence is
-//! the robot's success / 5. Seed 0: CWYC 17 % (locomotion 85 %; its scheduler moves from
-//! 0.82 on locomotion while it progresses to 0.39 once it stops, ≈ 0.2 each on forklift,
-//! anvil and cone, 0.03 on the drone), uniform 18 %, oracle 22 %, no surprise 13 %, flat SAC
-//! 2 %. Since only solved tasks may precede (`PlannerConfig::solved_predecessors_only`) no
-//! robot chain starts with another task (before, a surprise in the robot's space while the
-//! anvil or drone skill ran made that task its greedy predecessor for good). Over seeds 0–5
-//! the orderings do not hold at this size: CWYC 10.2 % (17, 15, 7, 6, 9, 7), uniform 11.0 %,
-//! flat SAC 12.0 % (2, 19, 14, 13, 13, 11): CWYC's locomotion skill ends below flat SAC's
-//! though CWYC practises it more. The test asserts CWYC and the oracle above flat SAC on
-//! seed 0 only.
+//! the robot's success / 5. Seed 0: CWYC 19 % (locomotion 95 %; its scheduler moves from
+//! 0.82 on locomotion while it progresses to 0.43 once it stops, ≈ 0.18 each on forklift,
+//! anvil and cone, 0.03 on the drone), uniform 20 %, oracle 22 % (forklift 40 %), no
+//! surprise 13 %, flat SAC 2 %. The test asserts CWYC and the oracle above flat SAC on
+//! seed 0 only: over seeds the orderings do not hold at this size (before the
+//! `goals.credit_moved` rule, seeds 0–5: CWYC 10.2 %, uniform 11.0 %, flat SAC 12.0 %).
+//! Why: CWYC's advantage needs a second task, and the goal network `G_{robot→forklift}`
+//! gets almost no positives at this scale (3 by 1.6·10⁴ steps when only the running skill
+//! is credited, 17 by 2·10⁴ with `credit_moved`; pickups are rare and a trial keeps one
+//! positive), so its robot sub-goals ignore the forklift; with the oracle's sub-goals (lr
+//! 3e-4) the forklift reaches 85 % at 1.4·10⁴ steps. Separately, SAC at lr 1e-3 loses locomotion
+//! after mastery (flat SAC seed 0, 100 evaluation trials: 42 % at 6·10³ steps, 8 % at 10⁴);
+//! Table B.1's 3e-4 keeps it (48 %), and 20 evaluation trials per task are ±22 points at
+//! p = ½. With lr 3e-4 and 100 evaluation trials (not this preset), seeds 0–2 at 10⁴ steps:
+//! CWYC 16.1 % (20.0, 8.2, 20.0), uniform 13.9 % (20.0, 5.8, 16.0), flat SAC 12.3 % (9.6,
+//! 9.4, 18.0).
 
 use std::path::Path;
 
