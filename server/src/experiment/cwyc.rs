@@ -558,23 +558,3 @@ impl Experiment for Cwyc {
         })
     }
 }
-
-#[cfg(test)]
-mod writer {
-    use super::*;
-
-    /// Writes the quick report into `$OUT` (how `server/experiments/results/quick/cwyc`
-    /// was made without the CLI).
-    #[test]
-    #[ignore]
-    fn write_report() {
-        let out = std::path::PathBuf::from(std::env::var("OUT").unwrap());
-        let opts = Options {
-            seeds: None,
-            out,
-            quick: std::env::var("FULL").is_err(),
-        };
-        let s = super::super::run(&Cwyc, &opts, &super::super::Quiet).unwrap();
-        println!("{}", s.table);
-    }
-}
