@@ -29,6 +29,13 @@
 //! policy of Table C.5. Quick: 3 seeds, 5 iterations of 2 episodes of 40 steps, a 3 × 64
 //! policy fitted for 300 steps of batch 256 per call.
 //!
+//! **Full size** (`server/experiments/results/apex/`, AMD EPYC Zen 2, 5 seeds), last-half
+//! success: APEX's policy 0.80 (four seeds at 1.0, one at 0.0) against its teacher's 0.99,
+//! i.e. 81 % of it; APEX's warm-started teacher 0.99 against plain iCEM's 0.38 at the same
+//! budget; BC 0.20, BC-DAgger 0.05, GPS-fixed 0.00 (policy and teacher). The adaptive λ
+//! keeps the spread (σ after the last CEM iteration 0.28) where the fixed λ collapses it
+//! (0.20).
+//!
 //! **Findings at quick size** (see `report.md`). GPS with a fixed λ never learns here: the
 //! cost is exactly flat until a candidate moves the cube, so with any λ > 0 the KL alone
 //! ranks the candidates and the planner follows the untrained policy, never reaching the
