@@ -42,6 +42,22 @@ pub struct GoalNetConfig {
     /// another skill (every Warehouse skill drives the robot), not only when `ℓ`'s skill ran
     /// (the thesis' reading); see [`acting_steps`].
     pub credit_moved: bool,
+    /// The observation coordinates `G`'s pairs range over (eq. 3.14's `o`).
+    pub inputs: GoalInputs,
+}
+
+/// Which observation coordinates a goal network's pairs range over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GoalInputs {
+    /// Every coordinate (eq. 3.14 as written).
+    Observation,
+    /// The coordinates of some task space only, the ones a sub-goal (eq. 3.18) can move.
+    /// On Warehouse, a network over every coordinate explains its positives (a pick-up's
+    /// surprise) by the possession flags and the velocity, which no sub-goal sets, and
+    /// proposes robot goals no nearer the forklift than chance (quick preset, seed 0,
+    /// 2·10⁴ steps: 3.7 away on average against 0.8 over the task spaces).
+    TaskSpaces,
 }
 
 impl Default for GoalNetConfig {
@@ -56,6 +72,7 @@ impl Default for GoalNetConfig {
             negative_capacity: 100_000,
             ridge: 1e-3,
             credit_moved: true,
+            inputs: GoalInputs::TaskSpaces,
         }
     }
 }
@@ -160,9 +177,24 @@ pub struct GoalNet {
 impl GoalNet {
     /// A network over observations bounded by `low`/`high`, weights drawn from `rng`.
     pub fn new(low: &[f32], high: &[f32], cfg: &GoalNetConfig, rng: &mut impl Rng) -> Self {
+        let all: Vec<usize> = (0..low.len()).collect();
+        Self::with_inputs(low, high, &all, cfg, rng)
+    }
+
+    /// A network whose pairs range over the coordinates `inputs` (increasing) only.
+    pub fn with_inputs(
+        low: &[f32],
+        high: &[f32],
+        inputs: &[usize],
+        cfg: &GoalNetConfig,
+        rng: &mut impl Rng,
+    ) -> Self {
         let n = low.len();
-        let pairs: Vec<(usize, usize)> = (0..n)
-            .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
+        assert!(inputs.windows(2).all(|w| w[0] < w[1]) && inputs.iter().all(|&d| d < n));
+        let pairs: Vec<(usize, usize)> = inputs
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &a)| inputs[i + 1..].iter().map(move |&b| (a, b)))
             .collect();
         let p = pairs.len();
         let mut params: Vec<f32> = (0..3 * p)
@@ -234,9 +266,10 @@ impl GoalNet {
     }
 
     fn pair_index(&self, a: usize, b: usize) -> usize {
-        assert!(a < b && b < self.n);
-        // Pairs (a, ·) start after Σ_{i<a} (n − 1 − i).
-        a * (2 * self.n - a - 1) / 2 + (b - a - 1)
+        self.pairs
+            .iter()
+            .position(|&p| p == (a, b))
+            .unwrap_or_else(|| panic!("({a}, {b}) is not a pair of this network"))
     }
 
     /// γ.
@@ -584,5 +617,33 @@ mod tests {
             err < 1.0,
             "mean distance of the proposal from the forklift: {err}"
         );
+    }
+
+    /// A network over the coordinates {0, 2} of three has the one pair (0, 2): the third
+    /// coordinate changes neither `G` nor the sub-goal, which keeps it where it is.
+    #[test]
+    fn inputs_restrict_the_pairs() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let cfg = GoalNetConfig {
+            inputs: GoalInputs::TaskSpaces,
+            ..GoalNetConfig::default()
+        };
+        let mut g = GoalNet::with_inputs(&[-1.0; 3], &[1.0; 3], &[0, 2], &cfg, &mut rng);
+        assert_eq!(g.params().len(), 3 + 1);
+        g.clear(0.5);
+        g.set_pair(0, 2, [1.0, -1.0, 0.0]);
+        let v = g.value(&[0.5, 0.0, -0.5]);
+        assert!((v - (-0.5f32).exp()).abs() < 1e-6);
+        assert_eq!(g.value(&[0.5, 0.9, -0.5]), v);
+        let mut star = [0.0; 3];
+        g.propose(&[0.5, 0.9, -0.5], &[0, 1], &mut star);
+        assert!(
+            (star[0] + 0.5).abs() < 3e-3 && (star[1] - 0.9).abs() < 3e-3,
+            "{star:?}"
+        );
+        let set = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            g.set_pair(0, 1, [1.0, 1.0, 1.0])
+        }));
+        assert!(set.is_err(), "(0, 1) is not a pair of this network");
     }
 }

@@ -28,6 +28,8 @@
 //! hovering drone or an unmoved anvil counts as solved and B learns it as a prerequisite).
 //! A surprise in task space `k` counts for `G_{ℓ→k}` at steps where `ℓ`'s skill ran or
 //! `ℓ`'s entity moved (`goals.credit_moved`: every Warehouse skill drives the robot).
+//! `G`'s pairs range over the task spaces' coordinates (`goals.inputs`), the ones a
+//! sub-goal can move: over flags and velocities too it explains its positives by them.
 //! Surprise moments are exact for 10⁴ derivatives, then exponential; none before 100.
 //! Networks see inputs scaled to [−1, 1] by the bounds; the skills' reward is eq. 3.2 over
 //! the half-range² (Q stays small). Sub-goals: exact least squares with ridge 1e-3 towards the current observation.
@@ -53,7 +55,7 @@ pub use agent::{
     ActSnapshot, CwycAgent, CwycError, Learner, LearnerState, StepOutcome, Trial, TrialReport,
 };
 pub use baseline::{OracleGraph, Planning};
-pub use goal_proposal::{GoalNet, GoalNetConfig};
+pub use goal_proposal::{GoalInputs, GoalNet, GoalNetConfig};
 pub use her::HerConfig;
 pub use progress::{Competence, ProgressConfig};
 pub use sac::{ActScratch, SacActor, SacConfig, SacSkill};
