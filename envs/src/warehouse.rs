@@ -36,8 +36,9 @@
 //! - **Goals** ([`Env::sample_goal`], Alg. 1 line 3): uniform in `[−9, 9]²`, at least
 //!   [`GOAL_MIN_DIST`] from the task's entity.
 //! - **Smaller presets**: option `arena=h` sets the half-side (placement and goals then in
-//!   `[−(h−1), h−1]²`), `grab=r` the pick-up distance; `arena=4,grab=1` is the quick CWYC
-//!   preset (random contacts are frequent, and a robot within δ of an object holds it).
+//!   `[−(h−1), h−1]²`), `grab=r` the pick-up distance; `arena=4,grab=1.5` is `experiment
+//!   cwyc`'s preset (random contacts are frequent, and a robot within δ of a point within
+//!   ½ δ of an object holds it).
 //!   [`Warehouse::scripted_action`] is the hand-written controller that measures the
 //!   ceiling of a preset.
 //!
@@ -540,7 +541,7 @@ mod tests {
     fn scripted_controller_reaches_the_ceiling() {
         for (name, trials) in [
             ("warehouse", 40u64),
-            ("warehouse:arena=4,grab=1,max_steps=200", 100),
+            ("warehouse:arena=4,grab=1.5,max_steps=200", 100),
         ] {
             let mut env = crate::make(name).unwrap();
             let mut rng = ChaCha8Rng::seed_from_u64(9);

@@ -21,35 +21,48 @@
 //!
 //! **Preset.** The thesis' Warehouse (20 × 20, 1600 steps per trial) takes millions of steps
 //! (Fig. 3.16: locomotion mastered at 2·10⁶), beyond a CPU-hour here. Both sizes run the
-//! documented smaller Warehouse `warehouse:arena=4,grab=1,max_steps=200` (8 × 8; the robot
-//! holds what it comes within δ of, so a reached sub-goal is a held object) and smaller
-//! networks (SAC 2 × 64 at lr 1e-3 with Table B.1's 200 updates per trial, forward model
-//! 3 × 64, 20 goal-network updates per trial); **quick** is 10⁴ steps and one seed (about
-//! 90 CPU-seconds per cell), **full** 6·10⁴ steps and 3 seeds.
+//! documented smaller Warehouse `warehouse:arena=4,grab=1.5,max_steps=200` (8 × 8) with
+//! Table B.1's learning rates and iterations (SAC lr 3e-4, 200 updates per trial; goal
+//! networks Adam 1e-4, 100 iterations per trial) on smaller networks (SAC 2 × 64, forward
+//! model 3 × 64); **quick** is 3·10⁴ steps, one seed and 50 evaluation trials per task,
+//! **full** 6·10⁴ steps, 3 seeds and 100 trials. The pick-up distance is 1.5 δ because the
+//! goal network learns a sub-goal from pick-ups, which happen at the pick-up distance on the
+//! side the robot came from, and a sub-task ends within δ of its sub-goal: with a pick-up
+//! distance of δ the robot stops short of the forklift it was sent to (seed 0, 4·10⁴
+//! steps: sub-goals 0.3 from the forklift, forklift success ≤ 8 %; at 1.5 δ, 41 %). At 2 δ
+//! every skill, each driving the robot, picks objects up everywhere, and B no longer
+//! tells the robot from other predecessors of the forklift. A Table B.1 setting beyond
+//! this preset: SAC at lr 1e-3 loses locomotion after mastering it; 20 goal-network
+//! iterations per trial leave sub-goals at chance distance by 2·10⁴ steps.
 //!
 //! **Ceiling.** The report measures the preset's ceiling on the evaluation trials: a
 //! scripted controller ([`Warehouse::scripted_action`]) per task, and uniform random
 //! actions (the chance rate, the drone's in particular).
 //!
-//! **Measured (quick, AMD EPYC Zen 2, 2 shared cores):** the preset's ceiling is 70.4 %
+//! **Full size** (`server/experiments/results/cwyc/`, AMD EPYC Zen 2, 3 seeds, 6·10⁴
+//! steps), competence at the last point (over the second half of the points): CWYC 27.1 %
+//! (23.0 %), uniform scheduler 21.8 % (22.5 %), no surprise 14.5 % (17.7 %), flat SAC
+//! 10.7 % (17.0 %), oracle 69.3 % (67.6 %; 98 % of the 70.8 % ceiling, 90 % of it from
+//! 3·10⁴ steps). The thesis' orderings hold at the end, CWYC above the uniform scheduler
+//! by 5 points (0.5 over the second half). Learned B: forklift after the robot 0.99, anvil
+//! after the forklift 0.63, cone after the robot 0.73. Mastery: locomotion for every
+//! method (CWYC at 2·10⁴ steps); the oracle then forklift (2·10⁴), cone, anvil; CWYC's
+//! forklift reaches 29 %. Flat SAC and the uniform scheduler lose locomotion late (50 %,
+//! 74 % at the end), CWYC keeps it (97 %).
+//!
+//! **Measured (quick, AMD EPYC Zen 2, 2 cores, seed 0):** the preset's ceiling is 70.4 %
 //! (scripted: robot, forklift, anvil 100 %, cone 52 %, drone 0 %; random actions 0 %
-//! everywhere). At 10⁴ steps (50–85 trials) only locomotion is learned, so competence is
-//! the robot's success / 5. Seed 0: CWYC 19 % (locomotion 95 %; its scheduler moves from
-//! 0.82 on locomotion while it progresses to 0.43 once it stops, ≈ 0.18 each on forklift,
-//! anvil and cone, 0.03 on the drone), uniform 20 %, oracle 22 % (forklift 40 %), no
-//! surprise 13 %, flat SAC 2 %. The test asserts CWYC and the oracle above flat SAC on
-//! seed 0 only: over seeds the orderings do not hold at this size (before the
-//! `goals.credit_moved` rule, seeds 0–5: CWYC 10.2 %, uniform 11.0 %, flat SAC 12.0 %).
-//! Why: CWYC's advantage needs a second task, and the goal network `G_{robot→forklift}`
-//! gets almost no positives at this scale (3 by 1.6·10⁴ steps when only the running skill
-//! is credited, 17 by 2·10⁴ with `credit_moved`; pickups are rare and a trial keeps one
-//! positive), so its robot sub-goals ignore the forklift; with the oracle's sub-goals (lr
-//! 3e-4) the forklift reaches 85 % at 1.4·10⁴ steps. Separately, SAC at lr 1e-3 loses locomotion
-//! after mastery (flat SAC seed 0, 100 evaluation trials: 42 % at 6·10³ steps, 8 % at 10⁴);
-//! Table B.1's 3e-4 keeps it (48 %), and 20 evaluation trials per task are ±22 points at
-//! p = ½. With lr 3e-4 and 100 evaluation trials (not this preset), seeds 0–2 at 10⁴ steps:
-//! CWYC 16.1 % (20.0, 8.2, 20.0), uniform 13.9 % (20.0, 5.8, 16.0), flat SAC 12.3 % (9.6,
-//! 9.4, 18.0).
+//! everywhere). Competence over the second half of the evaluations (1.5–3·10⁴ steps), last
+//! point in parentheses: oracle 49.8 % (60.8 %; forklift 96 %, anvil 62 %), CWYC 24.3 %
+//! (24.0 %), uniform scheduler 23.6 % (28.0 %), no surprise 20.2 % (20.8 %), flat SAC
+//! 19.5 % (19.2 %). Every method masters locomotion; flat SAC never moves the forklift;
+//! CWYC's forklift comes and goes (10, 12, 44, 18 % at 1.5, 2, 2.5, 3·10⁴). CWYC's scheduler
+//! moves to locomotion while it progresses (0.58 at 1.5·10⁴) and then to the forklift
+//! (0.52 at 3·10⁴; locomotion 0.14, drone 0.07). What holds CWYC below the oracle is the
+//! sub-goal: `G_{robot→forklift}` learns the relation (mean distance of its sub-goal from
+//! the forklift, seed 0: 3.1 at the start, 0.7 at 3·10⁴), but it learns it from pick-ups,
+//! which happen at the pick-up distance on the robot's side, and the robot sub-task ends
+//! within δ of the sub-goal, so the robot often stops just out of reach.
 
 use std::path::Path;
 
@@ -62,12 +75,10 @@ use serde_json::json;
 use super::plot::{self, Axes, Curve};
 use super::report::{markdown_table, mean_std, text_table, Report};
 use super::{CellKey, Experiment, Options};
-use crate::cwyc::{
-    CwycAgent, CwycConfig, GoalNetConfig, OracleGraph, Planning, SacConfig, SurpriseConfig,
-};
+use crate::cwyc::{CwycAgent, CwycConfig, OracleGraph, Planning, SacConfig, SurpriseConfig};
 
 /// The Warehouse preset of both sizes.
-pub const ENV: &str = "warehouse:arena=4,grab=1,max_steps=200";
+pub const ENV: &str = "warehouse:arena=4,grab=1.5,max_steps=200";
 /// The methods, CWYC first.
 pub const METHODS: [&str; 5] = [
     "cwyc",
@@ -135,7 +146,6 @@ pub fn base_config() -> CwycConfig {
     CwycConfig {
         sac: SacConfig {
             layer_size: 64,
-            lr: 1e-3,
             buffer_size: 200_000,
             ..SacConfig::default()
         },
@@ -146,10 +156,6 @@ pub fn base_config() -> CwycConfig {
             train_iterations: 20,
             settle_updates: 400,
             ..SurpriseConfig::default()
-        },
-        goals: GoalNetConfig {
-            train_iterations: 20,
-            ..GoalNetConfig::default()
         },
         ..CwycConfig::default()
     }
@@ -259,8 +265,8 @@ pub fn ceiling(env: &str, trials: u32) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
 }
 
 /// Quick and full sizes: (steps, evaluation interval, evaluation trials, seeds).
-const QUICK: (u64, u64, u32, u32) = (10_000, 2_000, 20, 1);
-const FULL: (u64, u64, u32, u32) = (60_000, 5_000, 20, 3);
+const QUICK: (u64, u64, u32, u32) = (30_000, 5_000, 50, 1);
+const FULL: (u64, u64, u32, u32) = (60_000, 5_000, 100, 3);
 
 /// Steps of the first point at which `curve` reaches `level` (`None`: never).
 fn first_at(points: &[(f64, f64)], level: f64) -> Option<f64> {
@@ -364,6 +370,7 @@ impl Experiment for Cwyc {
         let mut header = vec![
             "method",
             "final competence",
+            "last-half competence",
             "of ceiling",
             "steps to 90 % of ceiling",
         ];
@@ -382,6 +389,9 @@ impl Experiment for Cwyc {
             }
             let comp = band(&outs, |p| p.competence as f64);
             let Some(last) = comp.last() else { continue };
+            // The second half of the points: less noisy than the last one alone.
+            let late = &comp[comp.len() / 2..];
+            let late_mean = late.iter().map(|p| p.1).sum::<f64>() / late.len() as f64;
             let reach = first_at(
                 &comp.iter().map(|p| (p.0, p.1)).collect::<Vec<_>>(),
                 0.9 * ceil,
@@ -389,6 +399,7 @@ impl Experiment for Cwyc {
             let mut row = vec![
                 m.to_string(),
                 format!("{:.1} %", 100.0 * last.1),
+                format!("{:.1} %", 100.0 * late_mean),
                 format!("{:.0} %", 100.0 * last.1 / ceil.max(1e-9)),
                 reach.map_or("never".into(), |s| format!("{s:.0}")),
             ];
@@ -414,6 +425,7 @@ impl Experiment for Cwyc {
                 m.to_string(),
                 json!({
                     "final_competence": last.1,
+                    "last_half_competence": late_mean,
                     "of_ceiling": last.1 / ceil.max(1e-9),
                     "steps_to_90pct_ceiling": reach,
                     "mastery_order": mastered.iter().map(|m| json!({"task": m.1, "steps": m.0})).collect::<Vec<_>>(),
@@ -429,8 +441,9 @@ impl Experiment for Cwyc {
         headline.insert("chance".into(), json!(random));
         md += "### Competence\n\n";
         md += &markdown_table(&header, &rows);
-        md += "\nCompetence is eq. 3.24 on the evaluation trials (mean over seeds at the last \
-               point); per task the final success rate.\n\n";
+        md += "\nCompetence is eq. 3.24 on the evaluation trials, mean over seeds, at the last \
+               point and averaged over the second half of the points; per task the final \
+               success rate.\n\n";
         md += "Mastery order (first evaluation at which a task's success reaches 80 % of the \
                scripted controller's):\n\n";
         for m in METHODS {
