@@ -55,8 +55,9 @@ pub enum GoalInputs {
     /// The coordinates of some task space only, the ones a sub-goal (eq. 3.18) can move.
     /// On Warehouse, a network over every coordinate explains its positives (a pick-up's
     /// surprise) by the possession flags and the velocity, which no sub-goal sets, and
-    /// proposes robot goals no nearer the forklift than chance (quick preset, seed 0,
-    /// 2·10⁴ steps: 3.7 away on average against 0.8 over the task spaces).
+    /// proposes robot goals no nearer the forklift than chance (`warehouse:arena=4,grab=1`,
+    /// Table B.1's rates, seed 0, 2·10⁴ steps: 3.7 away on average, against 0.8 over the
+    /// task spaces).
     TaskSpaces,
 }
 
