@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::baseline::Planning;
-use super::goal_proposal::{acting_steps, targets, GoalInputs};
+use super::goal_proposal::{acting_steps, targets};
 use super::her::{relabel, Trajectory};
 use super::net::MlpWeights;
 use super::sac::{reached, ActScratch, SacActor};
@@ -432,17 +432,8 @@ impl Learner {
             .map(|d| SacSkill::new(&ol, &oh, d, &al, &ah, &cfg.sac, rng))
             .collect();
         let model = ForwardModel::new(&ol, &oh, &al, &ah, dims.clone(), &cfg.surprise, rng);
-        let inputs: Vec<usize> = match cfg.goals.inputs {
-            GoalInputs::Observation => (0..n).collect(),
-            GoalInputs::TaskSpaces => {
-                let mut d: Vec<usize> = dims.iter().flatten().copied().collect();
-                d.sort_unstable();
-                d.dedup();
-                d
-            }
-        };
         let goal_nets = (0..k * k)
-            .map(|_| GoalNet::with_inputs(&ol, &oh, &inputs, &cfg.goals, rng))
+            .map(|_| GoalNet::for_tasks(&ol, &oh, &dims, &cfg.goals, rng))
             .collect();
         Ok(Self {
             detector: SurpriseDetector::new(k, &cfg.surprise),

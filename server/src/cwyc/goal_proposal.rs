@@ -182,6 +182,27 @@ impl GoalNet {
         Self::with_inputs(low, high, &all, cfg, rng)
     }
 
+    /// A network for tasks whose spaces are the coordinates `dims`, over the coordinates
+    /// `cfg.inputs` names.
+    pub fn for_tasks(
+        low: &[f32],
+        high: &[f32],
+        dims: &[Vec<usize>],
+        cfg: &GoalNetConfig,
+        rng: &mut impl Rng,
+    ) -> Self {
+        let inputs: Vec<usize> = match cfg.inputs {
+            GoalInputs::Observation => (0..low.len()).collect(),
+            GoalInputs::TaskSpaces => {
+                let mut d: Vec<usize> = dims.iter().flatten().copied().collect();
+                d.sort_unstable();
+                d.dedup();
+                d
+            }
+        };
+        Self::with_inputs(low, high, &inputs, cfg, rng)
+    }
+
     /// A network whose pairs range over the coordinates `inputs` (increasing) only.
     pub fn with_inputs(
         low: &[f32],
@@ -620,16 +641,21 @@ mod tests {
         );
     }
 
-    /// A network over the coordinates {0, 2} of three has the one pair (0, 2): the third
-    /// coordinate changes neither `G` nor the sub-goal, which keeps it where it is.
+    /// Tasks over the coordinates {0} and {2} of three: with `task_spaces` inputs the one
+    /// pair is (0, 2), and the third coordinate changes neither `G` nor the sub-goal, which
+    /// keeps it where it is; with `observation` inputs all three pairs are there.
     #[test]
     fn inputs_restrict_the_pairs() {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let cfg = GoalNetConfig {
-            inputs: GoalInputs::TaskSpaces,
+        let mut cfg = GoalNetConfig {
+            inputs: GoalInputs::Observation,
             ..GoalNetConfig::default()
         };
-        let mut g = GoalNet::with_inputs(&[-1.0; 3], &[1.0; 3], &[0, 2], &cfg, &mut rng);
+        let dims = [vec![0], vec![2]];
+        let g = GoalNet::for_tasks(&[-1.0; 3], &[1.0; 3], &dims, &cfg, &mut rng);
+        assert_eq!(g.params().len(), 3 * 3 + 1);
+        cfg.inputs = GoalInputs::TaskSpaces;
+        let mut g = GoalNet::for_tasks(&[-1.0; 3], &[1.0; 3], &dims, &cfg, &mut rng);
         assert_eq!(g.params().len(), 3 + 1);
         g.clear(0.5);
         g.set_pair(0, 2, [1.0, -1.0, 0.0]);
