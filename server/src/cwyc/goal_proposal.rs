@@ -176,7 +176,8 @@ pub struct GoalNet {
 }
 
 impl GoalNet {
-    /// A network over observations bounded by `low`/`high`, weights drawn from `rng`.
+    /// A network over every coordinate of observations bounded by `low`/`high` (whatever
+    /// `cfg.inputs` says; [`GoalNet::for_tasks`] follows it), weights drawn from `rng`.
     pub fn new(low: &[f32], high: &[f32], cfg: &GoalNetConfig, rng: &mut impl Rng) -> Self {
         let all: Vec<usize> = (0..low.len()).collect();
         Self::with_inputs(low, high, &all, cfg, rng)
