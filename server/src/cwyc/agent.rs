@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::baseline::Planning;
-use super::goal_proposal::{acting_steps, targets};
+use super::goal_proposal::{acting_steps, aim_beyond, targets};
 use super::her::{relabel, Trajectory};
 use super::net::MlpWeights;
 use super::sac::{reached, ActScratch, SacActor};
@@ -332,8 +332,14 @@ impl ActSnapshot {
             .flat_map(|&t| self.dims[t].iter().copied())
             .collect();
         let mut star = vec![0.0; obs.len()];
-        self.goal_nets[l * k + next].propose(obs, &free, &mut star);
-        self.dims[l].iter().map(|&d| star[d]).collect()
+        let net = &self.goal_nets[l * k + next];
+        net.propose(obs, &free, &mut star);
+        let mut goal: Vec<f32> = self.dims[l].iter().map(|&d| star[d]).collect();
+        if net.config().aim_beyond {
+            let at: Vec<f32> = self.dims[l].iter().map(|&d| obs[d]).collect();
+            aim_beyond(&mut goal, &at, self.delta);
+        }
+        goal
     }
 
     /// The active skill's action for `obs` into `out` (a sample of its policy).
@@ -968,6 +974,39 @@ mod tests {
         }
     }
 
+    /// A learned sub-goal farther than δ is moved δ beyond, along the line from the entity
+    /// (with `goals.aim_beyond`), so the sub-task ends at the proposed point; the oracle's
+    /// (the forklift's position) is left as it is.
+    #[test]
+    fn learned_sub_goals_are_aimed_beyond_by_delta() {
+        let mut env = foresight_envs::make("warehouse:arena=4,grab=1,max_steps=50").unwrap();
+        let o = env.reset(3);
+        for aim in [false, true] {
+            let mut cfg = tiny();
+            cfg.goals.aim_beyond = aim;
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let mut l = Learner::new(env.as_ref(), &cfg, &mut rng).unwrap();
+            // G_{robot→forklift}: the robot's coordinates coincide with the forklift's.
+            let g = &mut l.goal_nets[1];
+            g.clear(1.0);
+            g.set_pair(0, 2, [1.0, -1.0, 0.0]);
+            g.set_pair(1, 3, [1.0, -1.0, 0.0]);
+            let got = l.snapshot().sub_goal(&[0, 1], 0, &o, &[0.0, 0.0]);
+            let (dx, dy) = (o[2] - o[0], o[3] - o[1]);
+            let d = (dx * dx + dy * dy).sqrt();
+            assert!(d > 2.0, "the reset puts the forklift away from the robot");
+            let s = if aim { 1.0 + cfg.delta / d } else { 1.0 };
+            let want = [o[0] + s * dx, o[1] + s * dy];
+            assert!(
+                (got[0] - want[0]).abs() < 0.05 && (got[1] - want[1]).abs() < 0.05,
+                "aim {aim}: sub-goal {got:?}, want {want:?}"
+            );
+            l.cfg.planning = crate::cwyc::Planning::Oracle(crate::cwyc::OracleGraph::warehouse());
+            let oracle = l.snapshot().sub_goal(&[0, 1], 0, &o, &[0.0, 0.0]);
+            assert_eq!(oracle, o[2..4], "aim {aim}");
+        }
+    }
+
     /// Alg. 1 written as one loop over the learner's own components, the way trials ran
     /// before acting and learning were split: the reference the step API must reproduce.
     fn reference_trial(agent: &mut CwycAgent, env: &mut dyn Env, seed: u64) -> TrialReport {
@@ -994,7 +1033,13 @@ mod tests {
                     .collect();
                 let mut star = vec![0.0; obs.len()];
                 l.goal_nets[chain[idx] * k + chain[idx + 1]].propose(obs, &free, &mut star);
-                l.dims[chain[idx]].iter().map(|&d| star[d]).collect()
+                let dims = &l.dims[chain[idx]];
+                let mut g: Vec<f32> = dims.iter().map(|&d| star[d]).collect();
+                if l.cfg.goals.aim_beyond {
+                    let at: Vec<f32> = dims.iter().map(|&d| obs[d]).collect();
+                    aim_beyond(&mut g, &at, delta);
+                }
+                g
             };
             if idx + 1 < chain.len() && reached(obs, &l.dims[chain[idx]], &g, delta) {
                 chain.remove(idx);

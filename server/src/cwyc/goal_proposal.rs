@@ -9,7 +9,8 @@
 //! sub-goal (eq. 3.18) maximises `G` over the coordinates of `ℓ` and of the tasks already
 //! solved in the chain, the others fixed: a linear least-squares problem, solved exactly
 //! (with a small ridge towards the current values, which fixes the directions `G` does not
-//! care about).
+//! care about). The sub-task then aims `δ` beyond that point ([`aim_beyond`]), so that it
+//! ends there rather than `δ` short of it.
 
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -44,6 +45,10 @@ pub struct GoalNetConfig {
     pub credit_moved: bool,
     /// The observation coordinates `G`'s pairs range over (eq. 3.14's `o`).
     pub inputs: GoalInputs,
+    /// Whether a sub-task aims `δ` beyond its proposed sub-goal, along the line from where
+    /// its entity is when the sub-task starts, when that is farther than `δ` (see
+    /// [`aim_beyond`]).
+    pub aim_beyond: bool,
 }
 
 /// Which observation coordinates a goal network's pairs range over.
@@ -74,6 +79,7 @@ impl Default for GoalNetConfig {
             ridge: 1e-3,
             credit_moved: true,
             inputs: GoalInputs::TaskSpaces,
+            aim_beyond: true,
         }
     }
 }
@@ -97,6 +103,26 @@ pub fn targets(
     out.iter()
         .position(|&r| r > 0.0)
         .map_or(out.len(), |p| p + 1)
+}
+
+/// Moves the sub-goal `goal` of an entity now at `at` by `delta` further along the line
+/// from `at`, when it is farther than `delta`; returns whether it moved it.
+///
+/// A sub-task ends as soon as its entity is within `δ` of the sub-goal (eq. 3.19), that is
+/// `δ` short of it on the side it comes from. `G`'s maximum lies where task `k` becomes
+/// possible, and on Warehouse its positives, the first contacts, lie on the ring of pick-up
+/// distance around the object on the side the robot came from: a robot stopping `δ` short
+/// of that holds nothing. Aiming `δ` beyond makes the sub-task end at the proposed point.
+pub fn aim_beyond(goal: &mut [f32], at: &[f32], delta: f32) -> bool {
+    let d2: f32 = goal.iter().zip(at).map(|(g, x)| (g - x) * (g - x)).sum();
+    if d2 <= delta * delta {
+        return false;
+    }
+    let s = delta / d2.sqrt();
+    goal.iter_mut()
+        .zip(at)
+        .for_each(|(g, x)| *g += s * (*g - x));
+    true
 }
 
 /// The steps of a trial that act for task `l` (into `out`, one per step): those its skill
@@ -295,6 +321,11 @@ impl GoalNet {
             .unwrap_or_else(|| panic!("({a}, {b}) is not a pair of this network"))
     }
 
+    /// The configuration this network was built with.
+    pub fn config(&self) -> &GoalNetConfig {
+        &self.cfg
+    }
+
     /// γ.
     pub fn gamma(&self) -> f32 {
         *self.params.last().unwrap()
@@ -487,6 +518,21 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
+
+    /// A goal 5 away moves 1 further along the line (3, 4) → (3.6, 4.8); one within δ
+    /// stays.
+    #[test]
+    fn aim_beyond_by_hand() {
+        let mut g = [4.0, 6.0];
+        assert!(aim_beyond(&mut g, &[1.0, 2.0], 1.0));
+        assert!(
+            (g[0] - 4.6).abs() < 1e-6 && (g[1] - 6.8).abs() < 1e-6,
+            "{g:?}"
+        );
+        let mut g = [1.5, 2.5];
+        assert!(!aim_beyond(&mut g, &[1.0, 2.0], 1.0));
+        assert_eq!(g, [1.5, 2.5]);
+    }
 
     /// Eq. 3.16–3.17 by hand: a surprise at step 2 while ℓ ran, a switch at step 4 and
     /// success of k: r = (0, 0, 1, 0, 1, 0), keep the first three steps.
