@@ -159,13 +159,12 @@ fn apex_orderings_hold_and_resume(root: &std::path::Path) {
 
 /// `experiment cwyc` at quick size (one seed per method): CWYC with the oracle's task
 /// structure ends above flat SAC (competence over the second half of the evaluations), and
-/// CWYC solves the forklift task, which flat SAC does not (at this size CWYC's competence
-/// over flat SAC's depends on the seed: seeds 0–2 give about +0.05, −0.02, +0.03 over the second
-/// half); CWYC's scheduler moves its
-/// probability to locomotion while locomotion's success rises, gives most of it back once
-/// locomotion stops progressing, and keeps the drone (never any progress) below the uniform
-/// share; the ceiling of the preset is measured (no goal is reached by chance), and a rerun
-/// reuses every cell.
+/// so does CWYC at the last evaluation; CWYC solves the forklift task, which flat SAC does
+/// not (success at 3·10⁴ steps, seeds 0–2: 94 %, 50 %, 38 %; flat SAC never above 9 %); CWYC's
+/// scheduler moves its probability to locomotion while locomotion's success rises, gives
+/// most of it back once locomotion stops progressing, and keeps the drone (never any
+/// progress) below the uniform share; the ceiling of the preset is measured (no goal is
+/// reached by chance), and a rerun reuses every cell.
 fn cwyc_beats_flat_sac_and_resumes(root: &std::path::Path) {
     let dir = root.join("cwyc");
     let opts = quick(&dir);
@@ -174,11 +173,18 @@ fn cwyc_beats_flat_sac_and_resumes(root: &std::path::Path) {
     println!("{}({:.0} s)", s.table, t.elapsed().as_secs_f64());
     let h = &s.headline;
     let comp = |m: &str| h[m]["last_half_competence"].as_f64().unwrap();
+    let last = |m: &str| h[m]["final_competence"].as_f64().unwrap();
     assert!(
         comp("cwyc_oracle") > comp("flat_sac") + 0.1,
         "the oracle {} vs flat SAC {}",
         comp("cwyc_oracle"),
         comp("flat_sac")
+    );
+    assert!(
+        last("cwyc") > last("flat_sac") + 0.05,
+        "CWYC {} vs flat SAC {} at the last evaluation",
+        last("cwyc"),
+        last("flat_sac")
     );
     let chance = h["chance"].as_array().unwrap();
     assert!(chance.iter().all(|c| c.as_f64() == Some(0.0)), "{chance:?}");
@@ -204,7 +210,7 @@ fn cwyc_beats_flat_sac_and_resumes(root: &std::path::Path) {
         |o: &cwyc::Outcome| o.points.iter().map(|p| p.success[1]).fold(0.0f32, f32::max);
     let flat = outcome("flat_sac");
     assert!(
-        best_forklift(&out) > best_forklift(&flat) + 0.03,
+        best_forklift(&out) > best_forklift(&flat) + 0.25,
         "forklift: CWYC at best {}, flat SAC at best {}",
         best_forklift(&out),
         best_forklift(&flat)
