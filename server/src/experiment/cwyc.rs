@@ -25,14 +25,16 @@
 //! Table B.1's learning rates and iterations (SAC lr 3e-4, 200 updates per trial; goal
 //! networks Adam 1e-4, 100 iterations per trial) on smaller networks (SAC 2 × 64, forward
 //! model 3 × 64); **quick** is 3·10⁴ steps, one seed and 50 evaluation trials per task,
-//! **full** 6·10⁴ steps, 3 seeds and 100 trials. The pick-up distance is 1.5 δ because the
-//! goal network learns a sub-goal from pick-ups, which happen at the pick-up distance on the
-//! side the robot came from, and a sub-task ends within δ of its sub-goal: with a pick-up
-//! distance of δ the robot stops short of the forklift it was sent to (seed 0, 4·10⁴
-//! steps: sub-goals 0.3 from the forklift, forklift success ≤ 8 %; at 1.5 δ, 41 %). At 2 δ
+//! **full** 6·10⁴ steps, 3 seeds and 100 trials. The pick-up distance is 1.5 δ so that
+//! the forklift is learned within the quick budget: at δ CWYC learns it too, later (seed
+//! 0: 40 % at 3·10⁴ steps and 88 % at 4·10⁴, against 94 % and 98 % at 1.5 δ). At 2 δ
 //! every skill, each driving the robot, picks objects up everywhere, and B no longer
-//! tells the robot from other predecessors of the forklift. A Table B.1 setting beyond
-//! this preset: SAC at lr 1e-3 loses locomotion after mastering it; 20 goal-network
+//! tells the robot from other predecessors of the forklift. What lets CWYC pick the
+//! forklift up at all is `goals.aim_beyond`: the goal network learns its sub-goal from
+//! first contacts, at the pick-up distance on the robot's side, and a sub-task ends within
+//! δ of its goal, so without it the robot stops out of reach (seed 0, 4·10⁴ steps:
+//! forklift 0 %, competence 20 %, against 98 % and 58 % with it). A Table B.1 setting
+//! beyond this preset: SAC at lr 1e-3 loses locomotion after mastering it; 20 goal-network
 //! iterations per trial leave sub-goals at chance distance by 2·10⁴ steps.
 //!
 //! **Ceiling.** The report measures the preset's ceiling on the evaluation trials: a
@@ -40,29 +42,30 @@
 //! actions (the chance rate, the drone's in particular).
 //!
 //! **Full size** (`server/experiments/results/cwyc/`, AMD EPYC Zen 2, 3 seeds, 6·10⁴
-//! steps), competence at the last point (over the second half of the points): CWYC 27.1 %
-//! (23.0 %), uniform scheduler 21.8 % (22.5 %), no surprise 14.5 % (17.7 %), flat SAC
+//! steps), competence at the last point (over the second half of the points): CWYC 56.8 %
+//! (48.6 %), uniform scheduler 52.5 % (48.6 %), no surprise 17.0 % (18.7 %), flat SAC
 //! 10.7 % (17.0 %), oracle 69.3 % (67.6 %; 98 % of the 70.8 % ceiling, 90 % of it from
-//! 3·10⁴ steps). The thesis' orderings hold at the end, CWYC above the uniform scheduler
-//! by 5 points (0.5 over the second half). Learned B: forklift after the robot 0.99, anvil
-//! after the forklift 0.63, cone after the robot 0.73. Mastery: locomotion for every
-//! method (CWYC at 2·10⁴ steps); the oracle then forklift (2·10⁴), cone, anvil; CWYC's
-//! forklift reaches 29 %. Flat SAC and the uniform scheduler lose locomotion late (50 %,
-//! 74 % at the end), CWYC keeps it (97 %).
+//! 3·10⁴ steps). CWYC ends at 80 % of the ceiling, the uniform scheduler at 74 %, neither
+//! reaches 90 %. The thesis' orderings hold at the end; CWYC is above the uniform
+//! scheduler in two seeds of three (56, 53, 61 % against 49, 55, 53 %) and equal to it
+//! over the second half, where CWYC's scheduler has moved on to the anvil (75 % against
+//! 54 % at the end). Learned B: forklift after the robot 1.00, anvil after the forklift
+//! 1.00, cone after the robot 0.57 (after the forklift 0.42: the robot holds it). Mastery:
+//! CWYC robot (2·10⁴ steps), then forklift (3.5·10⁴), the oracle's order; its scheduler
+//! moves to the robot first (seed 0: 0.64 at 10⁴ steps), then the forklift (0.37 at
+//! 3·10⁴), then the anvil (0.47 at 4·10⁴), the drone at 0.02–0.11 throughout. Without
+//! surprise the goal networks get no positives and the forklift stays at 2 %.
 //!
 //! **Measured (quick, AMD EPYC Zen 2, 2 cores, seed 0):** the preset's ceiling is 70.4 %
 //! (scripted: robot, forklift, anvil 100 %, cone 52 %, drone 0 %; random actions 0 %
 //! everywhere). Competence over the second half of the evaluations (1.5–3·10⁴ steps), last
-//! point in parentheses: oracle 49.8 % (60.8 %; forklift 96 %, anvil 62 %), CWYC 24.3 %
-//! (24.0 %), uniform scheduler 23.6 % (28.0 %), no surprise 20.2 % (20.8 %), flat SAC
-//! 19.5 % (19.2 %). Every method masters locomotion; flat SAC never moves the forklift;
-//! CWYC's forklift comes and goes (10, 12, 44, 18 % at 1.5, 2, 2.5, 3·10⁴). CWYC's scheduler
-//! moves to locomotion while it progresses (0.58 at 1.5·10⁴) and then to the forklift
-//! (0.52 at 3·10⁴; locomotion 0.14, drone 0.07). What holds CWYC below the oracle is the
-//! sub-goal: `G_{robot→forklift}` learns the relation (mean distance of its sub-goal from
-//! the forklift, seed 0: 3.1 at the start, 0.7 at 3·10⁴), but it learns it from pick-ups,
-//! which happen at the pick-up distance on the robot's side, and the robot sub-task ends
-//! within δ of the sub-goal, so the robot often stops just out of reach.
+//! point in parentheses: oracle 49.8 % (60.8 %; forklift 96 %, anvil 62 %), CWYC 34.5 %
+//! (41.2 %; forklift 94 %), uniform scheduler 30.8 % (42.4 %), no surprise 20.0 % (20.0 %),
+//! flat SAC 19.5 % (19.2 %). Every method masters locomotion; flat SAC and CWYC without
+//! surprise never move the forklift; CWYC's forklift rises from 26 % at 1.5·10⁴ steps to
+//! 70 % at 2·10⁴ and 94 % at 3·10⁴. CWYC's scheduler moves to locomotion while it
+//! progresses (0.64 at 10⁴ steps), then to the forklift (0.60 at 2.5·10⁴; locomotion
+//! 0.12, drone 0.07).
 
 use std::path::Path;
 
