@@ -5,6 +5,7 @@
 //! - [`model`], [`planning`], [`policy`]: the mathematics (ensembles, propagation,
 //!   optimizers, costs, extracted policies). No Zenoh; files only in the checkpoint formats.
 //! - [`fsutil`]: the one atomic, durable file write and the wall-clock helper.
+//! - [`affinity`]: which CPUs the daemon's training and serving threads run on.
 //! - [`store`]: the durable replay log. Knows nothing of the mathematics.
 //! - [`trainer`]: the worker that runs an agent's learning jobs (the dynamics-model fit
 //!   first). A job sees a narrow handle — the replay store, a read handle on the spec, an
@@ -24,6 +25,7 @@
 
 #![warn(missing_docs)]
 
+pub mod affinity;
 pub mod agent;
 pub mod apex;
 pub mod cwyc;

@@ -39,6 +39,7 @@ fn open(s: &AgentSpec, dir: &Path) -> Agent {
     agent.start_training(TrainerOptions {
         nice: 0,
         sched_idle: false,
+        cpus: None,
     });
     agent
 }

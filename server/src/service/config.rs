@@ -59,6 +59,7 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// data_dir = "foresight-data"
 /// compute_threads = 0        # 0 = all cores but training_cores
 /// training_cores = 1         # cores kept for the training workers
+/// pin_cores = true           # Linux: training threads on those cores, planning on the rest
 /// trainer_nice = 10          # training threads run at lower priority than acting
 /// trainer_sched_idle = false # Linux: SCHED_IDLE instead (starves on a loaded machine)
 /// heavy_nice = 10            # planning steps over limits.heavy_step_flops run at this nice
@@ -105,6 +106,12 @@ pub struct DaemonConfig {
     /// the trainer's. 0 lets planning use every core (e.g. a daemon hosting only
     /// ground-truth agents).
     pub training_cores: usize,
+    /// Linux, with `compute_threads` = 0: the training threads run on the last
+    /// `training_cores` CPUs only, and every other thread of the process (the planning and
+    /// io pools, Zenoh's, and an embedding application's) on the others (see
+    /// [`crate::affinity`]): a thread that answers `act` on a core a trainer holds is
+    /// late by milliseconds, whatever the trainer's priority.
+    pub pin_cores: bool,
     /// Threads for ingest, status, config and admin queries.
     pub io_threads: usize,
     /// Largest number of `act` queries queued or running before new ones are refused with
@@ -153,6 +160,7 @@ impl Default for DaemonConfig {
             data_dir: PathBuf::from("foresight-data"),
             compute_threads: 0,
             training_cores: 1,
+            pin_cores: true,
             io_threads: 2,
             max_inflight_acts: 1024,
             trainer_nice: 10,

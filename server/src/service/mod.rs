@@ -31,6 +31,7 @@ use foresight_proto::{
 };
 use zenoh::Wait;
 
+use crate::affinity::Placement;
 use crate::agent::{read_spec, resolve_spec, Agent, Hosting, SPEC_FILE};
 use crate::episodes::EpisodeCap;
 use crate::fsutil::{unix_ms, write_atomic};
@@ -473,6 +474,13 @@ impl Daemon {
             check_agent_name(i).map_err(|e| anyhow::anyhow!("instance {i:?}: {}", e.message))?;
         }
         let threads = cfg.planning_threads();
+        let placement = (cfg.pin_cores && cfg.compute_threads == 0)
+            .then(|| Placement::for_process(cfg.training_cores))
+            .flatten();
+        if let Some(p) = placement {
+            p.apply();
+        }
+        // The pools are created on the serving CPUs now and inherit them.
         let compute = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("foresight-plan-{i}"))
@@ -480,6 +488,7 @@ impl Daemon {
         let heavy_opts = TrainerOptions {
             nice: cfg.heavy_nice,
             sched_idle: false,
+            cpus: None,
         };
         let heavy = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
@@ -490,6 +499,9 @@ impl Daemon {
             .num_threads(cfg.io_threads.max(1))
             .thread_name(|i| format!("foresight-io-{i}"))
             .build()?;
+        if let Some(p) = placement {
+            tracing::info!(serving = ?p.serving, training = ?p.training, "threads pinned");
+        }
         std::fs::create_dir_all(cfg.data_dir.join("agents"))?;
         let session = zenoh::open(cfg.zenoh()?)
             .await
@@ -512,6 +524,7 @@ impl Daemon {
             trainer: TrainerOptions {
                 nice: cfg.trainer_nice,
                 sched_idle: cfg.trainer_sched_idle,
+                cpus: placement.map(|p| p.training),
             },
             store: cfg.store,
             limits: Limits {

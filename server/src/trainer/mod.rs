@@ -60,6 +60,7 @@ pub use job::{
 pub use model_fit::{load_checkpoint, ModelFit, MIN_TRANSITIONS, MODEL_DIR};
 pub use slot::{Checkpointed, OnPublish, Publisher, Slot};
 
+use crate::affinity::CpuSet;
 use crate::store::SharedStore;
 
 /// How often an idle worker looks at its jobs again without being woken.
@@ -77,6 +78,8 @@ pub struct TrainerOptions {
     /// trainer then yields to every other process on the machine too, and starves when it
     /// is loaded. Off by default.
     pub sched_idle: bool,
+    /// The CPUs the training threads run on (`None`: any; see [`crate::affinity`]).
+    pub cpus: Option<CpuSet>,
 }
 
 impl Default for TrainerOptions {
@@ -84,6 +87,7 @@ impl Default for TrainerOptions {
         Self {
             nice: 10,
             sched_idle: false,
+            cpus: None,
         }
     }
 }
@@ -275,10 +279,12 @@ impl Drop for Trainer {
     }
 }
 
-/// Lowers the calling thread's scheduling priority (Linux: per thread): `nice`, and the
-/// `SCHED_IDLE` class if asked.
-/// Lowers the calling thread's scheduling priority (`nice`, and `SCHED_IDLE` if asked).
+/// Places the calling thread on `opts.cpus` and lowers its scheduling priority (Linux:
+/// per thread): `nice`, and the `SCHED_IDLE` class if asked.
 pub(crate) fn lower_priority(opts: TrainerOptions) {
+    if let Some(cpus) = opts.cpus {
+        crate::affinity::pin_current(cpus);
+    }
     #[cfg(target_os = "linux")]
     {
         #[repr(C)]
