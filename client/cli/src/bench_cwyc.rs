@@ -3,11 +3,17 @@
 //!
 //! 1. **Served loop, trainer idle**: one long Warehouse episode, each step an `act` round
 //!    trip (client → daemon → client), the simulator step and the transition streamed to
-//!    `ingest`; no trial ends, so the trainer has nothing to learn.
-//! 2. **Served loop, trainer busy**: the same while a second client runs 20-step episodes
-//!    back to back, each a trial the trainer learns from (skills, forward model, goal
-//!    networks at the Table B.1 sizes by default), so a job runs nearly all the time.
+//!    `ingest`, while a second client steps one endless episode of its own; no trial ends,
+//!    so the trainer has nothing to learn.
+//! 2. **Served loop, trainer busy**: the same, but the second client's episodes last 20
+//!    steps, each a trial the trainer learns from (skills, forward model, goal networks at
+//!    the Table B.1 sizes by default), so a job runs nearly all the time.
 //!    Goal: act p99 busy / idle ≤ 1.5.
+//!
+//! Both phases carry the same traffic, so they differ by the training alone. The second
+//! client paces itself ([`FEED_PAUSE`] after each step): a trial every few tens of
+//! milliseconds is more than the trainer consumes (a job takes about a second), and a
+//! client looping flat out would saturate the core the trainer leaves.
 //! 3. **SAC updates** of one skill in process (Table B.1: 2 × 256, batch 64), against the
 //!    single-thread sgemm peak measured in the same run. FLOPs per update are counted as
 //!    forward + backward (6 · batch · parameters) for π, Q₁, Q₂ and V, a forward pass
@@ -138,13 +144,17 @@ async fn served(
     })
     .await?;
     client.wait_for_daemon(Duration::from_secs(30)).await?;
-    let idle = phase(&client, opts.steps, 1 << 40).await?;
-    // Trials that end every 20 steps keep the trainer busy.
+    // The same second client in both phases: one endless episode, then trials that end
+    // every 20 steps and keep the trainer busy.
     let stop = Arc::new(AtomicBool::new(false));
-    let feeder = {
-        let (client, stop) = (client.clone(), stop.clone());
-        tokio::spawn(async move { feed(&client, &stop).await })
-    };
+    let feeder = spawn_feed(&client, &stop, None, 3 << 40);
+    let idle = phase(&client, opts.steps, 1 << 40).await;
+    stop.store(true, Ordering::Release);
+    feeder.await??;
+    let idle = idle?;
+    anyhow::ensure!(idle.trials_learned == 0, "a trial ended in the idle phase");
+    stop.store(false, Ordering::Release);
+    let feeder = spawn_feed(&client, &stop, Some(20), 4 << 40);
     let until = Instant::now() + Duration::from_secs(120);
     while !client.agent("cwyc").status().await?.training {
         anyhow::ensure!(Instant::now() < until, "the trainer never started");
@@ -159,31 +169,57 @@ async fn served(
     Ok((idle, busy))
 }
 
-/// Episodes of 20 steps until `stop`.
-async fn feed(client: &Client, stop: &AtomicBool) -> anyhow::Result<()> {
+/// Pause of the second client after each step (see the module docs).
+const FEED_PAUSE: Duration = Duration::from_millis(2);
+
+/// The second client on its own task: [`feed`] until `stop`.
+fn spawn_feed(
+    client: &Client,
+    stop: &Arc<AtomicBool>,
+    trial: Option<u32>,
+    base: u64,
+) -> tokio::task::JoinHandle<anyhow::Result<()>> {
+    let (client, stop) = (client.clone(), stop.clone());
+    tokio::spawn(async move { feed(&client, &stop, trial, base).await })
+}
+
+/// Episodes of `trial` steps back to back (`None`: one episode that does not end), one
+/// step per [`FEED_PAUSE`] at most, until `stop`.
+async fn feed(
+    client: &Client,
+    stop: &AtomicBool,
+    trial: Option<u32>,
+    base: u64,
+) -> anyhow::Result<()> {
     let agent = client.agent("cwyc");
     let episodes = agent.episodes(EpisodeOptions {
-        episode_base: Some(3 << 40),
+        episode_base: Some(base),
         ..EpisodeOptions::default()
     });
-    let mut env = foresight_envs::make("warehouse:max_steps=20")?;
+    let len = trial.unwrap_or(u32::MAX);
+    let mut env = foresight_envs::make(&format!("warehouse:max_steps={}", len.min(1_000_000)))?;
     let mut next = vec![0.0; env.obs_dim()];
     let mut seed = 0;
     while !stop.load(Ordering::Acquire) {
         let mut ep = episodes.begin();
         let mut obs = env.reset(seed);
         seed += 1;
-        for step in 0..20 {
+        let mut step = 0;
+        while step < len && !stop.load(Ordering::Acquire) {
             let r = ep.act(&obs).await?;
             if r.cwyc.as_ref().is_some_and(|c| c.reached) {
                 break;
             }
             env.step_into(&r.action, &mut next);
-            ep.record(&obs, &r.action, 0.0, &next, false, step == 19)
-                .await?;
+            let last = trial.is_some() && step + 1 == len;
+            ep.record(&obs, &r.action, 0.0, &next, false, last).await?;
             obs.copy_from_slice(&next);
+            step += 1;
+            tokio::time::sleep(FEED_PAUSE).await;
         }
-        ep.end().await?;
+        if trial.is_some() {
+            ep.end().await?;
+        }
     }
     episodes.finish().await?;
     Ok(())
