@@ -6,9 +6,8 @@
 //! is late by milliseconds, `nice` or `SCHED_IDLE` notwithstanding. Pinning only the
 //! daemon's own pools and the trainer does not help, as Zenoh's threads still go there:
 //! the training cores must be kept for the training threads alone
-//! ([`Placement::apply`]). `foresight bench cwyc` on a 2-vCPU AMD EPYC gave an act p99
-//! (trainer busy / idle) of 2.1–5.3 unpinned, 3.6–4.5 with only the pools and the trainer
-//! pinned, and 0.8–1.4 with the whole process placed.
+//! ([`Placement::apply`]; `foresight bench cwyc` measures it, `server/BENCHMARKS.md` has
+//! the figures).
 
 /// A set of CPUs (up to 1024), as the kernel's `cpu_set_t`.
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -104,19 +103,9 @@ pub fn allowed() -> Vec<usize> {
 /// Restricts the calling thread to `set`; logs and leaves it as it was if the kernel
 /// refuses (for example a set outside the process's cpuset).
 pub fn pin_current(set: CpuSet) {
-    #[cfg(target_os = "linux")]
-    {
-        // SAFETY: pid 0 is the calling thread; `set` outlives the call.
-        if unsafe { sched_setaffinity(0, std::mem::size_of::<CpuSet>(), &set) } != 0 {
-            tracing::warn!(
-                "could not pin a thread to CPUs {:?}: {}",
-                set.cpus(),
-                std::io::Error::last_os_error()
-            );
-        }
+    if let Err(e) = set_affinity(0, set) {
+        tracing::warn!("could not pin a thread to CPUs {:?}: {e}", set.cpus());
     }
-    #[cfg(not(target_os = "linux"))]
-    let _ = set;
 }
 
 /// Restricts every thread of the process that exists now, but the training threads, to
@@ -135,18 +124,27 @@ fn pin_process_except_training(set: CpuSet) {
             if comm.starts_with("foresight-train") {
                 continue;
             }
-            // SAFETY: `tid` is a thread of this process; `set` outlives the call.
-            let rc = unsafe { sched_setaffinity(tid, std::mem::size_of::<CpuSet>(), &set) };
-            if rc != 0 {
-                tracing::debug!(
-                    "could not pin thread {tid}: {}",
-                    std::io::Error::last_os_error()
-                );
+            if let Err(e) = set_affinity(tid, set) {
+                tracing::debug!("could not pin thread {tid}: {e}");
             }
         }
     }
     #[cfg(not(target_os = "linux"))]
     let _ = set;
+}
+
+/// `sched_setaffinity` of thread `tid` (0: the calling thread); a no-op but on Linux.
+fn set_affinity(tid: i32, set: CpuSet) -> std::io::Result<()> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: `tid` is 0 or a thread of this process; `set` outlives the call.
+        if unsafe { sched_setaffinity(tid, std::mem::size_of::<CpuSet>(), &set) } != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (tid, set);
+    Ok(())
 }
 
 #[cfg(test)]
