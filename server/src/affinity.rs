@@ -195,15 +195,19 @@ mod tests {
         let Some(p) = Placement::split(&all, 1) else {
             return;
         };
+        // Each thread says it runs (its name is set by then) and waits for the placement.
         let spawn = |name: &str| {
             let (tx, rx) = std::sync::mpsc::channel::<()>();
+            let (ready_tx, ready_rx) = std::sync::mpsc::channel::<()>();
             let t = std::thread::Builder::new()
                 .name(name.into())
                 .spawn(move || {
+                    ready_tx.send(()).unwrap();
                     rx.recv().unwrap();
                     allowed()
                 })
                 .unwrap();
+            ready_rx.recv().unwrap();
             (tx, t)
         };
         let (go_trainer, trainer) = spawn("foresight-train-x");
