@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::baseline::Planning;
-use super::goal_proposal::{acting_steps, aim_beyond, targets};
+use super::goal_proposal::{acting_steps, targets};
 use super::her::{relabel, Trajectory};
 use super::net::MlpWeights;
 use super::sac::{reached, ActScratch, SacActor};
@@ -331,15 +331,7 @@ impl ActSnapshot {
             .iter()
             .flat_map(|&t| self.dims[t].iter().copied())
             .collect();
-        let mut star = vec![0.0; obs.len()];
-        let net = &self.goal_nets[l * k + next];
-        net.propose(obs, &free, &mut star);
-        let mut goal: Vec<f32> = self.dims[l].iter().map(|&d| star[d]).collect();
-        if net.config().aim_beyond {
-            let at: Vec<f32> = self.dims[l].iter().map(|&d| obs[d]).collect();
-            aim_beyond(&mut goal, &at, self.delta);
-        }
-        goal
+        self.goal_nets[l * k + next].sub_goal(obs, &free, &self.dims[l], self.delta)
     }
 
     /// The active skill's action for `obs` into `out` (a sample of its policy).
@@ -1031,15 +1023,12 @@ mod tests {
                     .iter()
                     .flat_map(|&t| l.dims[t].iter().copied())
                     .collect();
-                let mut star = vec![0.0; obs.len()];
-                l.goal_nets[chain[idx] * k + chain[idx + 1]].propose(obs, &free, &mut star);
-                let dims = &l.dims[chain[idx]];
-                let mut g: Vec<f32> = dims.iter().map(|&d| star[d]).collect();
-                if l.cfg.goals.aim_beyond {
-                    let at: Vec<f32> = dims.iter().map(|&d| obs[d]).collect();
-                    aim_beyond(&mut g, &at, delta);
-                }
-                g
+                l.goal_nets[chain[idx] * k + chain[idx + 1]].sub_goal(
+                    obs,
+                    &free,
+                    &l.dims[chain[idx]],
+                    delta,
+                )
             };
             if idx + 1 < chain.len() && reached(obs, &l.dims[chain[idx]], &g, delta) {
                 chain.remove(idx);

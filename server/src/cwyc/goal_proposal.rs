@@ -321,11 +321,6 @@ impl GoalNet {
             .unwrap_or_else(|| panic!("({a}, {b}) is not a pair of this network"))
     }
 
-    /// The configuration this network was built with.
-    pub fn config(&self) -> &GoalNetConfig {
-        &self.cfg
-    }
-
     /// γ.
     pub fn gamma(&self) -> f32 {
         *self.params.last().unwrap()
@@ -429,6 +424,20 @@ impl GoalNet {
             last = self.train_step(rng);
         }
         last
+    }
+
+    /// The sub-goal of a sub-task over the coordinates `dims` (its task space), started at
+    /// `o`: [`GoalNet::propose`] with `free` free, at `dims`, aimed beyond by `delta`
+    /// ([`aim_beyond`]) when `aim_beyond` is configured.
+    pub fn sub_goal(&self, o: &[f32], free: &[usize], dims: &[usize], delta: f32) -> Vec<f32> {
+        let mut star = vec![0.0; o.len()];
+        self.propose(o, free, &mut star);
+        let mut goal: Vec<f32> = dims.iter().map(|&d| star[d]).collect();
+        if self.cfg.aim_beyond {
+            let at: Vec<f32> = dims.iter().map(|&d| o[d]).collect();
+            aim_beyond(&mut goal, &at, delta);
+        }
+        goal
     }
 
     /// The sub-goal observation `o*` (eq. 3.18) into `out`: `G` maximised over the

@@ -479,6 +479,7 @@ impl Daemon {
             .flatten();
         if let Some(p) = placement {
             p.apply();
+            tracing::info!(serving = ?p.serving, training = ?p.training, "threads pinned");
         }
         // The pools are created on the serving CPUs now and inherit them.
         let compute = rayon::ThreadPoolBuilder::new()
@@ -499,9 +500,6 @@ impl Daemon {
             .num_threads(cfg.io_threads.max(1))
             .thread_name(|i| format!("foresight-io-{i}"))
             .build()?;
-        if let Some(p) = placement {
-            tracing::info!(serving = ?p.serving, training = ?p.training, "threads pinned");
-        }
         std::fs::create_dir_all(cfg.data_dir.join("agents"))?;
         let session = zenoh::open(cfg.zenoh()?)
             .await
