@@ -6,7 +6,7 @@
 //!
 //! The sgemm fallback (the generic path, layers wider than 512) is the exception this
 //! test pins down: `matrixmultiply` allocates its packing buffer once per product (one
-//! per layer, member, task and step), and nothing else in the rollout does.
+//! per layer, member, rollout task and step), and nothing else in the rollout does.
 //!
 //! A counting global allocator sees every thread's allocations, so this binary holds a
 //! single test (no other test may run concurrently in the process). It re-runs itself
@@ -76,15 +76,19 @@ fn rollouts_do_not_allocate_and_a_planning_step_barely_does() {
                 };
                 // Warm-up: the workspace grows to the request.
                 assert!(ens.rollout_until(&req(1), &mut ws, on_step).unwrap());
+                let before = visited.load(Ordering::Relaxed);
                 let n = allocations_in(|| {
                     for seed in 2..5 {
                         assert!(ens.rollout_until(&req(seed), &mut ws, on_step).unwrap());
                     }
                 });
-                assert!(visited.load(Ordering::Relaxed) >= 4 * h);
-                // sgemm: at most one packing buffer per product (3 rollouts × h steps × 5
-                // members × ≤ 2 tasks × 3 layers).
-                let bound = if packed { 0 } else { 3 * h * 5 * 2 * 3 };
+                // One report per rollout task and step (a task handed part of its
+                // sequences to an idle worker makes two from then on).
+                let reports = visited.load(Ordering::Relaxed) - before;
+                assert!(reports >= 3 * 2 * h, "two tasks per rollout at least");
+                // sgemm: at most one packing buffer per product (reports × 5 members × 3
+                // layers).
+                let bound = if packed { 0 } else { reports * 5 * 3 };
                 assert!(
                     n <= bound,
                     "width {width}, {prop:?}: {n} allocations in 3 rollouts (bound {bound})"

@@ -39,8 +39,9 @@
 //!
 //! [`Ensemble::rollout_until`] (the planner's entry point) cuts the sequences into one
 //! parallel task per thread, each running the whole horizon for its sequences (their
-//! particles plus the mean path, `E` extra rows per sequence), and calls a `Fn + Sync`
-//! callback per task and step with the task's sequence range; [`Ensemble::rollout`]
+//! particles plus the mean path, `E` extra rows per sequence); a thread that finishes
+//! first takes over half of another's remaining sequences at its next step. It calls a
+//! `Fn + Sync` callback per task and step with the task's sequence range; [`Ensemble::rollout`]
 //! replays the stored horizon to an `FnMut` callback with all sequences per step. Neither
 //! allocates once the workspace has grown. It is `&self`: share the model as
 //! `Arc<Ensemble>` between query threads, each with its own [`RolloutWorkspace`].

@@ -2,7 +2,8 @@
 //! path with the aleatoric / epistemic uncertainties of thesis eq. 5.13–5.16.
 
 use std::ops::ControlFlow;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
 
 use foresight_proto::Propagation;
 use rayon::prelude::*;
@@ -102,7 +103,56 @@ pub struct RolloutStep<'a> {
 #[derive(Debug, Clone, Default)]
 pub struct RolloutWorkspace {
     tasks: Vec<TaskWorkspace>,
+    /// One per rollout worker (index as `tasks`): how idle workers take over part of its
+    /// sequences.
+    handoff: Vec<Handoff>,
     replay: Replay,
+}
+
+/// Work sharing between rollout workers. A worker that has finished asks the worker with
+/// the most work left for part of its sequences; that worker answers at its next step
+/// boundary (or when it finishes) by handing over the upper half of its sequences with
+/// their current particle and mean-path states, and both go on from the same step. Every
+/// result is keyed by global sequence and particle indices, so who runs a sequence
+/// changes nothing, and each (step, sequence) is still computed and reported once, in
+/// step order per sequence.
+#[derive(Default)]
+struct Handoff {
+    /// Sequences × steps the worker still has to run (0 before it starts and once it has
+    /// finished).
+    remaining: AtomicUsize,
+    /// Another worker waits for an answer in `gift` (set and cleared under its lock).
+    asked: AtomicBool,
+    /// The answer to the last request is in `gift`.
+    answered: AtomicBool,
+    gift: Mutex<Gift>,
+}
+
+/// What a worker hands over: sequences `s0..s1` from step `h0` on, with `state` holding
+/// their particle rows then their mean-path rows (`(s1 − s0)·(P + E)·obs_dim` values);
+/// `s0 == s1` is a refusal. `alive` is whether the worker runs a task (may be asked).
+#[derive(Default)]
+struct Gift {
+    alive: bool,
+    s0: usize,
+    s1: usize,
+    h0: usize,
+    state: Vec<f32>,
+}
+
+impl Clone for Handoff {
+    /// Fresh slots (the state of a finished rollout is not worth copying).
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for Handoff {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Handoff")
+            .field("remaining", &self.remaining.load(Ordering::Relaxed))
+            .finish()
+    }
 }
 
 /// The buffers of one rollout task (its sequences, for the whole horizon).
@@ -199,8 +249,11 @@ const NOISE_TAG: u64 = 0x6e6f_6973_6500_0000;
 const MIN_SEQ_PER_TASK: usize = 4;
 /// Rollout tasks per thread. One: the largest row segments per member and kernel call
 /// (full row vectors) and no scheduling overhead; measured faster on the 2-core VM than
-/// two per thread (which would let an idle thread steal when the other is preempted).
+/// two per thread. A thread that finishes first takes over half of another's remaining
+/// sequences instead ([`Handoff`]).
 const ROLLOUT_TASKS_PER_THREAD: usize = 1;
+/// Fewest steps left for a handoff to be worth its copy and the smaller calls after it.
+const MIN_STEPS_TO_HAND_OFF: usize = 2;
 
 /// Number of rollout tasks for `n_seq` sequences on `threads` threads: up to
 /// [`ROLLOUT_TASKS_PER_THREAD`] per thread, a multiple of the thread count when there is
@@ -224,6 +277,55 @@ struct TaskCtx<'a> {
     req: &'a RolloutRequest<'a>,
     packed: Option<&'a super::kernel::PackedNets>,
     stop: &'a AtomicBool,
+    /// One per worker.
+    slots: &'a [Handoff],
+}
+
+/// How long a worker waits for an answer to its request for sequences before it stops
+/// helping: a worker answers at its next step boundary, so this is only reached when the
+/// asked worker cannot run (a preempted thread, or a callback that blocks).
+const HANDOFF_WAIT: std::time::Duration = std::time::Duration::from_millis(50);
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Answers a pending request on `slot` at the start of step `h`: hands over the upper
+/// half of the task's sequences with their current states, or refuses when fewer than
+/// `2 · MIN_SEQ_PER_TASK` sequences or [`MIN_STEPS_TO_HAND_OFF`] steps are left.
+fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize) {
+    let mut g = lock(&slot.gift);
+    if !slot.asked.load(Ordering::Relaxed) {
+        return;
+    }
+    slot.asked.store(false, Ordering::Relaxed);
+    let worth = sh.ns >= 2 * MIN_SEQ_PER_TASK && sh.hz - h >= MIN_STEPS_TO_HAND_OFF;
+    let give = if worth { sh.ns / 2 } else { 0 };
+    let keep = sh.ns - give;
+    (g.s0, g.s1, g.h0) = (sh.s0 + keep, sh.s0 + sh.ns, h);
+    if give > 0 {
+        let (p, e, od) = (sh.p, sh.e, sh.od);
+        let np = give * p * od;
+        g.state[..np].copy_from_slice(&ws.cur[keep * p * od..sh.ns * p * od]);
+        if sh.mean_path {
+            g.state[np..np + give * e * od]
+                .copy_from_slice(&ws.mean_cur[keep * e * od..sh.ns * e * od]);
+        }
+        sh.ns = keep;
+        sh.n = keep * p;
+    }
+    slot.answered.store(true, Ordering::Release);
+}
+
+/// Marks the worker of `slot` as not running a task, refusing a pending request.
+fn retire(slot: &Handoff) {
+    let mut g = lock(&slot.gift);
+    g.alive = false;
+    slot.remaining.store(0, Ordering::Relaxed);
+    if slot.asked.swap(false, Ordering::Relaxed) {
+        (g.s0, g.s1) = (0, 0);
+        slot.answered.store(true, Ordering::Release);
+    }
 }
 
 impl Ensemble {
@@ -367,8 +469,12 @@ impl Ensemble {
     /// The sequences are cut into contiguous sets, one rayon task each, and each task runs
     /// the **whole horizon** for its sequences (all their particles and mean-path rows, on
     /// every member they need), with its own buffers: no synchronisation between steps.
+    /// A task that finishes first takes over the upper half of another task's remaining
+    /// sequences at that task's next step boundary (see `Handoff`), so a sequence's steps
+    /// may be reported by two tasks in turn, and the ranges reported change mid-horizon.
     /// `on_step` is therefore called concurrently from several threads (for disjoint
-    /// sequence sets, in step order within a set) and must be `Fn + Sync`.
+    /// sequence ranges; every (step, sequence) once, in step order per sequence) and must
+    /// be `Fn + Sync`.
     ///
     /// Propagation (thesis 5.2.3):
     /// - [`Propagation::Ts1`]: at every step each sequence's particles are randomly
@@ -401,38 +507,46 @@ impl Ensemble {
         if ws.tasks.len() < tasks {
             ws.tasks.resize_with(tasks, TaskWorkspace::default);
         }
+        if ws.handoff.len() < tasks {
+            ws.handoff.resize_with(tasks, Handoff::default);
+        }
         let stop = AtomicBool::new(false);
+        let RolloutWorkspace {
+            tasks: task_ws,
+            handoff,
+            ..
+        } = ws;
         let ctx = TaskCtx {
             req,
             // The weights packed for the inference kernel, once per model snapshot.
             packed: self.packed(),
             stop: &stop,
+            slots: &handoff[..tasks],
         };
-        let run = |t: usize, tw: &mut TaskWorkspace| {
-            let (s0, s1) = (ns * t / tasks, ns * (t + 1) / tasks);
-            self.rollout_task(&ctx, tw, s0, s1, &on_step)
+        let run = |w: usize, tw: &mut TaskWorkspace| {
+            let (s0, s1) = (ns * w / tasks, ns * (w + 1) / tasks);
+            self.rollout_worker(&ctx, w, tw, s0, s1, &on_step)
         };
         let done = if tasks == 1 {
-            run(0, &mut ws.tasks[0])
+            run(0, &mut task_ws[0])
         } else {
-            ws.tasks[..tasks]
+            task_ws[..tasks]
                 .par_iter_mut()
                 .with_max_len(1)
                 .enumerate()
-                .map(|(t, tw)| run(t, tw))
+                .map(|(w, tw)| run(w, tw))
                 .reduce(|| true, |a, b| a && b)
         };
         Ok(done)
     }
 
-    /// One rollout task: sequences `s0..s1` for the whole horizon. Returns whether every
-    /// step ran. Each step: deal the rows to the members ([`deal_rows`]), run them through
-    /// the members with sampling in the same pass ([`Ensemble::predict_step`]), let
-    /// expectation particles follow their mean path ([`follow_mean_paths`]), compute the
-    /// mean-path uncertainties ([`mean_path_uncertainty`]), report and advance.
-    fn rollout_task<F>(
+    /// Rollout worker `w`: its own sequences `s0..s1` for the whole horizon, then parts
+    /// of the others' ([`Handoff`]) until none is worth taking. Returns whether every step
+    /// it ran was reported without a stop.
+    fn rollout_worker<F>(
         &self,
         ctx: &TaskCtx<'_>,
+        w: usize,
         ws: &mut TaskWorkspace,
         s0: usize,
         s1: usize,
@@ -441,22 +555,139 @@ impl Ensemble {
     where
         F: Fn(&RolloutStep<'_>) -> ControlFlow<()> + Sync,
     {
+        let slot = &ctx.slots[w];
+        let mut sh = self.prepare_task(ctx.req, ws, s0, s1, true);
+        {
+            // Room for the largest gift this worker can make, before anyone may ask.
+            let mut g = lock(&slot.gift);
+            grow(&mut g.state, sh.ns * (sh.p + sh.e) * sh.od);
+            g.alive = true;
+        }
+        let mut done = self.rollout_task(ctx, slot, ws, &mut sh, 0, on_step);
+        retire(slot);
+        while done && ctx.slots.len() > 1 {
+            let Some((mut sh, h0)) = self.take_over(ctx, w, ws) else {
+                break;
+            };
+            done = self.rollout_task(ctx, slot, ws, &mut sh, h0, on_step);
+            retire(slot);
+        }
+        done
+    }
+
+    /// Asks the worker with the most work left for part of its sequences and waits for
+    /// the answer; on a gift, loads its states into `ws` and returns its shape and first
+    /// step, with this worker's slot open to requests again. `None` when no worker has
+    /// enough left, the rollout stops, or no answer came in time (a worker answers at its
+    /// next step boundary; the request is withdrawn after [`HANDOFF_WAIT`]).
+    fn take_over(
+        &self,
+        ctx: &TaskCtx<'_>,
+        w: usize,
+        ws: &mut TaskWorkspace,
+    ) -> Option<(TaskShape, usize)> {
+        loop {
+            if ctx.stop.load(Ordering::Relaxed) {
+                return None;
+            }
+            let (v, most) = ctx
+                .slots
+                .iter()
+                .enumerate()
+                .filter(|&(i, _)| i != w)
+                .map(|(i, s)| (i, s.remaining.load(Ordering::Relaxed)))
+                .max_by_key(|&(_, r)| r)?;
+            if most == 0 {
+                return None;
+            }
+            let victim = &ctx.slots[v];
+            {
+                let g = lock(&victim.gift);
+                if !g.alive || victim.asked.load(Ordering::Relaxed) {
+                    drop(g);
+                    std::thread::yield_now();
+                    continue;
+                }
+                victim.answered.store(false, Ordering::Relaxed);
+                victim.asked.store(true, Ordering::Release);
+            }
+            let start = std::time::Instant::now();
+            let mut spins = 0u32;
+            while !victim.answered.load(Ordering::Acquire) {
+                if spins < 100 {
+                    std::hint::spin_loop();
+                    spins += 1;
+                } else if start.elapsed() < HANDOFF_WAIT {
+                    std::thread::yield_now();
+                } else {
+                    let g = lock(&victim.gift);
+                    if victim.answered.load(Ordering::Acquire) {
+                        drop(g);
+                        break;
+                    }
+                    // Withdrawn under the lock: the worker will not answer it.
+                    victim.asked.store(false, Ordering::Relaxed);
+                    return None;
+                }
+            }
+            let g = lock(&victim.gift);
+            victim.answered.store(false, Ordering::Relaxed);
+            if g.s1 > g.s0 {
+                let sh = self.prepare_task(ctx.req, ws, g.s0, g.s1, false);
+                let (np, nm) = (sh.n * sh.od, sh.ns * sh.e * sh.od);
+                ws.cur[..np].copy_from_slice(&g.state[..np]);
+                if sh.mean_path {
+                    ws.mean_cur[..nm].copy_from_slice(&g.state[np..np + nm]);
+                }
+                let h0 = g.h0;
+                drop(g);
+                lock(&ctx.slots[w].gift).alive = true;
+                return Some((sh, h0));
+            }
+        }
+    }
+
+    /// One rollout task: the sequences of `sh` from step `h0` to the end of the horizon.
+    /// Returns whether every step ran. Each step: answer a pending request for part of
+    /// the sequences ([`Handoff`]), deal the rows to the members ([`deal_rows`]), run them
+    /// through the members with sampling in the same pass ([`Ensemble::predict_step`]),
+    /// let expectation particles follow their mean path ([`follow_mean_paths`]), compute
+    /// the mean-path uncertainties ([`mean_path_uncertainty`]), report and advance.
+    fn rollout_task<F>(
+        &self,
+        ctx: &TaskCtx<'_>,
+        slot: &Handoff,
+        ws: &mut TaskWorkspace,
+        sh: &mut TaskShape,
+        h0: usize,
+        on_step: &F,
+    ) -> bool
+    where
+        F: Fn(&RolloutStep<'_>) -> ControlFlow<()> + Sync,
+    {
         let req = ctx.req;
-        let sh = self.prepare_task(req, ws, s0, s1);
-        for h in 0..sh.hz {
+        for h in h0..sh.hz {
             if h > 0 && ctx.stop.load(Ordering::Relaxed) {
                 return false;
             }
-            deal_rows(&sh, req, h, ws);
-            self.predict_step(ctx, &sh, h, ws);
+            if slot.asked.load(Ordering::Acquire) {
+                hand_off(slot, sh, ws, h);
+            }
+            let left = sh.hz - h;
+            let stealable = sh.ns >= 2 * MIN_SEQ_PER_TASK && left >= MIN_STEPS_TO_HAND_OFF;
+            slot.remaining
+                .store(if stealable { sh.ns * left } else { 0 }, Ordering::Relaxed);
+            let sh = &*sh;
+            deal_rows(sh, req, h, ws);
+            self.predict_step(ctx, sh, h, ws);
             if sh.expectation {
-                follow_mean_paths(&sh, ws);
+                follow_mean_paths(sh, ws);
             }
             if req.uncertainty {
-                mean_path_uncertainty(&sh, ws);
-                particle_uncertainty(&sh, ws);
+                mean_path_uncertainty(sh, ws);
+                particle_uncertainty(sh, ws);
             }
-            let flow = on_step(&report(&sh, h, req.uncertainty, ws));
+            let flow = on_step(&report(sh, h, req.uncertainty, ws));
             std::mem::swap(&mut ws.cur, &mut ws.next);
             std::mem::swap(&mut ws.mean_cur, &mut ws.mean_next);
             if flow.is_break() {
@@ -469,14 +700,15 @@ impl Ensemble {
         true
     }
 
-    /// The shape of the task for sequences `s0..s1`: grows its buffers to it and starts
-    /// every particle and mean-path row at the start observation.
+    /// The shape of the task for sequences `s0..s1`: grows its buffers to it and, with
+    /// `from_start`, starts every particle and mean-path row at the start observation.
     fn prepare_task(
         &self,
         req: &RolloutRequest<'_>,
         ws: &mut TaskWorkspace,
         s0: usize,
         s1: usize,
+        from_start: bool,
     ) -> TaskShape {
         let (od, dim, e) = (self.obs_dim, self.target_dim(), self.members());
         let (ns, p) = (s1 - s0, req.particles);
@@ -509,11 +741,13 @@ impl Ensemble {
             grow(&mut ws.ent, 2 * ns * od);
             grow(&mut ws.part_var, n);
         }
-        for i in 0..n {
-            ws.cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
-        }
-        for i in 0..ns * e {
-            ws.mean_cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
+        if from_start {
+            for i in 0..n {
+                ws.cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
+            }
+            for i in 0..ns * e {
+                ws.mean_cur[i * od..(i + 1) * od].copy_from_slice(req.start_obs);
+            }
         }
         TaskShape {
             od,

@@ -827,6 +827,87 @@ fn rollout_tasks_do_not_depend_on_thread_count() {
     }
 }
 
+/// A worker that finishes first takes over half of a slower worker's remaining sequences
+/// at a step boundary: with the first worker's callback slowed down, the other one
+/// reports ranges that neither started with, every (step, sequence) is reported exactly
+/// once and in step order, and the results are those of a one-thread rollout, for every
+/// propagation, twice through one workspace.
+#[test]
+fn idle_workers_take_over_sequences() {
+    let m = rollout_model();
+    let (ns, hz, p) = (40usize, 12usize, 3usize);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.43).sin()).collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    for prop in [
+        Propagation::Ts1,
+        Propagation::TsInf,
+        Propagation::Expectation,
+    ] {
+        let req = RolloutRequest {
+            start_obs: &start,
+            actions: &actions,
+            n_seq: ns,
+            horizon: hz,
+            particles: p,
+            propagation: prop,
+            uncertainty: true,
+            seed: 5,
+        };
+        let want = m.rollout_collect(&req).unwrap();
+        let mut ws = RolloutWorkspace::default();
+        for _ in 0..2 {
+            let seen = std::sync::Mutex::new(Vec::new());
+            let out = std::sync::Mutex::new(vec![0.0f32; hz * ns * p * 3]);
+            let unc = std::sync::Mutex::new(vec![0.0f32; hz * ns]);
+            let done = pool.install(|| {
+                m.rollout_until(&req, &mut ws, |st| {
+                    // The first worker's sequences are slow to report.
+                    if st.seq0 < ns / 2 {
+                        std::thread::sleep(std::time::Duration::from_millis(3));
+                    }
+                    seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
+                    let at = (st.h * ns + st.seq0) * p * 3;
+                    out.lock().unwrap()[at..at + st.next_states.len()]
+                        .copy_from_slice(st.next_states);
+                    let u = st.uncertainty.unwrap().epistemic_var;
+                    unc.lock().unwrap()[st.h * ns + st.seq0..][..u.len()].copy_from_slice(u);
+                    std::ops::ControlFlow::Continue(())
+                })
+                .unwrap()
+            });
+            assert!(done);
+            assert_eq!(out.into_inner().unwrap(), want.states, "{prop:?}");
+            assert_eq!(unc.into_inner().unwrap(), want.epistemic_var, "{prop:?}");
+            let seen = seen.into_inner().unwrap();
+            let mut count = vec![0usize; hz * ns];
+            let mut last = vec![None; ns];
+            for &(h, s0, n) in &seen {
+                for s in s0..s0 + n {
+                    count[h * ns + s] += 1;
+                    assert!(
+                        last[s].is_none_or(|l| l < h),
+                        "{prop:?}: steps of {s} out of order"
+                    );
+                    last[s] = Some(h);
+                }
+            }
+            assert!(
+                count.iter().all(|&c| c == 1),
+                "{prop:?}: every (step, sequence) once"
+            );
+            assert!(
+                seen.iter()
+                    .any(|&(_, s0, n)| (s0, n) != (0, ns / 2) && (s0, n) != (ns / 2, ns / 2)),
+                "{prop:?}: no sequences changed hands: {seen:?}"
+            );
+        }
+    }
+}
+
 /// The packed weights belong to a model snapshot and can never be stale: after the
 /// weights change (direct mutation or training) predictions and rollouts use the new
 /// weights, exactly as a fresh copy of the changed model (packed anew) does.
