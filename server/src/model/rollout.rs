@@ -272,6 +272,45 @@ fn rollout_task_count(n_seq: usize, threads: usize) -> usize {
     }
 }
 
+/// Sequences per unit of the split between rollout tasks (and of a handoff): the fewest
+/// whose rows fill whole 8-lane vectors in every member's call, when every member gets the
+/// same number of rows per sequence and step (`P/E` sampled particles when `E` divides
+/// `P`, plus one mean-path row). A call's last partial vector costs a whole one, so at
+/// small budgets (two tasks of 17 sequences at 5 particles: 34 rows per member) splitting
+/// on this grain leaves one such vector where there were two. 1 when the counts vary.
+fn seq_grain(req: &RolloutRequest<'_>, members: usize) -> usize {
+    let mean = usize::from(req.uncertainty || req.propagation == Propagation::Expectation);
+    let particles = match req.propagation {
+        Propagation::Expectation => 0,
+        _ if req.particles % members == 0 => req.particles / members,
+        _ => return 1,
+    };
+    match particles + mean {
+        0 => 1,
+        r => 8 / gcd(8, r),
+    }
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+/// The first sequence of task `t` of `tasks` over `ns` sequences: the even split rounded
+/// to a multiple of `grain` when every task has at least two grains (so that rounding
+/// keeps the tasks apart), else the even split; `ns` for `t = tasks`.
+fn task_start(ns: usize, t: usize, tasks: usize, grain: usize) -> usize {
+    let even = ns * t / tasks;
+    if t == 0 || t >= tasks || ns / tasks < 2 * grain {
+        even
+    } else {
+        (even + grain / 2) / grain * grain
+    }
+}
+
 /// What every rollout task shares.
 struct TaskCtx<'a> {
     req: &'a RolloutRequest<'a>,
@@ -279,6 +318,8 @@ struct TaskCtx<'a> {
     stop: &'a AtomicBool,
     /// One per worker.
     slots: &'a [Handoff],
+    /// [`seq_grain`] of the request.
+    grain: usize,
 }
 
 /// How long a worker waits for an answer to its request for sequences before it stops
@@ -291,16 +332,24 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 }
 
 /// Answers a pending request on `slot` at the start of step `h`: hands over the upper
-/// half of the task's sequences with their current states, or refuses when fewer than
+/// half of the task's sequences (on the split's grain, [`seq_grain`]) with their current
+/// states, or refuses when fewer than
 /// `2 · MIN_SEQ_PER_TASK` sequences or [`MIN_STEPS_TO_HAND_OFF`] steps are left.
-fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize) {
+fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize, grain: usize) {
     let mut g = lock(&slot.gift);
     if !slot.asked.load(Ordering::Relaxed) {
         return;
     }
     slot.asked.store(false, Ordering::Relaxed);
     let worth = sh.ns >= 2 * MIN_SEQ_PER_TASK && sh.hz - h >= MIN_STEPS_TO_HAND_OFF;
-    let give = if worth { sh.ns / 2 } else { 0 };
+    // Half, on the grain of the split where that leaves enough on both sides.
+    let half = sh.ns / 2;
+    let on_grain = half / grain * grain;
+    let give = match worth {
+        false => 0,
+        true if on_grain >= MIN_SEQ_PER_TASK => on_grain,
+        true => half,
+    };
     let keep = sh.ns - give;
     (g.s0, g.s1, g.h0) = (sh.s0 + keep, sh.s0 + sh.ns, h);
     if give > 0 {
@@ -522,9 +571,11 @@ impl Ensemble {
             packed: self.packed(),
             stop: &stop,
             slots: &handoff[..tasks],
+            grain: seq_grain(req, self.members()),
         };
         let run = |w: usize, tw: &mut TaskWorkspace| {
-            let (s0, s1) = (ns * w / tasks, ns * (w + 1) / tasks);
+            let g = ctx.grain;
+            let (s0, s1) = (task_start(ns, w, tasks, g), task_start(ns, w + 1, tasks, g));
             self.rollout_worker(&ctx, w, tw, s0, s1, &on_step)
         };
         let done = if tasks == 1 {
@@ -671,7 +722,7 @@ impl Ensemble {
                 return false;
             }
             if slot.asked.load(Ordering::Acquire) {
-                hand_off(slot, sh, ws, h);
+                hand_off(slot, sh, ws, h, ctx.grain);
             }
             let left = sh.hz - h;
             let stealable = sh.ns >= 2 * MIN_SEQ_PER_TASK && left >= MIN_STEPS_TO_HAND_OFF;
@@ -1217,4 +1268,53 @@ pub struct Trajectories {
     pub aleatoric_particles: Vec<f32>,
     /// `[horizon, n_seq, E, obs_dim]` mean-path states.
     pub mean_path: Vec<f32>,
+}
+
+#[cfg(test)]
+mod split_tests {
+    use super::*;
+
+    /// The split's grain fills whole vectors where the rows per member are fixed, and the
+    /// task bounds stay ordered, non-empty and on the grain when the tasks are large.
+    #[test]
+    fn split_follows_the_grain() {
+        let req = |particles, propagation, uncertainty| RolloutRequest {
+            start_obs: &[],
+            actions: &[],
+            n_seq: 0,
+            horizon: 1,
+            particles,
+            propagation,
+            uncertainty,
+            seed: 0,
+        };
+        // P = E = 5 with the mean path: 2 rows per sequence and member, 4 sequences fill 8.
+        assert_eq!(seq_grain(&req(5, Propagation::Ts1, true), 5), 4);
+        // P = 20, E = 5: 4 + 1 rows, 8 sequences.
+        assert_eq!(seq_grain(&req(20, Propagation::TsInf, true), 5), 8);
+        // Without the mean path, P = 10, E = 5: 2 rows.
+        assert_eq!(seq_grain(&req(10, Propagation::Ts1, false), 5), 4);
+        // Expectation: one mean-path row per member.
+        assert_eq!(seq_grain(&req(7, Propagation::Expectation, false), 5), 8);
+        // P = 7 on 5 members: the counts vary with the shuffle.
+        assert_eq!(seq_grain(&req(7, Propagation::Ts1, true), 5), 1);
+        assert_eq!(task_start(34, 1, 2, 4), 16);
+        for ns in 1..200 {
+            for tasks in 1..=4usize.min(ns) {
+                for grain in [1, 4, 8] {
+                    let b: Vec<usize> = (0..=tasks)
+                        .map(|t| task_start(ns, t, tasks, grain))
+                        .collect();
+                    assert_eq!((b[0], b[tasks]), (0, ns));
+                    assert!(
+                        b.windows(2).all(|w| w[0] < w[1]),
+                        "{ns} {tasks} {grain}: {b:?}"
+                    );
+                    if ns / tasks >= 2 * grain {
+                        assert!(b[..tasks].iter().all(|&x| x % grain == 0), "{b:?}");
+                    }
+                }
+            }
+        }
+    }
 }

@@ -866,7 +866,7 @@ fn idle_workers_take_over_sequences() {
             let done = pool.install(|| {
                 m.rollout_until(&req, &mut ws, |st| {
                     // The first worker's sequences are slow to report.
-                    if st.seq0 < ns / 2 {
+                    if st.seq0 == 0 {
                         std::thread::sleep(std::time::Duration::from_millis(3));
                     }
                     seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
@@ -899,9 +899,15 @@ fn idle_workers_take_over_sequences() {
                 count.iter().all(|&c| c == 1),
                 "{prop:?}: every (step, sequence) once"
             );
+            // The tasks' ranges at the first step, and one reported later that is none of them.
+            let first: Vec<(usize, usize)> = seen
+                .iter()
+                .filter(|r| r.0 == 0)
+                .map(|r| (r.1, r.2))
+                .collect();
+            assert_eq!(first.len(), 2, "{prop:?}: two tasks");
             assert!(
-                seen.iter()
-                    .any(|&(_, s0, n)| (s0, n) != (0, ns / 2) && (s0, n) != (ns / 2, ns / 2)),
+                seen.iter().any(|&(_, s0, n)| !first.contains(&(s0, n))),
                 "{prop:?}: no sequences changed hands: {seen:?}"
             );
         }
