@@ -282,7 +282,7 @@ fn seq_grain(req: &RolloutRequest<'_>, members: usize) -> usize {
     let mean = usize::from(req.uncertainty || req.propagation == Propagation::Expectation);
     let particles = match req.propagation {
         Propagation::Expectation => 0,
-        _ if req.particles % members == 0 => req.particles / members,
+        _ if req.particles.is_multiple_of(members) => req.particles / members,
         _ => return 1,
     };
     match particles + mean {
