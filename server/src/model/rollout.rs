@@ -130,7 +130,8 @@ struct Handoff {
 
 /// What a worker hands over: sequences `s0..s1` from step `h0` on, with `state` holding
 /// their particle rows then their mean-path rows (`(s1 − s0)·(P + E)·obs_dim` values);
-/// `s0 == s1` is a refusal. `alive` is whether the worker runs a task (may be asked).
+/// `s0 == s1` is a refusal. `alive` is whether the worker runs a task (may be asked);
+/// `waiter` is the asking thread, woken with the answer.
 #[derive(Default)]
 struct Gift {
     alive: bool,
@@ -138,6 +139,8 @@ struct Gift {
     s1: usize,
     h0: usize,
     state: Vec<f32>,
+    /// The asking worker's thread, unparked with the answer.
+    waiter: Option<std::thread::Thread>,
 }
 
 impl Clone for Handoff {
@@ -322,9 +325,9 @@ struct TaskCtx<'a> {
     grain: usize,
 }
 
-/// How long a worker waits for an answer to its request for sequences before it stops
-/// helping: a worker answers at its next step boundary, so this is only reached when the
-/// asked worker cannot run (a preempted thread, or a callback that blocks).
+/// How long a worker waits (parked) for an answer to its request for sequences before it
+/// stops helping: a worker answers at its next step boundary, so this is only reached
+/// when the asked worker cannot run (a preempted thread, or a callback that blocks).
 const HANDOFF_WAIT: std::time::Duration = std::time::Duration::from_millis(50);
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -364,6 +367,9 @@ fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize, gr
         sh.n = keep * p;
     }
     slot.answered.store(true, Ordering::Release);
+    if let Some(t) = g.waiter.take() {
+        t.unpark();
+    }
 }
 
 /// Marks the worker of `slot` as not running a task, refusing a pending request.
@@ -374,6 +380,9 @@ fn retire(slot: &Handoff) {
     if slot.asked.swap(false, Ordering::Relaxed) {
         (g.s0, g.s1) = (0, 0);
         slot.answered.store(true, Ordering::Release);
+        if let Some(t) = g.waiter.take() {
+            t.unpark();
+        }
     }
 }
 
@@ -629,8 +638,9 @@ impl Ensemble {
     /// Asks the worker with the most work left for part of its sequences and waits for
     /// the answer; on a gift, loads its states into `ws` and returns its shape and first
     /// step, with this worker's slot open to requests again. `None` when no worker has
-    /// enough left, the rollout stops, or no answer came in time (a worker answers at its
-    /// next step boundary; the request is withdrawn after [`HANDOFF_WAIT`]).
+    /// enough left, the one with the most is already asked or finishing, the rollout
+    /// stops, or no answer came in time (a worker answers at its next step boundary; the
+    /// request is withdrawn after [`HANDOFF_WAIT`]). Waits parked, never spinning.
     fn take_over(
         &self,
         ctx: &TaskCtx<'_>,
@@ -653,33 +663,31 @@ impl Ensemble {
             }
             let victim = &ctx.slots[v];
             {
-                let g = lock(&victim.gift);
+                let mut g = lock(&victim.gift);
                 if !g.alive || victim.asked.load(Ordering::Relaxed) {
-                    drop(g);
-                    std::thread::yield_now();
-                    continue;
+                    // Finishing, or already asked by another worker: not worth a wait.
+                    return None;
                 }
+                g.waiter = Some(std::thread::current());
                 victim.answered.store(false, Ordering::Relaxed);
                 victim.asked.store(true, Ordering::Release);
             }
+            // Parked, not spinning: the thread's core may serve others meanwhile.
             let start = std::time::Instant::now();
-            let mut spins = 0u32;
             while !victim.answered.load(Ordering::Acquire) {
-                if spins < 100 {
-                    std::hint::spin_loop();
-                    spins += 1;
-                } else if start.elapsed() < HANDOFF_WAIT {
-                    std::thread::yield_now();
-                } else {
-                    let g = lock(&victim.gift);
-                    if victim.answered.load(Ordering::Acquire) {
-                        drop(g);
-                        break;
-                    }
-                    // Withdrawn under the lock: the worker will not answer it.
-                    victim.asked.store(false, Ordering::Relaxed);
-                    return None;
+                let waited = start.elapsed();
+                if waited < HANDOFF_WAIT {
+                    std::thread::park_timeout(HANDOFF_WAIT - waited);
+                    continue;
                 }
+                let mut g = lock(&victim.gift);
+                if victim.answered.load(Ordering::Acquire) {
+                    break;
+                }
+                // Withdrawn under the lock: the worker will not answer it.
+                victim.asked.store(false, Ordering::Relaxed);
+                g.waiter = None;
+                return None;
             }
             let g = lock(&victim.gift);
             victim.answered.store(false, Ordering::Relaxed);

@@ -318,6 +318,33 @@ fn cartpole_one_step_nmse_below_005() {
     assert!(nmse < 0.05, "cartpole NMSE {nmse}");
 }
 
+/// Every propagation mode.
+const PROPAGATIONS: [Propagation; 3] = [
+    Propagation::Ts1,
+    Propagation::TsInf,
+    Propagation::Expectation,
+];
+
+/// A TS1 request with the mean path, seed 0.
+fn ts1_request<'a>(
+    start_obs: &'a [f32],
+    actions: &'a [f32],
+    n_seq: usize,
+    horizon: usize,
+    particles: usize,
+) -> RolloutRequest<'a> {
+    RolloutRequest {
+        start_obs,
+        actions,
+        n_seq,
+        horizon,
+        particles,
+        propagation: Propagation::Ts1,
+        uncertainty: true,
+        seed: 0,
+    }
+}
+
 fn rollout_model() -> Ensemble {
     let spec = EnsembleSpec {
         members: 4,
@@ -776,11 +803,7 @@ fn rollout_tasks_do_not_depend_on_thread_count() {
     let (ns, hz, p) = (37usize, 4usize, 7usize);
     let start = [0.3f32, -0.2, 0.5];
     let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.61).sin()).collect();
-    for prop in [
-        Propagation::Ts1,
-        Propagation::TsInf,
-        Propagation::Expectation,
-    ] {
+    for prop in PROPAGATIONS {
         for uncertainty in [true, false] {
             let req = RolloutRequest {
                 start_obs: &start,
@@ -842,20 +865,11 @@ fn idle_workers_take_over_sequences() {
         .num_threads(2)
         .build()
         .unwrap();
-    for prop in [
-        Propagation::Ts1,
-        Propagation::TsInf,
-        Propagation::Expectation,
-    ] {
+    for prop in PROPAGATIONS {
         let req = RolloutRequest {
-            start_obs: &start,
-            actions: &actions,
-            n_seq: ns,
-            horizon: hz,
-            particles: p,
             propagation: prop,
-            uncertainty: true,
             seed: 5,
+            ..ts1_request(&start, &actions, ns, hz, p)
         };
         let want = m.rollout_collect(&req).unwrap();
         let mut ws = RolloutWorkspace::default();

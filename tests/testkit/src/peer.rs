@@ -49,7 +49,8 @@ impl Peer {
         }
     }
 
-    /// One query: `Some(Ok(bytes))`, `Some(Err(error reply))` or `None` (no answer).
+    /// One query: `Some(Ok(bytes))`, `Some(Err(error reply))` or `None` (no answer,
+    /// Zenoh's own "Timeout" included).
     pub fn raw(
         &self,
         key: &str,
@@ -66,7 +67,12 @@ impl Peer {
             Ok(s) => Ok(s.payload().to_bytes().into_owned()),
             Err(e) => {
                 let bytes = e.payload().to_bytes();
-                // Zenoh itself answers "Timeout" when no reply came in time.
+                // Zenoh itself answers "Timeout" when no reply came in time: no daemon
+                // answered (a test killed it with the query in flight), as the client
+                // library reads it.
+                if bytes.as_ref() == b"Timeout" {
+                    return None;
+                }
                 Err(decode(&bytes).unwrap_or_else(|_| {
                     panic!(
                         "{key}: not an ErrorReply: {:?} (no answer within {timeout:?}?)",
