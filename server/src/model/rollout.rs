@@ -258,6 +258,12 @@ const ROLLOUT_TASKS_PER_THREAD: usize = 1;
 /// Fewest steps left for a handoff to be worth its copy and the smaller calls after it.
 const MIN_STEPS_TO_HAND_OFF: usize = 2;
 
+/// Whether a task with `ns` sequences and `left` steps to run hands part of them over
+/// when asked (and so advertises its work as worth asking for).
+fn worth_handing_off(ns: usize, left: usize) -> bool {
+    ns >= 2 * MIN_SEQ_PER_TASK && left >= MIN_STEPS_TO_HAND_OFF
+}
+
 /// Number of rollout tasks for `n_seq` sequences on `threads` threads: up to
 /// [`ROLLOUT_TASKS_PER_THREAD`] per thread, a multiple of the thread count when there is
 /// more than one per thread, each with at least [`MIN_SEQ_PER_TASK`] sequences when
@@ -337,14 +343,15 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 /// Answers a pending request on `slot` at the start of step `h`: hands over the upper
 /// half of the task's sequences (on the split's grain, [`seq_grain`]) with their current
 /// states, or refuses when fewer than
-/// `2 · MIN_SEQ_PER_TASK` sequences or [`MIN_STEPS_TO_HAND_OFF`] steps are left.
+/// `2 · MIN_SEQ_PER_TASK` sequences or [`MIN_STEPS_TO_HAND_OFF`] steps are left
+/// ([`worth_handing_off`]).
 fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize, grain: usize) {
     let mut g = lock(&slot.gift);
     if !slot.asked.load(Ordering::Relaxed) {
         return;
     }
     slot.asked.store(false, Ordering::Relaxed);
-    let worth = sh.ns >= 2 * MIN_SEQ_PER_TASK && sh.hz - h >= MIN_STEPS_TO_HAND_OFF;
+    let worth = worth_handing_off(sh.ns, sh.hz - h);
     // Half, on the grain of the split where that leaves enough on both sides.
     let half = sh.ns / 2;
     let on_grain = half / grain * grain;
@@ -733,7 +740,7 @@ impl Ensemble {
                 hand_off(slot, sh, ws, h, ctx.grain);
             }
             let left = sh.hz - h;
-            let stealable = sh.ns >= 2 * MIN_SEQ_PER_TASK && left >= MIN_STEPS_TO_HAND_OFF;
+            let stealable = worth_handing_off(sh.ns, left);
             slot.remaining
                 .store(if stealable { sh.ns * left } else { 0 }, Ordering::Relaxed);
             let sh = &*sh;
