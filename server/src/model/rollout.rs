@@ -288,7 +288,7 @@ fn rollout_task_count(n_seq: usize, threads: usize) -> usize {
 /// small budgets (two tasks of 17 sequences at 5 particles: 34 rows per member) splitting
 /// on this grain leaves one such vector where there were two. 1 when the counts vary.
 fn seq_grain(req: &RolloutRequest<'_>, members: usize) -> usize {
-    let mean = usize::from(req.uncertainty || req.propagation == Propagation::Expectation);
+    let mean = usize::from(runs_mean_path(req));
     let particles = match req.propagation {
         Propagation::Expectation => 0,
         _ if req.particles.is_multiple_of(members) => req.particles / members,
@@ -298,6 +298,12 @@ fn seq_grain(req: &RolloutRequest<'_>, members: usize) -> usize {
         0 => 1,
         r => 8 / gcd(8, r),
     }
+}
+
+/// Whether the request runs the PETSUS mean path: for its uncertainties, or as the
+/// particles' paths under expectation propagation.
+fn runs_mean_path(req: &RolloutRequest<'_>) -> bool {
+    req.uncertainty || req.propagation == Propagation::Expectation
 }
 
 fn gcd(a: usize, b: usize) -> usize {
@@ -624,15 +630,19 @@ impl Ensemble {
     {
         let slot = &ctx.slots[w];
         let mut sh = self.prepare_task(ctx.req, ws, s0, s1, true);
-        {
+        let shared = ctx.slots.len() > 1;
+        if shared {
             // Room for the largest gift this worker can make, before anyone may ask.
             let mut g = lock(&slot.gift);
             grow(&mut g.state, sh.ns * (sh.p + sh.e) * sh.od);
             g.alive = true;
         }
         let mut done = self.rollout_task(ctx, slot, ws, &mut sh, 0, on_step);
+        if !shared {
+            return done;
+        }
         retire(slot);
-        while done && ctx.slots.len() > 1 {
+        while done {
             let Some((mut sh, h0)) = self.take_over(ctx, w, ws) else {
                 break;
             };
@@ -780,7 +790,7 @@ impl Ensemble {
         let (ns, p) = (s1 - s0, req.particles);
         let expectation = req.propagation == Propagation::Expectation;
         let sample = !expectation;
-        let mean_path = req.uncertainty || expectation;
+        let mean_path = runs_mean_path(req);
         let n = ns * p;
         let per_seq = if sample { p.div_ceil(e) } else { 0 };
         ws.batch
