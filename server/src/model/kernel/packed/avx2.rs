@@ -19,6 +19,12 @@ unsafe impl Simd for Avx2 {
     type Half = Sse;
     const W: usize = 8;
     const PAIR_COLS: usize = 6;
+    #[inline]
+    #[target_feature(enable = "avx")]
+    unsafe fn pin(mut v: __m256) -> __m256 {
+        std::arch::asm!("/* {0} */", inout(ymm_reg) v, options(pure, nomem, nostack, preserves_flags));
+        v
+    }
     #[inline(always)]
     unsafe fn splat(x: f32) -> __m256 {
         _mm256_set1_ps(x)
@@ -83,6 +89,12 @@ unsafe impl Simd for Sse {
     type Half = Sse;
     const W: usize = 4;
     const PAIR_COLS: usize = 6;
+    #[inline]
+    #[target_feature(enable = "sse")]
+    unsafe fn pin(mut v: __m128) -> __m128 {
+        std::arch::asm!("/* {0} */", inout(xmm_reg) v, options(pure, nomem, nostack, preserves_flags));
+        v
+    }
     #[inline(always)]
     unsafe fn splat(x: f32) -> __m128 {
         _mm_set1_ps(x)

@@ -20,6 +20,12 @@ unsafe impl Simd for Avx512 {
     type Half = Avx2;
     const W: usize = 16;
     const PAIR_COLS: usize = 12;
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn pin(mut v: __m512) -> __m512 {
+        std::arch::asm!("/* {0} */", inout(zmm_reg) v, options(pure, nomem, nostack, preserves_flags));
+        v
+    }
     #[inline(always)]
     unsafe fn splat(x: f32) -> __m512 {
         _mm512_set1_ps(x)

@@ -31,6 +31,10 @@ pub(super) unsafe trait Simd {
     /// Columns of one micro-kernel call on two row vectors (`2 × PAIR_COLS` accumulators
     /// fit the register file with the loaded inputs and a broadcast weight).
     const PAIR_COLS: usize;
+    /// `v`, opaque to the compiler (an empty `asm!` with `v` in a register): a constant
+    /// passed through it stays in a register for a whole loop, where the compiler would
+    /// otherwise load it from the constant pool again at every use.
+    unsafe fn pin(v: Self::V) -> Self::V;
     /// All lanes `x`.
     unsafe fn splat(x: f32) -> Self::V;
     /// `W` values from `p` (unaligned).
@@ -74,16 +78,25 @@ unsafe fn fma_signed<S: Simd, const NEG: bool>(a: S::V, b: S::V, c: S::V) -> S::
     }
 }
 
+/// The coefficients of `q` in [`exp_reduced`], highest degree first.
+const EXP_Q: [f32; 4] = [8.363_346e-3, 4.187_685_6e-2, 0.166_665_76, 0.499_993_65];
+
 /// `eʳ = 1 + r·q(r)` with `q` the degree-4 near-minimax polynomial of `(eʳ − 1)/r` on
 /// `|r| ≤ ln 2 / 2`, or `e⁻ʳ` with `NEG` (every multiply-add negated): five multiply-adds.
 #[inline(always)]
 unsafe fn exp_reduced<S: Simd, const NEG: bool>(r: S::V) -> S::V {
-    let one = S::splat(1.0);
-    let mut q = fma_signed::<S, NEG>(S::splat(8.363_346e-3), r, S::splat(4.187_685_6e-2));
-    q = fma_signed::<S, NEG>(q, r, S::splat(0.166_665_76));
-    q = fma_signed::<S, NEG>(q, r, S::splat(0.499_993_65));
-    q = fma_signed::<S, NEG>(q, r, one);
-    fma_signed::<S, NEG>(q, r, one)
+    let q = EXP_Q.map(|c| S::splat(c));
+    exp_reduced_with::<S, NEG>(r, &q, S::splat(1.0))
+}
+
+/// [`exp_reduced`] with its coefficients `q` ([`EXP_Q`]) and `one` already in vectors.
+#[inline(always)]
+unsafe fn exp_reduced_with<S: Simd, const NEG: bool>(r: S::V, q: &[S::V; 4], one: S::V) -> S::V {
+    let mut p = fma_signed::<S, NEG>(q[0], r, q[1]);
+    p = fma_signed::<S, NEG>(p, r, q[2]);
+    p = fma_signed::<S, NEG>(p, r, q[3]);
+    p = fma_signed::<S, NEG>(p, r, one);
+    fma_signed::<S, NEG>(p, r, one)
 }
 
 /// `eˣ` (`NEG = false`) or `e⁻ˣ` (`NEG = true`): `x` clamped to `[-87, 88]` (mirrored for
@@ -109,25 +122,60 @@ pub(super) unsafe fn exp_signed<S: Simd, const NEG: bool>(x: S::V) -> S::V {
     S::mul(exp_reduced::<S, NEG>(r), S::shl23(t))
 }
 
-/// `x·σ(x) = x / (1 + e⁻ˣ)`, the fused hidden activation: thirteen instructions, as every
-/// one costs an FMA slot on the narrower cores. `e⁻ʸ` at `y = clamp(x, −87, 87)` with a
-/// single-constant reduction `w = y + n·ln 2` (one rounding with FMA; relative error of
-/// `e⁻ʸ` below `|n|·2⁻²⁸`), `1 + e⁻ʸ` in one multiply-add with `2ⁿ`, and a true division
-/// (pipelined apart from the multiply-adds, and correctly rounded). Beyond the clamp
-/// `1 + e⁻ʸ` is 1 (x > 87) or `e⁸⁷` (x < −87, where `x·σ(x)` is below 10⁻³⁵ anyway).
+/// The constants of [`silu_with`] in vectors, built once per activation pass and pinned in
+/// registers ([`Simd::pin`]): loading them from the constant pool at every use cost about
+/// a third of the pass (measured on Zen 2: 10 constant loads per 13 arithmetic
+/// instructions).
+pub(super) struct SiluConsts<S: Simd> {
+    bound: S::V,
+    neg_bound: S::V,
+    log2e: S::V,
+    round: S::V,
+    ln2: S::V,
+    q: [S::V; 4],
+    one: S::V,
+}
+
+impl<S: Simd> SiluConsts<S> {
+    /// The constants, pinned.
+    #[inline(always)]
+    pub(super) unsafe fn new() -> Self {
+        let c = |x: f32| S::pin(S::splat(x));
+        Self {
+            bound: c(87.0),
+            neg_bound: c(-87.0),
+            log2e: c(std::f32::consts::LOG2_E),
+            round: c(ROUND_BIASED),
+            ln2: c(std::f32::consts::LN_2),
+            q: EXP_Q.map(c),
+            one: c(1.0),
+        }
+    }
+}
+
+/// `x·σ(x) = x / (1 + e⁻ˣ)`, the hidden activation ([`silu_with`] with its constants
+/// built here).
+#[cfg(test)]
 #[inline(always)]
 pub(super) unsafe fn silu<S: Simd>(x: S::V) -> S::V {
-    let y = S::min(S::max(x, S::splat(-87.0)), S::splat(87.0));
+    silu_with::<S>(x, &SiluConsts::new())
+}
+
+/// `x·σ(x) = x / (1 + e⁻ˣ)`: thirteen instructions, as every one costs an FMA slot on the
+/// narrower cores. `e⁻ʸ` at `y = clamp(x, −87, 87)` with a single-constant reduction
+/// `w = y + n·ln 2` (one rounding with FMA; relative error of `e⁻ʸ` below `|n|·2⁻²⁸`),
+/// `1 + e⁻ʸ` in one multiply-add with `2ⁿ`, and a true division (pipelined apart from the
+/// multiply-adds, and correctly rounded). Beyond the clamp `1 + e⁻ʸ` is 1 (x > 87) or
+/// `e⁸⁷` (x < −87, where `x·σ(x)` is below 10⁻³⁵ anyway).
+#[inline(always)]
+pub(super) unsafe fn silu_with<S: Simd>(x: S::V, k: &SiluConsts<S>) -> S::V {
+    let y = S::min(S::max(x, k.neg_bound), k.bound);
     // t = −y·log₂e rounded, plus the bias: e⁻ʸ = 2ⁿ·e^(−w), w = y + n·ln 2.
-    let t = S::fnmadd(
-        y,
-        S::splat(std::f32::consts::LOG2_E),
-        S::splat(ROUND_BIASED),
-    );
-    let n = S::sub(t, S::splat(ROUND_BIASED));
-    let w = S::fmadd(n, S::splat(std::f32::consts::LN_2), y);
-    let e = exp_reduced::<S, true>(w);
-    S::div(x, S::fmadd(e, S::shl23(t), S::splat(1.0)))
+    let t = S::fnmadd(y, k.log2e, k.round);
+    let n = S::sub(t, k.round);
+    let w = S::fmadd(n, k.ln2, y);
+    let e = exp_reduced_with::<S, true>(w, &k.q, k.one);
+    S::div(x, S::fmadd(e, S::shl23(t), k.one))
 }
 
 /// `tanh x = 2 / (1 + e⁻²ˣ) − 1` (a true division: `2s − 1` near 0 would double a
@@ -290,7 +338,27 @@ unsafe fn activate<S: Simd>(act: Activation, n: usize, full: usize, half: bool, 
     }
     match act {
         Activation::Identity => {}
-        Activation::Silu => each!(silu),
+        // The whole vectors, then the half ones, each with its constants pinned (both sets
+        // at once would not fit the register file).
+        Activation::Silu => {
+            if full > 0 {
+                let k = SiluConsts::<S>::new();
+                for c in 0..n {
+                    let row = y.add(c * RB);
+                    for v in 0..full {
+                        let p = row.add(v * S::W);
+                        S::store(p, silu_with::<S>(S::load(p), &k));
+                    }
+                }
+            }
+            if half {
+                let k = SiluConsts::<S::Half>::new();
+                for c in 0..n {
+                    let p = y.add(c * RB + full * S::W);
+                    S::Half::store(p, silu_with::<S::Half>(S::Half::load(p), &k));
+                }
+            }
+        }
         Activation::Relu => each!(relu),
         Activation::Tanh => each!(tanh),
     }
