@@ -44,28 +44,46 @@ simd_dispatch! {
     pub fn fill_normals(keys: &[u64], dim: usize, out: &mut [f32]) {
         assert_eq!(out.len(), keys.len() * dim);
         // Blocks of flat (lo, hi) counter words, so that the hash and quantile run on full
-        // vectors whatever `dim` is.
+        // vectors whatever `dim` is. A row's words are written as slices (a fill and an
+        // arithmetic sequence, both vectorised): word by word they cost as much as the
+        // hash and the quantile together.
         const B: usize = 256;
         let mut lo = [0u32; B];
         let mut hi = [0u32; B];
         let mut i = 0;
         let mut start = 0;
-        for (r, &key) in keys.iter().enumerate() {
-            for d in 0..dim {
-                lo[i] = key as u32;
-                hi[i] =
-                    ((key >> 32) as u32).wrapping_add((d as u32).wrapping_mul(0x9e37_79b9));
-                i += 1;
-                if i == B || (r + 1 == keys.len() && d + 1 == dim) {
-                    let block = out[start..start + i].iter_mut();
-                    for ((z, &l), &h) in block.zip(&lo[..i]).zip(&hi[..i]) {
-                        *z = counter_normal_parts(l, h);
-                    }
-                    start += i;
+        // A macro, not a closure: a closure is not compiled with the dispatched features.
+        macro_rules! flush {
+            ($n:expr) => {{
+                let n = $n;
+                let block = out[start..start + n].iter_mut();
+                for ((z, &l), &h) in block.zip(&lo[..n]).zip(&hi[..n]) {
+                    *z = counter_normal_parts(l, h);
+                }
+                start += n;
+            }};
+        }
+        for &key in keys {
+            let (klo, khi) = (key as u32, (key >> 32) as u32);
+            let mut d0 = 0;
+            while d0 < dim {
+                let n = (dim - d0).min(B - i);
+                lo[i..i + n].fill(klo);
+                for (j, h) in hi[i..i + n].iter_mut().enumerate() {
+                    *h = khi.wrapping_add(((d0 + j) as u32).wrapping_mul(0x9e37_79b9));
+                }
+                i += n;
+                d0 += n;
+                if i == B {
+                    flush!(B);
                     i = 0;
                 }
             }
         }
+        if i > 0 {
+            flush!(i);
+        }
+        debug_assert_eq!(start, out.len());
     }
 }
 
@@ -84,13 +102,24 @@ mod tests {
             .collect();
         let mut z = vec![0.0f32; keys.len() * dim];
         fill_normals(&keys, dim, &mut z);
-        for (r, &k) in keys.iter().enumerate().step_by(97) {
-            for d in 0..dim {
-                assert_eq!(
-                    z[r * dim + d].to_bits(),
-                    counter_normal(k, d as u32).to_bits()
-                );
+        // Every number, for row lengths below, at and above a block's 256 (rows that
+        // straddle blocks, rows spanning several).
+        let bits = |keys: &[u64], dim: usize, z: &[f32]| {
+            for (r, &k) in keys.iter().enumerate() {
+                for d in 0..dim {
+                    assert_eq!(
+                        z[r * dim + d].to_bits(),
+                        counter_normal(k, d as u32).to_bits(),
+                        "row {r} of {dim}, number {d}"
+                    );
+                }
             }
+        };
+        bits(&keys, dim, &z);
+        for d in [1, 8, 255, 256, 600] {
+            let mut zd = vec![0.0f32; 7 * d];
+            fill_normals(&keys[..7], d, &mut zd);
+            bits(&keys[..7], d, &zd);
         }
         let n = z.len() as f64;
         let m1 = z.iter().map(|&x| x as f64).sum::<f64>() / n;
