@@ -2,7 +2,8 @@
 //! a learned-ensemble iCEM agent (PETS: the first episode plans on the untrained ensemble,
 //! i.e. explores at random; later ones plan on the ensemble the trainer refits after
 //! every episode) and
-//! `foresight run --env <env> --episodes 15` streaming the transitions.
+//! `foresight run --env <env> --episodes 15 --wait-training 120` streaming the
+//! transitions, each episode started once the trainer has refitted on the earlier ones.
 //!
 //! The last test adds an APEX policy extracted from that planner and scores it alone.
 //!
@@ -20,10 +21,6 @@ struct Run {
     iterations: Vec<f64>,
     policy_steps: Vec<u64>,
     policy_versions: Vec<u64>,
-}
-
-fn run_cli(daemon: &Daemon, env: &str, agent: &str, episodes: u32) -> Run {
-    run_cli_with(daemon, env, agent, episodes, &["--seed", "100"])
 }
 
 /// `foresight run` with `extra` arguments (seed, mode, …).
@@ -88,7 +85,15 @@ fn mbrl(env: &str, config: &str, random_below: f64, goal: f64) {
         daemon.client().await.close().await.ok();
     });
     let started = Instant::now();
-    let run = run_cli(&daemon, env, "pets", 15);
+    // Each episode waits for the refit on the ones before it, so the run (and the returns
+    // asserted) does not depend on when a training job happens to finish mid-episode.
+    let run = run_cli_with(
+        &daemon,
+        env,
+        "pets",
+        15,
+        &["--seed", "100", "--wait-training", "120"],
+    );
     let secs = started.elapsed().as_secs_f64();
     let last5 = run.returns[10..].iter().sum::<f64>() / 5.0;
     eprintln!(
