@@ -86,13 +86,21 @@ fn mbrl(env: &str, config: &str, random_below: f64, goal: f64) {
     });
     let started = Instant::now();
     // Each episode waits for the refit on the ones before it, so the run (and the returns
-    // asserted) does not depend on when a training job happens to finish mid-episode.
+    // asserted) does not depend on when a training job happens to finish mid-episode;
+    // fixed episode ids fix the planner's per-step seeds.
     let run = run_cli_with(
         &daemon,
         env,
         "pets",
         15,
-        &["--seed", "100", "--wait-training", "120"],
+        &[
+            "--seed",
+            "100",
+            "--wait-training",
+            "120",
+            "--episode-base",
+            "1000",
+        ],
     );
     let secs = started.elapsed().as_secs_f64();
     let last5 = run.returns[10..].iter().sum::<f64>() / 5.0;

@@ -94,6 +94,12 @@ enum Command {
         /// environment, seeded); default: the agent's scheduler picks.
         #[arg(long)]
         task: Option<u32>,
+        /// Id of the first episode, later ones counting up from it. The daemon seeds each
+        /// planning step from the agent's seed, the episode id and the step, so with
+        /// `--seed` this makes a run repeatable; default: random, so that clients do not
+        /// share ids.
+        #[arg(long, value_name = "ID")]
+        episode_base: Option<u64>,
     },
     /// Ask an agent for one action.
     Act {
@@ -398,6 +404,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             plot,
             act_mode,
             task,
+            episode_base,
         } => {
             let client = Client::connect(&client_config(&cli)).await?;
             let opts = RunOptions {
@@ -409,6 +416,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 wait_training: wait_training.map(Duration::from_secs_f64),
                 mode: *act_mode,
                 cwyc_task: *task,
+                episode_base: *episode_base,
                 ..RunOptions::default()
             };
             let cwyc = client.agent(agent).status().await?.cwyc.is_some();
