@@ -25,10 +25,13 @@ fn fmix32(mut h: u32) -> u32 {
 /// Tails are cut at ±5.3σ (mass ≈ 1e-7).
 #[inline(always)]
 pub fn counter_normal(key: u64, d: u32) -> f32 {
-    counter_normal_parts(
-        key as u32,
-        ((key >> 32) as u32).wrapping_add(d.wrapping_mul(0x9e37_79b9)),
-    )
+    counter_normal_parts(key as u32, counter_hi((key >> 32) as u32, d))
+}
+
+/// The counter word of number `d` of a stream whose key has the high half `key_hi`.
+#[inline(always)]
+fn counter_hi(key_hi: u32, d: u32) -> u32 {
+    key_hi.wrapping_add(d.wrapping_mul(0x9e37_79b9))
 }
 
 #[inline(always)]
@@ -70,7 +73,7 @@ simd_dispatch! {
                 let n = (dim - d0).min(B - i);
                 lo[i..i + n].fill(klo);
                 for (j, h) in hi[i..i + n].iter_mut().enumerate() {
-                    *h = khi.wrapping_add(((d0 + j) as u32).wrapping_mul(0x9e37_79b9));
+                    *h = counter_hi(khi, (d0 + j) as u32);
                 }
                 i += n;
                 d0 += n;

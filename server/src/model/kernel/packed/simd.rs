@@ -123,9 +123,8 @@ pub(super) unsafe fn exp_signed<S: Simd, const NEG: bool>(x: S::V) -> S::V {
 }
 
 /// The constants of [`silu_with`] in vectors, built once per activation pass and pinned in
-/// registers ([`Simd::pin`]): loading them from the constant pool at every use cost about
-/// a third of the pass (measured on Zen 2: 10 constant loads per 13 arithmetic
-/// instructions).
+/// registers ([`Simd::pin`]) instead of loaded from the constant pool at every use (ten
+/// loads for thirteen arithmetic instructions).
 pub(super) struct SiluConsts<S: Simd> {
     bound: S::V,
     neg_bound: S::V,
