@@ -9,6 +9,7 @@ use foresight_proto::Propagation;
 use rayon::prelude::*;
 
 use super::ensemble::Ensemble;
+use super::kernel::dispatch::simd_dispatch;
 use super::kernel::{counter_normal, fill_normals, ln_in_place, run_members, BatchWorkspace};
 use super::ModelError;
 
@@ -884,31 +885,15 @@ impl Ensemble {
             part_var: req.uncertainty.then(|| &mut part_var[..n]),
         };
         let dec = self.decoder();
-        let (ind, cap) = (od + sh.ad, sh.cap);
+        let cap = sh.cap;
         run_members(
             &self.members,
             ctx.packed,
             &counts[..],
             batch,
             Some(&dec),
-            |k, r0, inp| {
-                for (j, row) in inp.chunks_exact_mut(ind).enumerate() {
-                    let idx = rows[k * cap + r0 + j] as usize;
-                    let (st, s) = states.of(k, idx);
-                    let s = sh.s0 + s;
-                    let a = &req.actions[(s * sh.hz + h) * sh.ad..(s * sh.hz + h + 1) * sh.ad];
-                    self.normalize_input(st, a, row);
-                }
-            },
-            |k, r0, o| {
-                let rows = &rows[k * cap + r0..];
-                if sh.sample {
-                    add_sampled_residuals(sh, step_key, rows, &states, k, o);
-                } else {
-                    add_residuals(sh, rows, &states, k, o);
-                }
-                out.scatter(sh, rows, k, o);
-            },
+            |k, r0, inp| gather_inputs(self, sh, req, h, &rows[k * cap + r0..], &states, k, inp),
+            |k, r0, o| finish_rows(sh, step_key, &rows[k * cap + r0..], &states, k, o, &mut out),
         );
     }
 
@@ -1040,76 +1025,6 @@ impl<'a> RowStates<'a> {
     }
 }
 
-/// `s' = s + μ + √Σ·ε` for the particle rows of member `k`'s output block `o` (rows
-/// listed in `rows`), `s' = s + μ` for its mean-path rows. The noise of each sub-block
-/// of particle rows is generated in one vectorised pass, keyed by (seed, step, global
-/// particle).
-#[inline]
-fn add_sampled_residuals(
-    sh: &TaskShape,
-    step_key: u64,
-    rows: &[u32],
-    states: &RowStates<'_>,
-    k: usize,
-    o: &mut [f32],
-) {
-    const NB: usize = 1024;
-    let (n, dim, od) = (sh.n, sh.dim, sh.od);
-    // Global index of the task's first particle: noise keys use global indices.
-    let p0 = sh.s0 * sh.p;
-    let per = (NB / dim.max(1)).max(1);
-    let mut keys = [0u64; NB];
-    let mut z = [0.0f32; NB];
-    for (b, block) in o.chunks_mut(per * 2 * dim).enumerate() {
-        let j0 = b * per;
-        let nrows = block.len() / (2 * dim);
-        let mut np = 0;
-        for j in 0..nrows {
-            let idx = rows[j0 + j] as usize;
-            if idx < n {
-                keys[np] = mix(step_key ^ (p0 + idx) as u64);
-                np += 1;
-            }
-        }
-        let vectorised = np * dim <= NB;
-        if vectorised {
-            fill_normals(&keys[..np], dim, &mut z[..np * dim]);
-        }
-        let mut q = 0;
-        for (j, row) in block.chunks_exact_mut(2 * dim).enumerate() {
-            let idx = rows[j0 + j] as usize;
-            let (st, _) = states.of(k, idx);
-            if idx < n {
-                for d in 0..dim {
-                    let eps = if vectorised {
-                        z[q * dim + d]
-                    } else {
-                        counter_normal(keys[q], d as u32)
-                    };
-                    let base = if d < od { st[d] } else { 0.0 };
-                    row[d] = base + row[d] + row[dim + d].sqrt() * eps;
-                }
-                q += 1;
-            } else {
-                for d in 0..od {
-                    row[d] += st[d];
-                }
-            }
-        }
-    }
-}
-
-/// `s' = s + μ` for every row of member `k`'s output block `o` (expectation).
-#[inline]
-fn add_residuals(sh: &TaskShape, rows: &[u32], states: &RowStates<'_>, k: usize, o: &mut [f32]) {
-    for (j, row) in o.chunks_exact_mut(2 * sh.dim).enumerate() {
-        let (st, _) = states.of(k, rows[j] as usize);
-        for d in 0..sh.od {
-            row[d] += st[d];
-        }
-    }
-}
-
 /// Where a step's output rows go: particle order and mean-path order.
 struct StepOut<'a> {
     next: &'a mut [f32],
@@ -1122,28 +1037,119 @@ struct StepOut<'a> {
     part_var: Option<&'a mut [f32]>,
 }
 
-impl StepOut<'_> {
-    /// Writes member `k`'s output rows `o` (listed in `rows`) to their particle or
-    /// mean-path slots; mean-path rows keep their predicted variance too.
-    #[inline]
-    fn scatter(&mut self, sh: &TaskShape, rows: &[u32], k: usize, o: &[f32]) {
+simd_dispatch! {
+    /// Fills member `k`'s input block `inp` for step `h`: the normalised state and action
+    /// of each row listed in `rows`. Dispatched so that the normalisation runs in the
+    /// widest vectors the CPU has (the same bits in every build).
+    #[allow(clippy::too_many_arguments)]
+    fn gather_inputs(
+        ens: &Ensemble,
+        sh: &TaskShape,
+        req: &RolloutRequest<'_>,
+        h: usize,
+        rows: &[u32],
+        states: &RowStates<'_>,
+        k: usize,
+        inp: &mut [f32],
+    ) {
+        let ad = sh.ad;
+        for (row, &idx) in inp.chunks_exact_mut(sh.od + ad).zip(rows) {
+            let (st, s) = states.of(k, idx as usize);
+            let s = sh.s0 + s;
+            let a = &req.actions[(s * sh.hz + h) * ad..(s * sh.hz + h + 1) * ad];
+            ens.normalize_input(st, a, row);
+        }
+    }
+}
+
+simd_dispatch! {
+    /// Member `k`'s decoded output block `o` (`[μ | Σ]` per row, rows listed in `rows`)
+    /// into the step's states, written straight to particle and mean-path order: `s' = s
+    /// + μ + √Σ·ε` for particle rows when sampling (the noise of each sub-block of
+    /// particle rows generated in one vectorised pass, keyed by (seed, step, global
+    /// particle)), `s' = s + μ` for expectation particles and mean-path rows, which also
+    /// keep their predicted variance. Dispatched, so that these per-row loops run in the
+    /// widest vectors the CPU has (the same bits in every build).
+    #[allow(clippy::too_many_arguments)]
+    fn finish_rows(
+        sh: &TaskShape,
+        step_key: u64,
+        rows: &[u32],
+        states: &RowStates<'_>,
+        k: usize,
+        o: &[f32],
+        out: &mut StepOut<'_>,
+    ) {
+        const NB: usize = 1024;
         let (n, e, od, dim) = (sh.n, sh.e, sh.od, sh.dim);
-        for (j, row) in o.chunks_exact(2 * dim).enumerate() {
-            let idx = rows[j] as usize;
-            if idx < n {
-                self.next[idx * od..(idx + 1) * od].copy_from_slice(&row[..od]);
-                if sh.has_reward {
-                    self.reward[idx] = row[od];
+        debug_assert_eq!(dim, od + usize::from(sh.has_reward));
+        // Global index of the task's first particle: noise keys use global indices.
+        let p0 = sh.s0 * sh.p;
+        let per = (NB / dim.max(1)).max(1);
+        let mut keys = [0u64; NB];
+        let mut z = [0.0f32; NB];
+        for (b, block) in o.chunks(per * 2 * dim).enumerate() {
+            let brows = &rows[b * per..b * per + block.len() / (2 * dim)];
+            let mut np = 0;
+            if sh.sample {
+                for &idx in brows {
+                    if (idx as usize) < n {
+                        keys[np] = mix(step_key ^ (p0 + idx as usize) as u64);
+                        np += 1;
+                    }
                 }
-                if let Some(pv) = self.part_var.as_deref_mut() {
-                    pv[idx] = row[dim..dim + od].iter().sum();
+            }
+            // Rows wider than the block draw their numbers one by one.
+            let vectorised = np * dim <= NB;
+            if vectorised {
+                fill_normals(&keys[..np], dim, &mut z[..np * dim]);
+            }
+            let mut q = 0;
+            for (row, &idx) in block.chunks_exact(2 * dim).zip(brows) {
+                let idx = idx as usize;
+                let (st, _) = states.of(k, idx);
+                let (mu, var) = row.split_at(dim);
+                if idx >= n {
+                    let m = (idx - n) * e + k;
+                    let nx = &mut out.mean_next[m * od..(m + 1) * od];
+                    for ((y, &u), &s) in nx.iter_mut().zip(mu).zip(st) {
+                        *y = u + s;
+                    }
+                    out.mean_var[m * dim..(m + 1) * dim].copy_from_slice(var);
+                    if sh.has_reward {
+                        out.mean_reward[m] = mu[od];
+                    }
+                    continue;
                 }
-            } else {
-                let m = (idx - n) * e + k;
-                self.mean_next[m * od..(m + 1) * od].copy_from_slice(&row[..od]);
-                self.mean_var[m * dim..(m + 1) * dim].copy_from_slice(&row[dim..]);
-                if sh.has_reward {
-                    self.mean_reward[m] = row[od];
+                let nx = &mut out.next[idx * od..(idx + 1) * od];
+                if !sh.sample {
+                    for ((y, &u), &s) in nx.iter_mut().zip(mu).zip(st) {
+                        *y = u + s;
+                    }
+                    if sh.has_reward {
+                        out.reward[idx] = mu[od];
+                    }
+                } else if vectorised {
+                    let eps = &z[q * dim..(q + 1) * dim];
+                    for d in 0..od {
+                        nx[d] = st[d] + mu[d] + var[d].sqrt() * eps[d];
+                    }
+                    if sh.has_reward {
+                        out.reward[idx] = mu[od] + var[od].sqrt() * eps[od];
+                    }
+                    q += 1;
+                } else {
+                    let eps = |d: usize| counter_normal(keys[q], d as u32);
+                    for d in 0..od {
+                        nx[d] = st[d] + mu[d] + var[d].sqrt() * eps(d);
+                    }
+                    if sh.has_reward {
+                        out.reward[idx] = mu[od] + var[od].sqrt() * eps(od);
+                    }
+                    q += 1;
+                }
+                if let Some(pv) = out.part_var.as_deref_mut() {
+                    pv[idx] = var[..od].iter().sum();
                 }
             }
         }
