@@ -178,6 +178,8 @@ struct TaskWorkspace {
     ent: Vec<f32>,
     /// Per particle row: the predicted variance summed over the observation coordinates.
     part_var: Vec<f32>,
+    /// Scratch of [`mean_path_uncertainty`]: five sums over the members per coordinate.
+    mp_sums: Vec<f32>,
 }
 
 /// Per-sequence uncertainty values of a step, in this order in `unc`: 𝔄 var (mean path),
@@ -816,6 +818,7 @@ impl Ensemble {
         if req.uncertainty {
             grow(&mut ws.ln_var, ns * e * dim);
             grow(&mut ws.ent, 2 * ns * od);
+            grow(&mut ws.mp_sums, 5 * od);
             grow(&mut ws.part_var, n);
         }
         if from_start {
@@ -1170,62 +1173,103 @@ fn follow_mean_paths(sh: &TaskShape, ws: &mut TaskWorkspace) {
     }
 }
 
-/// The uncertainties of eq. 5.13–5.16 per sequence from the mean path's member means and
-/// variances, into `ws.unc` (`[𝔄 var | 𝔈 var | 𝔄 entropy | 𝔈 entropy]`, `ns` each).
-fn mean_path_uncertainty(sh: &TaskShape, ws: &mut TaskWorkspace) {
-    let (ns, e, od, dim) = (sh.ns, sh.e, sh.od, sh.dim);
-    let TaskWorkspace {
-        mean_next,
-        mean_var,
-        unc,
-        ln_var,
-        ent,
-        ..
-    } = ws;
-    let ef = e as f32;
-    // Logarithms in two flat vectorised passes instead of scalar `ln` calls.
-    let ln_var = &mut ln_var[..ns * e * dim];
-    ln_var.copy_from_slice(&mean_var[..ns * e * dim]);
-    ln_in_place(ln_var);
-    let ent = &mut ent[..2 * ns * od];
-    let (ale_v, rest) = unc[..4 * ns].split_at_mut(ns);
-    let (epi_v, rest) = rest.split_at_mut(ns);
-    let (ale_h, epi_h) = rest.split_at_mut(ns);
-    for s in 0..ns {
-        let (mut av, mut ev, mut ah) = (0.0f32, 0.0f32, 0.0f32);
-        for d in 0..od {
-            let (mut m1, mut v1, mut v2, mut lv) = (0.0f32, 0.0, 0.0, 0.0);
-            for k in 0..e {
-                let mu = mean_next[(s * e + k) * od + d];
-                let var = mean_var[(s * e + k) * dim + d];
-                m1 += mu;
-                v1 += var;
-                v2 += var * var;
-                lv += ln_var[(s * e + k) * dim + d];
+simd_dispatch! {
+    /// The uncertainties of eq. 5.13–5.16 per sequence from the mean path's member means
+    /// and variances, into `ws.unc` (`[𝔄 var | 𝔈 var | 𝔄 entropy | 𝔈 entropy]`, `ns`
+    /// each). The per-coordinate sums over the members run members-outer, coordinates
+    /// inner (in vectors; each sum still adds the members in order, so the bits are those
+    /// of the coordinate-by-coordinate loop), and the logarithms in two flat vectorised
+    /// passes instead of scalar `ln` calls.
+    fn mean_path_uncertainty(sh: &TaskShape, ws: &mut TaskWorkspace) {
+        let (ns, e, od, dim) = (sh.ns, sh.e, sh.od, sh.dim);
+        let TaskWorkspace {
+            mean_next,
+            mean_var,
+            unc,
+            ln_var,
+            ent,
+            mp_sums,
+            ..
+        } = ws;
+        let ef = e as f32;
+        let ln_var = &mut ln_var[..ns * e * dim];
+        ln_var.copy_from_slice(&mean_var[..ns * e * dim]);
+        ln_in_place(ln_var);
+        let ent = &mut ent[..2 * ns * od];
+        let (ale_v, rest) = unc[..4 * ns].split_at_mut(ns);
+        let (epi_v, rest) = rest.split_at_mut(ns);
+        let (ale_h, epi_h) = rest.split_at_mut(ns);
+        // Per coordinate: Σ μ, Σ Σ, Σ Σ², Σ ln Σ and Σ (μ − mean μ)² over the members.
+        let (m1, rest) = mp_sums[..5 * od].split_at_mut(od);
+        let (v1, rest) = rest.split_at_mut(od);
+        let (v2, rest) = rest.split_at_mut(od);
+        let (lv, vm) = rest.split_at_mut(od);
+        for s in 0..ns {
+            for a in [&mut *m1, &mut *v1, &mut *v2, &mut *lv, &mut *vm] {
+                a.fill(0.0);
             }
-            let (m1, v1) = (m1 / ef, v1 / ef);
+            for k in 0..e {
+                let r = s * e + k;
+                let mu = &mean_next[r * od..(r + 1) * od];
+                let var = &mean_var[r * dim..r * dim + od];
+                let lnv = &ln_var[r * dim..r * dim + od];
+                add_member_sums([&mut *m1, &mut *v1, &mut *v2, &mut *lv], mu, var, lnv);
+            }
+            for (m, v) in m1.iter_mut().zip(v1.iter_mut()) {
+                *m /= ef;
+                *v /= ef;
+            }
             // Two-pass variance of the means for accuracy at large offsets.
-            let mut vm = 0.0f32;
             for k in 0..e {
-                let mu = mean_next[(s * e + k) * od + d] - m1;
-                vm += mu * mu;
+                let r = s * e + k;
+                let mu = &mean_next[r * od..(r + 1) * od];
+                for ((w, &u), &m) in vm.iter_mut().zip(mu).zip(&*m1) {
+                    let c = u - m;
+                    *w += c * c;
+                }
             }
-            let vm = vm / ef;
-            let vv = (v2 / ef - v1 * v1).max(0.0);
-            av += v1;
-            ev += vm + vv;
-            ah += HALF_LN_2PI_E + 0.5 * lv / ef;
-            ent[2 * (s * od + d)] = vm + ENTROPY_VAR_FLOOR;
-            ent[2 * (s * od + d) + 1] = vv + ENTROPY_VAR_FLOOR;
+            let (mut av, mut ev, mut ah) = (0.0f32, 0.0f32, 0.0f32);
+            for d in 0..od {
+                let vmd = vm[d] / ef;
+                let vv = (v2[d] / ef - v1[d] * v1[d]).max(0.0);
+                av += v1[d];
+                ev += vmd + vv;
+                ah += HALF_LN_2PI_E + 0.5 * lv[d] / ef;
+                ent[2 * (s * od + d)] = vmd + ENTROPY_VAR_FLOOR;
+                ent[2 * (s * od + d) + 1] = vv + ENTROPY_VAR_FLOOR;
+            }
+            ale_v[s] = av;
+            epi_v[s] = ev;
+            ale_h[s] = ah;
         }
-        ale_v[s] = av;
-        epi_v[s] = ev;
-        ale_h[s] = ah;
+        ln_in_place(ent);
+        for (s, eh) in epi_h.iter_mut().enumerate() {
+            let lns = &ent[2 * s * od..2 * (s + 1) * od];
+            *eh = od as f32 * 2.0 * HALF_LN_2PI_E + 0.5 * lns.iter().sum::<f32>();
+        }
     }
-    ln_in_place(ent);
-    for (s, eh) in epi_h.iter_mut().enumerate() {
-        let lns = &ent[2 * s * od..2 * (s + 1) * od];
-        *eh = od as f32 * 2.0 * HALF_LN_2PI_E + 0.5 * lns.iter().sum::<f32>();
+}
+
+/// One member's terms of [`mean_path_uncertainty`]'s sums: `Σ μ`, `Σ Σ`, `Σ Σ²` and
+/// `Σ ln Σ` per coordinate. A function of its own so that the compiler knows the four
+/// sums are disjoint (and vectorises the loop).
+#[inline(always)]
+fn add_member_sums(sums: [&mut [f32]; 4], mu: &[f32], var: &[f32], lnv: &[f32]) {
+    let [m1, v1, v2, lv] = sums;
+    let n = mu.len();
+    let (m1, v1, v2, lv, var, lnv) = (
+        &mut m1[..n],
+        &mut v1[..n],
+        &mut v2[..n],
+        &mut lv[..n],
+        &var[..n],
+        &lnv[..n],
+    );
+    for d in 0..n {
+        m1[d] += mu[d];
+        v1[d] += var[d];
+        v2[d] += var[d] * var[d];
+        lv[d] += lnv[d];
     }
 }
 
