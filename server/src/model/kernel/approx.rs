@@ -111,7 +111,16 @@ simd_dispatch! {
 /// `4u(1 − u)`, exact for the dyadic `u` of [`counter_normal`](super::counter_normal).
 #[inline(always)]
 pub fn normal_quantile(u: f32) -> f32 {
-    let x = 2.0 * u - 1.0;
+    let (w, p) = quantile_central(u);
+    quantile_finish(u, quantile_select(w, p))
+}
+
+/// The first half of [`normal_quantile`]: `w = −ln(4u(1 − u))` and the central branch's
+/// polynomial `p(w)`, which is the result's `erfinv` part where `w <` [`QUANTILE_TAIL_W`]
+/// (all but ≈ 0.34 % of `u`). Split out so that a vector loop can skip the tail branch
+/// when no lane needs it (the same bits).
+#[inline(always)]
+pub(crate) fn quantile_central(u: f32) -> (f32, f32) {
     let w = -ln_approx(4.0 * u * (1.0 - u));
     let c = w - 2.5;
     let mut p = 2.810_226_4e-8f32;
@@ -123,6 +132,15 @@ pub fn normal_quantile(u: f32) -> f32 {
     p = -4.177_681_6e-3 + p * c;
     p = 2.466_407_3e-1 + p * c;
     p = 1.501_409_4 + p * c;
+    (w, p)
+}
+
+/// Where [`normal_quantile`] switches to its tail branch.
+pub(crate) const QUANTILE_TAIL_W: f32 = 5.0;
+
+/// `p` where `w <` [`QUANTILE_TAIL_W`], else the tail branch's polynomial at `w`.
+#[inline(always)]
+pub(crate) fn quantile_select(w: f32, p: f32) -> f32 {
     let t = w.max(0.0).sqrt() - 3.0;
     let mut q = -2.002_142_6e-4f32;
     q = 1.009_505_6e-4 + q * t;
@@ -133,7 +151,17 @@ pub fn normal_quantile(u: f32) -> f32 {
     q = 9.438_870_5e-3 + q * t;
     q = 1.001_674 + q * t;
     q = 2.832_976_8 + q * t;
-    let r = if w < 5.0 { p } else { q };
+    if w < QUANTILE_TAIL_W {
+        p
+    } else {
+        q
+    }
+}
+
+/// `√2·r·(2u − 1)`: [`normal_quantile`] from its `erfinv` polynomial `r`.
+#[inline(always)]
+pub(crate) fn quantile_finish(u: f32, r: f32) -> f32 {
+    let x = 2.0 * u - 1.0;
     std::f32::consts::SQRT_2 * r * x
 }
 

@@ -6,7 +6,9 @@
 //! order: results are the same for any thread count or split, and any number can be
 //! regenerated without replaying a stream.
 
-use super::approx::normal_quantile;
+use super::approx::{
+    normal_quantile, quantile_central, quantile_finish, quantile_select, QUANTILE_TAIL_W,
+};
 use super::dispatch::simd_dispatch;
 
 /// MurmurHash3's 32-bit finaliser.
@@ -36,9 +38,14 @@ fn counter_hi(key_hi: u32, d: u32) -> u32 {
 
 #[inline(always)]
 fn counter_normal_parts(lo: u32, hi: u32) -> f32 {
+    normal_quantile(counter_uniform(lo, hi))
+}
+
+/// The uniform number `u ∈ (0, 1)` of the counter words `(lo, hi)`.
+#[inline(always)]
+fn counter_uniform(lo: u32, hi: u32) -> f32 {
     let h = fmix32(lo ^ fmix32(hi));
-    let u = ((h >> 9) as i32 as f32 + 0.5) * (1.0 / 8_388_608.0);
-    normal_quantile(u)
+    ((h >> 9) as i32 as f32 + 0.5) * (1.0 / 8_388_608.0)
 }
 
 simd_dispatch! {
@@ -56,11 +63,37 @@ simd_dispatch! {
         let mut i = 0;
         let mut start = 0;
         // A macro, not a closure: a closure is not compiled with the dispatched features.
+        // Per chunk of `C` numbers the quantile's tail branch runs only if one of them
+        // needs it (one chunk in about 18): the same bits as `counter_normal_parts`.
+        const C: usize = 16;
         macro_rules! flush {
             ($n:expr) => {{
                 let n = $n;
-                let block = out[start..start + n].iter_mut();
-                for ((z, &l), &h) in block.zip(&lo[..n]).zip(&hi[..n]) {
+                let whole = n / C * C;
+                let block = out[start..start + whole].chunks_exact_mut(C);
+                let words = lo[..whole].chunks_exact(C).zip(hi[..whole].chunks_exact(C));
+                for (z, (l, h)) in block.zip(words) {
+                    let mut u = [0.0f32; C];
+                    let mut w = [0.0f32; C];
+                    let mut r = [0.0f32; C];
+                    for j in 0..C {
+                        u[j] = counter_uniform(l[j], h[j]);
+                        let (wj, pj) = quantile_central(u[j]);
+                        w[j] = wj;
+                        r[j] = pj;
+                    }
+                    let tail = w.iter().fold(0u32, |t, &x| t + u32::from(x >= QUANTILE_TAIL_W));
+                    if tail > 0 {
+                        for j in 0..C {
+                            r[j] = quantile_select(w[j], r[j]);
+                        }
+                    }
+                    for j in 0..C {
+                        z[j] = quantile_finish(u[j], r[j]);
+                    }
+                }
+                let rest = out[start + whole..start + n].iter_mut();
+                for ((z, &l), &h) in rest.zip(&lo[whole..n]).zip(&hi[whole..n]) {
                     *z = counter_normal_parts(l, h);
                 }
                 start += n;
