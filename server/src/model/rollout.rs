@@ -1199,15 +1199,14 @@ simd_dispatch! {
         let (ale_v, rest) = unc[..4 * ns].split_at_mut(ns);
         let (epi_v, rest) = rest.split_at_mut(ns);
         let (ale_h, epi_h) = rest.split_at_mut(ns);
-        // Per coordinate: Σ μ, Σ Σ, Σ Σ², Σ ln Σ and Σ (μ − mean μ)² over the members.
-        let (m1, rest) = mp_sums[..5 * od].split_at_mut(od);
-        let (v1, rest) = rest.split_at_mut(od);
-        let (v2, rest) = rest.split_at_mut(od);
-        let (lv, vm) = rest.split_at_mut(od);
         for s in 0..ns {
-            for a in [&mut *m1, &mut *v1, &mut *v2, &mut *lv, &mut *vm] {
-                a.fill(0.0);
-            }
+            // Per coordinate: Σ μ, Σ Σ, Σ Σ², Σ ln Σ and Σ (μ − mean μ)² over the members.
+            let sums = &mut mp_sums[..5 * od];
+            sums.fill(0.0);
+            let (m1, rest) = sums.split_at_mut(od);
+            let (v1, rest) = rest.split_at_mut(od);
+            let (v2, rest) = rest.split_at_mut(od);
+            let (lv, vm) = rest.split_at_mut(od);
             for k in 0..e {
                 let r = s * e + k;
                 let mu = &mean_next[r * od..(r + 1) * od];

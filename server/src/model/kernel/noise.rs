@@ -82,6 +82,7 @@ simd_dispatch! {
                         w[j] = wj;
                         r[j] = pj;
                     }
+                    // A count rather than `any`, which stops early and so stays scalar.
                     let tail = w.iter().fold(0u32, |t, &x| t + u32::from(x >= QUANTILE_TAIL_W));
                     if tail > 0 {
                         for j in 0..C {
