@@ -62,10 +62,10 @@ simd_dispatch! {
         let mut hi = [0u32; B];
         let mut i = 0;
         let mut start = 0;
-        // A macro, not a closure: a closure is not compiled with the dispatched features.
         // Per chunk of `C` numbers the quantile's tail branch runs only if one of them
         // needs it (one chunk in about 18): the same bits as `counter_normal_parts`.
         const C: usize = 16;
+        // A macro, not a closure: a closure is not compiled with the dispatched features.
         macro_rules! flush {
             ($n:expr) => {{
                 let n = $n;
