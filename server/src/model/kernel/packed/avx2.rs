@@ -164,7 +164,7 @@ impl PackedNets {
         out: &mut [f32],
         dec: Option<&Decode<'_>>,
     ) {
-        self.forward_simd::<Avx2>(net, k, rows, x, out, dec)
+        self.forward_simd::<Avx2, { super::RB_AVX2 }>(net, k, rows, x, out, dec)
     }
 }
 

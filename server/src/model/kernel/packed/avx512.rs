@@ -95,7 +95,7 @@ impl PackedNets {
         out: &mut [f32],
         dec: Option<&Decode<'_>>,
     ) {
-        self.forward_simd::<Avx512>(net, k, rows, x, out, dec)
+        self.forward_simd::<Avx512, { super::RB_AVX512 }>(net, k, rows, x, out, dec)
     }
 }
 

@@ -4,12 +4,12 @@
 //!
 //! sgemm repacks its right-hand matrix on every call, which dominates for the small row
 //! batches of planning; packing once per snapshot removes that. Rows go through all
-//! layers in blocks of 32 held feature-major on the stack, so that one layer's output
-//! is the next one's input without transposition; the hidden activation is applied to
-//! each layer's block output while it is in L1, and the output decoding to the last
-//! layer's, before the block is transposed back. The forward
-//! pass is written once over a vector type (`simd.rs`); `avx512.rs` and `avx2.rs` give
-//! it their intrinsics and compile it with their target features. A kernel for another
+//! layers in blocks of 16 (AVX2) or 32 (AVX-512) held feature-major on the stack, so that
+//! one layer's output is the next one's input without transposition; the hidden
+//! activation is applied to each layer's block output while it is in L1, and the output
+//! decoding to the last layer's, before the block is transposed back. The forward pass is
+//! written once over a vector type (`simd.rs`); `avx512.rs` and `avx2.rs` give it their
+//! intrinsics and compile it with their target features. A kernel for another
 //! [`Isa`] is another such file, dispatched in `PackedNets::forward` and enabled in
 //! [`PackedNets::pack`]. The generic path has no packed kernel (sgemm).
 
@@ -27,10 +27,22 @@ mod simd;
 /// Output columns of one weight block of [`PackedNets`] (one broadcast each per `k` step
 /// of the micro-kernel).
 const NB: usize = 12;
-/// Rows of one block of [`PackedNets::forward`]: two AVX-512 or four AVX2 vectors.
-const RB: usize = 32;
+/// Rows of one block of the AVX-512 kernel: one pair of its 16-lane vectors.
+#[cfg(target_arch = "x86_64")]
+const RB_AVX512: usize = 32;
+/// Rows of one block of the AVX2 kernel: one pair of its 8-lane vectors. A block's
+/// input activations (`RB × 200` values: 12.8 KB) and the weight block the micro-kernels
+/// read against them (`200 × NB`: 9.6 KB) then fit a 32 KiB L1 together; at 32 rows
+/// (25.6 KB of inputs) they did not, and the same pass ran 4.4 % slower (one core of an
+/// AMD EPYC Zen 2, 166 to 1000 rows per call, the two alternated in one process).
+#[cfg(target_arch = "x86_64")]
+const RB_AVX2: usize = 16;
+/// The most rows of one block of any kernel: sizes the stack buffers.
+#[cfg(target_arch = "x86_64")]
+const RB_MAX: usize = 32;
 /// Widest layer (input or output) the packed kernel takes; its two per-block activation
-/// buffers (`RB × MAX_WIDTH` each, 64 KiB) live on the stack. Wider networks use sgemm.
+/// buffers (`RB_MAX × MAX_WIDTH` each, 64 KiB) live on the stack. Wider networks use
+/// sgemm.
 const MAX_WIDTH: usize = 512;
 
 /// The members' weights repacked for the inference kernel: per layer, blocks of 12
@@ -136,9 +148,10 @@ impl PackedNets {
     }
 
     /// Forward pass of member `k` like [`Mlp::forward`]: `rows` row-major rows of `x` into
-    /// row-major `out`. Rows go through all layers in blocks of [`RB`], held feature-major
-    /// (`h[f·RB + r]`) in two stack buffers, so that one layer's output is the next one's
-    /// input without any transposition; only the block's input and output are transposed.
+    /// row-major `out`. Rows go through all layers in blocks of `RB` rows ([`RB_AVX2`],
+    /// [`RB_AVX512`]), held feature-major (`h[f·RB + r]`) in two stack buffers, so that
+    /// one layer's output is the next one's input without any transposition; only the
+    /// block's input and output are transposed.
     /// Results depend only on each row's input (not on `rows` or the block). With `dec`,
     /// the block's output is decoded while still feature-major ([`Decode::decode_lanes`],
     /// the same values as [`Decode::decode_rows`] on the row-major output).

@@ -10,7 +10,7 @@
 
 use foresight_proto::Activation;
 
-use super::{PackedNets, MAX_WIDTH, NB, RB};
+use super::{PackedNets, MAX_WIDTH, NB, RB_MAX};
 use crate::model::kernel::head::Decode;
 use crate::model::kernel::mlp::Mlp;
 
@@ -193,7 +193,7 @@ pub(super) unsafe fn tanh<S: Simd>(x: S::V) -> S::V {
 /// whatever `RV` and `NC` are, so a row's result does not depend on which call computed
 /// it.
 #[inline(always)]
-unsafe fn micro<S: Simd, const RV: usize, const NC: usize>(
+unsafe fn micro<S: Simd, const RB: usize, const RV: usize, const NC: usize>(
     k: usize,
     x: *const f32,
     w: *const f32,
@@ -257,7 +257,7 @@ fn lanes<S: Simd>(nr: usize) -> usize {
 /// cores whose wide FMAs are two narrow ones); then the activation ([`activate`]).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn layer<S: Simd>(
+unsafe fn layer<S: Simd, const RB: usize>(
     nr: usize,
     k: usize,
     n: usize,
@@ -282,7 +282,7 @@ unsafe fn layer<S: Simd>(
                 macro_rules! go2 {
                     ($($nc:literal)*) => {
                         match hc {
-                            $($nc => micro::<S, 2, $nc>(k, xv, wh, bh, yh),)*
+                            $($nc => micro::<S, RB, 2, $nc>(k, xv, wh, bh, yh),)*
                             _ => unreachable!(),
                         }
                     };
@@ -296,7 +296,7 @@ unsafe fn layer<S: Simd>(
             ($s:ty; $($nc:literal)*) => {{
                 let (xv, yv) = (x.add(v * S::W), yb.add(v * S::W));
                 match nc {
-                    $($nc => micro::<$s, 1, $nc>(k, xv, wb, bb, yv),)*
+                    $($nc => micro::<$s, RB, 1, $nc>(k, xv, wb, bb, yv),)*
                     _ => unreachable!(),
                 }
             }};
@@ -310,7 +310,7 @@ unsafe fn layer<S: Simd>(
         }
         c0 += nc;
     }
-    activate::<S>(act, n, full, half, y);
+    activate::<S, RB>(act, n, full, half, y);
 }
 
 /// `act` in place on the `n` outputs of a block computed by [`layer`] (`full` vectors and
@@ -319,7 +319,13 @@ unsafe fn layer<S: Simd>(
 /// left the multiply-add pipes idle for the activation's dependency chains (measured: SiLU
 /// took twice the time there). The same operations per lane either way.
 #[inline(always)]
-unsafe fn activate<S: Simd>(act: Activation, n: usize, full: usize, half: bool, y: *mut f32) {
+unsafe fn activate<S: Simd, const RB: usize>(
+    act: Activation,
+    n: usize,
+    full: usize,
+    half: bool,
+    y: *mut f32,
+) {
     macro_rules! each {
         ($f:ident) => {
             for c in 0..n {
@@ -370,14 +376,15 @@ unsafe fn relu<S: Simd>(x: S::V) -> S::V {
 }
 
 impl PackedNets {
-    /// [`PackedNets::forward`] on the vector type `S`.
+    /// [`PackedNets::forward`] on the vector type `S`, in blocks of `RB` rows (a multiple
+    /// of two vectors, at most [`RB_MAX`]).
     ///
     /// # Safety
     /// Only inside a function with `S`'s target features; `self` is ready and packed from
     /// the members `net` belongs to (at index `k`), `x` holds `rows × in` and `out`
     /// `rows × out` values, and `dec` (if any) decodes `out / 2` values.
     #[inline(always)]
-    pub(super) unsafe fn forward_simd<S: Simd>(
+    pub(super) unsafe fn forward_simd<S: Simd, const RB: usize>(
         &self,
         net: &Mlp,
         k: usize,
@@ -388,7 +395,8 @@ impl PackedNets {
     ) {
         let (din, dout) = (net.in_dim(), net.out_dim());
         let n = net.layers.len();
-        let mut bufs = std::mem::MaybeUninit::<[[f32; RB * MAX_WIDTH]; 2]>::uninit();
+        const { assert!(RB <= RB_MAX && RB.is_multiple_of(2 * S::W)) };
+        let mut bufs = std::mem::MaybeUninit::<[[f32; RB_MAX * MAX_WIDTH]; 2]>::uninit();
         let base = bufs.as_mut_ptr() as *mut f32;
         let buf = |i: usize| base.add(i * RB * MAX_WIDTH);
         let mut r0 = 0;
@@ -415,7 +423,7 @@ impl PackedNets {
                 } else {
                     Activation::Identity
                 };
-                layer::<S>(
+                layer::<S, RB>(
                     nr,
                     l.in_dim,
                     l.out_dim,
