@@ -110,17 +110,18 @@ pub struct RolloutWorkspace {
     replay: Replay,
 }
 
-/// Work sharing between rollout workers. A worker that has finished asks the worker with
-/// the most work left for part of its sequences; that worker answers at its next step
-/// boundary (or when it finishes) by handing over the upper half of its sequences with
-/// their current particle and mean-path states, and both go on from the same step. Every
-/// result is keyed by global sequence and particle indices, so who runs a sequence
-/// changes nothing, and each (step, sequence) is still computed and reported once, in
-/// step order per sequence.
+/// Work sharing between rollout workers. A worker asks the worker with the most work left
+/// for part of its sequences when it starts its own last step (so that the answer tends
+/// to be there when it finishes) or, without an answer pending, once it has finished; that
+/// worker answers at its next step boundary (or when it finishes) by handing over the
+/// upper part of its sequences with their current particle and mean-path states, sized so
+/// that both finish together, and both go on from the same step. Every result is keyed by
+/// global sequence and particle indices, so who runs a sequence changes nothing, and each
+/// (step, sequence) is still computed and reported once, in step order per sequence.
 #[derive(Default)]
 struct Handoff {
-    /// Sequences × steps the worker still has to run (0 before it starts and once it has
-    /// finished).
+    /// Sequences × steps the worker could still hand over at its next step boundary (0
+    /// before it starts, in its last step and once it has finished).
     remaining: AtomicUsize,
     /// Another worker waits for an answer in `gift` (set and cleared under its lock).
     asked: AtomicBool,
@@ -132,15 +133,19 @@ struct Handoff {
 /// What a worker hands over: sequences `s0..s1` from step `h0` on, with `state` holding
 /// their particle rows then their mean-path rows (`(s1 − s0)·(P + E)·obs_dim` values);
 /// `s0 == s1` is a refusal. `alive` is whether the worker runs a task (may be asked);
-/// `waiter` is the asking thread, woken with the answer.
+/// `waiter` is the asking thread, woken with the answer, from the request until it has
+/// read the answer (no other request is taken meanwhile, so that an answer is never
+/// overwritten before it is read); `work` the sequences × steps that thread still had to
+/// run when it asked.
 #[derive(Default)]
 struct Gift {
     alive: bool,
+    work: usize,
     s0: usize,
     s1: usize,
     h0: usize,
     state: Vec<f32>,
-    /// The asking worker's thread, unparked with the answer.
+    /// The asking worker's thread, unparked with the answer; `None` once it has read it.
     waiter: Option<std::thread::Thread>,
 }
 
@@ -255,11 +260,12 @@ const NOISE_TAG: u64 = 0x6e6f_6973_6500_0000;
 const MIN_SEQ_PER_TASK: usize = 4;
 /// Rollout tasks per thread. One: the largest row segments per member and kernel call
 /// (full row vectors) and no scheduling overhead; measured faster on the 2-core VM than
-/// two per thread. A thread that finishes first takes over half of another's remaining
+/// two per thread. A thread that finishes first takes over part of another's remaining
 /// sequences instead ([`Handoff`]).
 const ROLLOUT_TASKS_PER_THREAD: usize = 1;
-/// Fewest steps left for a handoff to be worth its copy and the smaller calls after it.
-const MIN_STEPS_TO_HAND_OFF: usize = 2;
+/// Fewest steps left for a handoff to be worth its copy and the smaller calls after it:
+/// one, as a worker that idles for a step costs more than a step of smaller calls.
+const MIN_STEPS_TO_HAND_OFF: usize = 1;
 
 /// Whether a task with `ns` sequences and `left` steps to run hands part of them over
 /// when asked (and so advertises its work as worth asking for).
@@ -350,24 +356,29 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 }
 
 /// Answers a pending request on `slot` at the start of step `h`: hands over the upper
-/// half of the task's sequences (on the split's grain, [`seq_grain`]) with their current
-/// states, or refuses when fewer than
-/// `2 · MIN_SEQ_PER_TASK` sequences or [`MIN_STEPS_TO_HAND_OFF`] steps are left
-/// ([`worth_handing_off`]).
+/// part of the task's sequences (on the split's grain, [`seq_grain`]) with their current
+/// states, or refuses when fewer than `2 · MIN_SEQ_PER_TASK` sequences or
+/// [`MIN_STEPS_TO_HAND_OFF`] steps are left ([`worth_handing_off`]) or the share would be
+/// below `MIN_SEQ_PER_TASK`. The share is half the sequences less what makes up for the
+/// asker's own work: half of what it had left when it asked (on average, what is left of
+/// it now), spread over the steps to go.
 fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize, grain: usize) {
     let mut g = lock(&slot.gift);
     if !slot.asked.load(Ordering::Relaxed) {
         return;
     }
     slot.asked.store(false, Ordering::Relaxed);
-    let worth = worth_handing_off(sh.ns, sh.hz - h);
-    // Half, on the grain of the split where that leaves enough on both sides.
-    let half = sh.ns / 2;
-    let on_grain = half / grain * grain;
+    let left = sh.hz - h;
+    let worth = worth_handing_off(sh.ns, left);
+    // Both finish together when (ns − give)·left = give·left + work / 2.
+    let share = (sh.ns * left).saturating_sub(g.work / 2) / (2 * left);
+    // On the grain of the split where that leaves enough on both sides.
+    let on_grain = share / grain * grain;
     let give = match worth {
         false => 0,
         true if on_grain >= MIN_SEQ_PER_TASK => on_grain,
-        true => half,
+        true if share >= MIN_SEQ_PER_TASK => share,
+        true => 0,
     };
     let keep = sh.ns - give;
     (g.s0, g.s1, g.h0) = (sh.s0 + keep, sh.s0 + sh.ns, h);
@@ -383,7 +394,7 @@ fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize, gr
         sh.n = keep * p;
     }
     slot.answered.store(true, Ordering::Release);
-    if let Some(t) = g.waiter.take() {
+    if let Some(t) = &g.waiter {
         t.unpark();
     }
 }
@@ -396,10 +407,46 @@ fn retire(slot: &Handoff) {
     if slot.asked.swap(false, Ordering::Relaxed) {
         (g.s0, g.s1) = (0, 0);
         slot.answered.store(true, Ordering::Release);
-        if let Some(t) = g.waiter.take() {
+        if let Some(t) = &g.waiter {
             t.unpark();
         }
     }
+}
+
+/// Asks the worker other than `w` with the most work left for part of its sequences, for
+/// this thread (`work`: the sequences × steps it still has to run itself). Returns the
+/// asked worker, or `None` when none has more work than that, the one with the most is
+/// already asked by another worker, or it is finishing.
+fn post_request(slots: &[Handoff], w: usize, work: usize) -> Option<usize> {
+    let (v, most) = slots
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| i != w)
+        .map(|(i, s)| (i, s.remaining.load(Ordering::Relaxed)))
+        .max_by_key(|&(_, r)| r)?;
+    if most <= work {
+        return None;
+    }
+    let victim = &slots[v];
+    let mut g = lock(&victim.gift);
+    if !g.alive || g.waiter.is_some() {
+        // Finishing, or asked by another worker that has not read the answer yet.
+        return None;
+    }
+    g.waiter = Some(std::thread::current());
+    g.work = work;
+    victim.answered.store(false, Ordering::Relaxed);
+    victim.asked.store(true, Ordering::Release);
+    Some(v)
+}
+
+/// Takes back a request on `slot` whose answer will not be used (the rollout stopped):
+/// a gift already made is dropped with the rollout's unfinished steps.
+fn withdraw(slot: &Handoff) {
+    let mut g = lock(&slot.gift);
+    slot.asked.store(false, Ordering::Relaxed);
+    slot.answered.store(false, Ordering::Relaxed);
+    g.waiter = None;
 }
 
 impl Ensemble {
@@ -543,7 +590,7 @@ impl Ensemble {
     /// The sequences are cut into contiguous sets, one rayon task each, and each task runs
     /// the **whole horizon** for its sequences (all their particles and mean-path rows, on
     /// every member they need), with its own buffers: no synchronisation between steps.
-    /// A task that finishes first takes over the upper half of another task's remaining
+    /// A task about to finish takes over the upper part of another task's remaining
     /// sequences at that task's next step boundary (see `Handoff`), so a sequence's steps
     /// may be reported by two tasks in turn, and the ranges reported change mid-horizon.
     /// `on_step` is therefore called concurrently from several threads (for disjoint
@@ -640,58 +687,50 @@ impl Ensemble {
             grow(&mut g.state, sh.ns * (sh.p + sh.e) * sh.od);
             g.alive = true;
         }
-        let mut done = self.rollout_task(ctx, slot, ws, &mut sh, 0, on_step);
+        // The worker this one asked ahead for part of its sequences, if any.
+        let mut pending = None;
+        let mut done = self.rollout_task(ctx, w, ws, &mut sh, 0, on_step, &mut pending);
         if !shared {
             return done;
         }
         retire(slot);
         while done {
-            let Some((mut sh, h0)) = self.take_over(ctx, w, ws) else {
+            let Some((mut sh, h0)) = self.take_over(ctx, w, ws, pending.take()) else {
                 break;
             };
-            done = self.rollout_task(ctx, slot, ws, &mut sh, h0, on_step);
+            done = self.rollout_task(ctx, w, ws, &mut sh, h0, on_step, &mut pending);
             retire(slot);
+        }
+        if let Some(v) = pending {
+            withdraw(&ctx.slots[v]);
         }
         done
     }
 
-    /// Asks the worker with the most work left for part of its sequences and waits for
-    /// the answer; on a gift, loads its states into `ws` and returns its shape and first
-    /// step, with this worker's slot open to requests again. `None` when no worker has
-    /// enough left, the one with the most is already asked or finishing, the rollout
-    /// stops, or no answer came in time (a worker answers at its next step boundary; the
-    /// request is withdrawn after [`HANDOFF_WAIT`]). Waits parked, never spinning.
+    /// Waits for the answer of worker `pending` (asked ahead) or, without one, asks the
+    /// worker with the most work left for part of its sequences ([`post_request`]) and
+    /// waits for that answer; on a gift, loads its states into `ws` and returns its shape
+    /// and first step, with this worker's slot open to requests again. `None` when no
+    /// worker has enough left, the one with the most is already asked or finishing, the
+    /// rollout stops, or no answer came in time (a worker answers at its next step
+    /// boundary; the request is withdrawn after [`HANDOFF_WAIT`]). Waits parked, never
+    /// spinning.
     fn take_over(
         &self,
         ctx: &TaskCtx<'_>,
         w: usize,
         ws: &mut TaskWorkspace,
+        mut pending: Option<usize>,
     ) -> Option<(TaskShape, usize)> {
         loop {
-            if ctx.stop.load(Ordering::Relaxed) {
-                return None;
-            }
-            let (v, most) = ctx
-                .slots
-                .iter()
-                .enumerate()
-                .filter(|&(i, _)| i != w)
-                .map(|(i, s)| (i, s.remaining.load(Ordering::Relaxed)))
-                .max_by_key(|&(_, r)| r)?;
-            if most == 0 {
-                return None;
-            }
+            // An answer asked for ahead is collected even when the rollout stops: the
+            // asked worker answers at its next boundary or when it retires.
+            let v = match pending.take() {
+                Some(v) => v,
+                None if ctx.stop.load(Ordering::Relaxed) => return None,
+                None => post_request(ctx.slots, w, 0)?,
+            };
             let victim = &ctx.slots[v];
-            {
-                let mut g = lock(&victim.gift);
-                if !g.alive || victim.asked.load(Ordering::Relaxed) {
-                    // Finishing, or already asked by another worker: not worth a wait.
-                    return None;
-                }
-                g.waiter = Some(std::thread::current());
-                victim.answered.store(false, Ordering::Relaxed);
-                victim.asked.store(true, Ordering::Release);
-            }
             // Parked, not spinning: the thread's core may serve others meanwhile.
             let start = std::time::Instant::now();
             while !victim.answered.load(Ordering::Acquire) {
@@ -709,8 +748,9 @@ impl Ensemble {
                 g.waiter = None;
                 return None;
             }
-            let g = lock(&victim.gift);
+            let mut g = lock(&victim.gift);
             victim.answered.store(false, Ordering::Relaxed);
+            g.waiter = None;
             if g.s1 > g.s0 {
                 let sh = self.prepare_task(ctx.req, ws, g.s0, g.s1, false);
                 let (np, nm) = (sh.n * sh.od, sh.ns * sh.e * sh.od);
@@ -728,23 +768,27 @@ impl Ensemble {
 
     /// One rollout task: the sequences of `sh` from step `h0` to the end of the horizon.
     /// Returns whether every step ran. Each step: answer a pending request for part of
-    /// the sequences ([`Handoff`]), deal the rows to the members ([`deal_rows`]), run them
-    /// through the members with sampling in the same pass ([`Ensemble::predict_step`]),
-    /// let expectation particles follow their mean path ([`follow_mean_paths`]), compute
-    /// the mean-path uncertainties ([`mean_path_uncertainty`]), report and advance.
+    /// the sequences ([`Handoff`]) and, at the last one, ask another worker ahead for part
+    /// of its own (the worker asked is left in `pending`), deal the rows to the members
+    /// ([`deal_rows`]), run them through the members with sampling in the same pass
+    /// ([`Ensemble::predict_step`]), let expectation particles follow their mean path
+    /// ([`follow_mean_paths`]), compute the mean-path uncertainties
+    /// ([`mean_path_uncertainty`]), report and advance.
+    #[allow(clippy::too_many_arguments)]
     fn rollout_task<F>(
         &self,
         ctx: &TaskCtx<'_>,
-        slot: &Handoff,
+        w: usize,
         ws: &mut TaskWorkspace,
         sh: &mut TaskShape,
         h0: usize,
         on_step: &F,
+        pending: &mut Option<usize>,
     ) -> bool
     where
         F: Fn(&RolloutStep<'_>) -> ControlFlow<()> + Sync,
     {
-        let req = ctx.req;
+        let (req, slot) = (ctx.req, &ctx.slots[w]);
         for h in h0..sh.hz {
             if h > 0 && ctx.stop.load(Ordering::Relaxed) {
                 return false;
@@ -753,9 +797,15 @@ impl Ensemble {
                 hand_off(slot, sh, ws, h, ctx.grain);
             }
             let left = sh.hz - h;
-            let stealable = worth_handing_off(sh.ns, left);
+            // What the next boundary could hand over.
+            let after = left - 1;
+            let stealable = worth_handing_off(sh.ns, after);
             slot.remaining
-                .store(if stealable { sh.ns * left } else { 0 }, Ordering::Relaxed);
+                .store(if stealable { sh.ns * after } else { 0 }, Ordering::Relaxed);
+            if after == 0 && pending.is_none() && ctx.slots.len() > 1 {
+                // The last step: ask now, so that the answer comes while it runs.
+                *pending = post_request(ctx.slots, w, sh.ns);
+            }
             let sh = &*sh;
             deal_rows(sh, req, h, ws);
             self.predict_step(ctx, sh, h, ws);
