@@ -355,31 +355,39 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-/// Answers a pending request on `slot` at the start of step `h`: hands over the upper
-/// part of the task's sequences (on the split's grain, [`seq_grain`]) with their current
-/// states, or refuses when fewer than `2 · MIN_SEQ_PER_TASK` sequences or
+/// How many of a task's `ns` sequences, with `left` steps to go from this boundary, it
+/// hands to a worker that asked with `work` sequences × steps of its own still to run: half
+/// the sequences less what makes up for the asker's work (half of what it had when it
+/// asked, on average what is left of it now), spread over the steps to go, so that both
+/// finish together; on the split's grain ([`seq_grain`]) where that leaves at least
+/// `MIN_SEQ_PER_TASK`. 0 (a refusal) when fewer than `2 · MIN_SEQ_PER_TASK` sequences or
 /// [`MIN_STEPS_TO_HAND_OFF`] steps are left ([`worth_handing_off`]) or the share would be
-/// below `MIN_SEQ_PER_TASK`. The share is half the sequences less what makes up for the
-/// asker's own work: half of what it had left when it asked (on average, what is left of
-/// it now), spread over the steps to go.
+/// below `MIN_SEQ_PER_TASK`.
+fn handoff_share(ns: usize, left: usize, work: usize, grain: usize) -> usize {
+    if !worth_handing_off(ns, left) {
+        return 0;
+    }
+    // Both finish together when (ns − give)·left = give·left + work / 2.
+    let share = (ns * left).saturating_sub(work / 2) / (2 * left);
+    let on_grain = share / grain * grain;
+    if on_grain >= MIN_SEQ_PER_TASK {
+        on_grain
+    } else if share >= MIN_SEQ_PER_TASK {
+        share
+    } else {
+        0
+    }
+}
+
+/// Answers a pending request on `slot` at the start of step `h`: hands over the upper
+/// [`handoff_share`] of the task's sequences with their current states, or refuses.
 fn hand_off(slot: &Handoff, sh: &mut TaskShape, ws: &TaskWorkspace, h: usize, grain: usize) {
     let mut g = lock(&slot.gift);
     if !slot.asked.load(Ordering::Relaxed) {
         return;
     }
     slot.asked.store(false, Ordering::Relaxed);
-    let left = sh.hz - h;
-    let worth = worth_handing_off(sh.ns, left);
-    // Both finish together when (ns − give)·left = give·left + work / 2.
-    let share = (sh.ns * left).saturating_sub(g.work / 2) / (2 * left);
-    // On the grain of the split where that leaves enough on both sides.
-    let on_grain = share / grain * grain;
-    let give = match worth {
-        false => 0,
-        true if on_grain >= MIN_SEQ_PER_TASK => on_grain,
-        true if share >= MIN_SEQ_PER_TASK => share,
-        true => 0,
-    };
+    let give = handoff_share(sh.ns, sh.hz - h, g.work, grain);
     let keep = sh.ns - give;
     (g.s0, g.s1, g.h0) = (sh.s0 + keep, sh.s0 + sh.ns, h);
     if give > 0 {
@@ -1436,6 +1444,44 @@ mod split_tests {
                     );
                     if ns / tasks >= 2 * grain {
                         assert!(b[..tasks].iter().all(|&x| x % grain == 0), "{b:?}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Asked by a worker that has finished, a task gives half its sequences on the grain;
+    /// asked ahead, less, so that both finish together; never more than it keeps, never
+    /// fewer than `MIN_SEQ_PER_TASK`, and nothing when too little is left.
+    #[test]
+    fn handoff_shares_balance_the_work() {
+        assert_eq!(handoff_share(40, 10, 0, 4), 20);
+        assert_eq!(handoff_share(42, 10, 0, 4), 20);
+        assert_eq!(handoff_share(9, 3, 0, 8), 4);
+        // Asked ahead at the asker's last step of 80 sequences (40 left on average):
+        // 60 kept for one step against the asker's 40 + 20.
+        assert_eq!(handoff_share(80, 1, 80, 4), 20);
+        // Over more steps the asker's last step weighs less.
+        assert_eq!(handoff_share(80, 10, 80, 4), 36);
+        // Refusals: too few sequences, no step left, or a share below the minimum.
+        assert_eq!(handoff_share(7, 10, 0, 1), 0);
+        assert_eq!(handoff_share(40, 0, 0, 4), 0);
+        assert_eq!(handoff_share(16, 1, 30, 1), 0);
+        for ns in 0..60 {
+            for left in 0..6 {
+                for work in [0, 1, ns, 2 * ns, 3 * ns * left] {
+                    for grain in [1, 2, 4, 8] {
+                        let give = handoff_share(ns, left, work, grain);
+                        if give > 0 {
+                            assert!(give >= MIN_SEQ_PER_TASK && give <= ns - give);
+                            // The asker ends up with no more work than the giver keeps.
+                            assert!(give * left + work / 2 <= (ns - give) * left + grain);
+                        }
                     }
                 }
             }
