@@ -423,8 +423,8 @@ fn retire(slot: &Handoff) {
 
 /// Asks the worker other than `w` with the most work left for part of its sequences, for
 /// this thread (`work`: the sequences × steps it still has to run itself). Returns the
-/// asked worker, or `None` when none has more work than that, the one with the most is
-/// already asked by another worker, or it is finishing.
+/// asked worker, or `None` when none has more work than that, the one with the most has
+/// another worker's request pending or its answer unread, or it is finishing.
 fn post_request(slots: &[Handoff], w: usize, work: usize) -> Option<usize> {
     let (v, most) = slots
         .iter()
