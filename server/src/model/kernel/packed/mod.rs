@@ -33,8 +33,7 @@ const RB_AVX512: usize = 32;
 /// Rows of one block of the AVX2 kernel: one pair of its 8-lane vectors. A block's
 /// input activations (`RB × 200` values: 12.8 KB) and the weight block the micro-kernels
 /// read against them (`200 × NB`: 9.6 KB) then fit a 32 KiB L1 together; at 32 rows
-/// (25.6 KB of inputs) they did not, and the same pass ran 4.4 % slower (one core of an
-/// AMD EPYC Zen 2, 166 to 1000 rows per call, the two alternated in one process).
+/// (25.6 KB of inputs) they did not, and the pass was slower.
 #[cfg(target_arch = "x86_64")]
 const RB_AVX2: usize = 16;
 /// The most rows of one block of any kernel: sizes the stack buffers.

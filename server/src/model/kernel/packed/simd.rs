@@ -1,6 +1,6 @@
 //! The packed forward pass written once over a vector type ([`Simd`]): the input and output
-//! transposes of a row block, the register-blocked micro-kernel with the activation fused
-//! into its epilogue, and the vector `exp`, SiLU and tanh. `avx2.rs` and `avx512.rs`
+//! transposes of a row block, the register-blocked micro-kernel, the activation pass over a
+//! block's outputs, and the vector `exp`, SiLU and tanh. `avx2.rs` and `avx512.rs`
 //! implement [`Simd`] with their intrinsics and instantiate [`PackedNets::forward_simd`]
 //! inside a `#[target_feature]` function; every function here is `#[inline(always)]`, so it
 //! is compiled into that function with its features (and the intrinsics inline).
