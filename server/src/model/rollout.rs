@@ -810,7 +810,7 @@ impl Ensemble {
             let stealable = worth_handing_off(sh.ns, after);
             slot.remaining
                 .store(if stealable { sh.ns * after } else { 0 }, Ordering::Relaxed);
-            if after == 0 && pending.is_none() && ctx.slots.len() > 1 {
+            if after == 0 && pending.is_none() {
                 // The last step: ask now, so that the answer comes while it runs.
                 *pending = post_request(ctx.slots, w, sh.ns);
             }
