@@ -149,6 +149,23 @@ struct Gift {
     waiter: Option<std::thread::Thread>,
 }
 
+impl Handoff {
+    /// A fresh slot, keeping the gift's buffer: a rollout that unwound (a panicking
+    /// callback) may have left a request pending or an answer unread, which would make
+    /// the slot refuse every later request.
+    fn reset(&mut self) {
+        *self.remaining.get_mut() = 0;
+        *self.asked.get_mut() = false;
+        *self.answered.get_mut() = false;
+        self.gift.clear_poison();
+        let g = self
+            .gift
+            .get_mut()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        (g.alive, g.waiter) = (false, None);
+    }
+}
+
 impl Clone for Handoff {
     /// Fresh slots (the state of a finished rollout is not worth copying).
     fn clone(&self) -> Self {
@@ -185,6 +202,9 @@ struct TaskWorkspace {
     part_var: Vec<f32>,
     /// Scratch of [`mean_path_uncertainty`]: five sums over the members per coordinate.
     mp_sums: Vec<f32>,
+    /// The longest step this task's worker has run in the current rollout (bounds its
+    /// wait for a handoff's answer, [`handoff_wait`]).
+    longest_step: std::time::Duration,
 }
 
 /// Per-sequence uncertainty values of a step, in this order in `unc`: 𝔄 var (mean path),
@@ -347,9 +367,18 @@ struct TaskCtx<'a> {
 }
 
 /// How long a worker waits (parked) for an answer to its request for sequences before it
-/// stops helping: a worker answers at its next step boundary, so this is only reached
-/// when the asked worker cannot run (a preempted thread, or a callback that blocks).
+/// stops helping, beyond twice the longest step it has run itself in this rollout
+/// ([`handoff_wait`]). A worker answers at its next step boundary, about one step of
+/// comparable work away, so this is only reached when the asked worker cannot run (a
+/// preempted thread, or a callback that blocks).
 const HANDOFF_WAIT: std::time::Duration = std::time::Duration::from_millis(50);
+
+/// How long a worker waits for an answer when its own longest step took `longest`:
+/// [`HANDOFF_WAIT`] plus twice that, so that steps longer than `HANDOFF_WAIT` (large
+/// models or batches) do not make it give up before the asked worker's next boundary.
+fn handoff_wait(longest: std::time::Duration) -> std::time::Duration {
+    HANDOFF_WAIT + 2 * longest
+}
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -639,6 +668,7 @@ impl Ensemble {
         if ws.handoff.len() < tasks {
             ws.handoff.resize_with(tasks, Handoff::default);
         }
+        ws.handoff[..tasks].iter_mut().for_each(Handoff::reset);
         let stop = AtomicBool::new(false);
         let RolloutWorkspace {
             tasks: task_ws,
@@ -689,6 +719,7 @@ impl Ensemble {
         let slot = &ctx.slots[w];
         let mut sh = self.prepare_task(ctx.req, ws, s0, s1, true);
         let shared = ctx.slots.len() > 1;
+        ws.longest_step = std::time::Duration::ZERO;
         if shared {
             // Room for the largest gift this worker can make, before anyone may ask.
             let mut g = lock(&slot.gift);
@@ -721,7 +752,7 @@ impl Ensemble {
     /// and first step, with this worker's slot open to requests again. `None` when no
     /// worker has enough left, the one with the most is already asked or finishing, the
     /// rollout stops, or no answer came in time (a worker answers at its next step
-    /// boundary; the request is withdrawn after [`HANDOFF_WAIT`]). Waits parked, never
+    /// boundary; the request is withdrawn after [`handoff_wait`]). Waits parked, never
     /// spinning.
     fn take_over(
         &self,
@@ -741,10 +772,11 @@ impl Ensemble {
             let victim = &ctx.slots[v];
             // Parked, not spinning: the thread's core may serve others meanwhile.
             let start = std::time::Instant::now();
+            let limit = handoff_wait(ws.longest_step);
             while !victim.answered.load(Ordering::Acquire) {
                 let waited = start.elapsed();
-                if waited < HANDOFF_WAIT {
-                    std::thread::park_timeout(HANDOFF_WAIT - waited);
+                if waited < limit {
+                    std::thread::park_timeout(limit - waited);
                     continue;
                 }
                 let mut g = lock(&victim.gift);
@@ -797,10 +829,13 @@ impl Ensemble {
         F: Fn(&RolloutStep<'_>) -> ControlFlow<()> + Sync,
     {
         let (req, slot) = (ctx.req, &ctx.slots[w]);
+        // Step times bound the wait for a handoff's answer (timed only when shared).
+        let timed = ctx.slots.len() > 1;
         for h in h0..sh.hz {
             if h > 0 && ctx.stop.load(Ordering::Relaxed) {
                 return false;
             }
+            let started = timed.then(std::time::Instant::now);
             if slot.asked.load(Ordering::Acquire) {
                 hand_off(slot, sh, ws, h, ctx.grain);
             }
@@ -825,6 +860,9 @@ impl Ensemble {
                 particle_uncertainty(sh, ws);
             }
             let flow = on_step(&report(sh, h, req.uncertainty, ws));
+            if let Some(t) = started {
+                ws.longest_step = ws.longest_step.max(t.elapsed());
+            }
             std::mem::swap(&mut ws.cur, &mut ws.next);
             std::mem::swap(&mut ws.mean_cur, &mut ws.mean_next);
             if flow.is_break() {

@@ -928,6 +928,152 @@ fn idle_workers_take_over_sequences() {
     }
 }
 
+/// Steps longer than the base handoff wait (large models or batches) do not stop an idle
+/// worker from helping: the asker's steps take 120 ms each, and the asked worker reaches
+/// its next boundary 150 ms after the asker has finished; the asker still gets part of
+/// its sequences, and the results are a one-thread rollout's.
+#[test]
+fn idle_workers_wait_for_long_steps() {
+    use std::time::{Duration, Instant};
+    let m = rollout_model();
+    let (ns, hz, p) = (40usize, 4usize, 3usize);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.43).sin()).collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let req = ts1_request(&start, &actions, ns, hz, p);
+    let want = m.rollout_collect(&req).unwrap();
+    let mut ws = RolloutWorkspace::default();
+    let seen = std::sync::Mutex::new(Vec::new());
+    let out = std::sync::Mutex::new(vec![0.0f32; hz * ns * p * 3]);
+    let asker_done = std::sync::Mutex::new(None::<Instant>);
+    let first_began = std::sync::atomic::AtomicBool::new(false);
+    let done = pool.install(|| {
+        m.rollout_until(&req, &mut ws, |st| {
+            if st.seq0 == 0 {
+                // The first task's first step ends 150 ms after the other task's last.
+                if st.h == 0 {
+                    first_began.store(true, std::sync::atomic::Ordering::SeqCst);
+                    let until = Instant::now() + Duration::from_secs(20);
+                    while asker_done
+                        .lock()
+                        .unwrap()
+                        .is_none_or(|t| t.elapsed() < Duration::from_millis(150))
+                    {
+                        assert!(Instant::now() < until, "the other task never finished");
+                        std::thread::sleep(Duration::from_millis(2));
+                    }
+                }
+            } else {
+                wait_for(&first_began);
+                std::thread::sleep(Duration::from_millis(120));
+                if st.h + 1 == hz {
+                    asker_done.lock().unwrap().get_or_insert_with(Instant::now);
+                }
+            }
+            seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
+            let at = (st.h * ns + st.seq0) * p * 3;
+            out.lock().unwrap()[at..at + st.next_states.len()].copy_from_slice(st.next_states);
+            std::ops::ControlFlow::Continue(())
+        })
+        .unwrap()
+    });
+    assert!(done);
+    assert_eq!(out.into_inner().unwrap(), want.states);
+    let seen = seen.into_inner().unwrap();
+    let mut count = vec![0usize; hz * ns];
+    for &(h, s0, n) in &seen {
+        (s0..s0 + n).for_each(|s| count[h * ns + s] += 1);
+    }
+    assert!(count.iter().all(|&c| c == 1), "every (step, sequence) once");
+    assert!(changed_hands(&seen), "no sequences changed hands: {seen:?}");
+}
+
+/// Whether a rollout reported a range (step, first sequence, count) that is none of the
+/// tasks' ranges at the first step.
+fn changed_hands(seen: &[(usize, usize, usize)]) -> bool {
+    let first: Vec<_> = seen
+        .iter()
+        .filter(|r| r.0 == 0)
+        .map(|r| (r.1, r.2))
+        .collect();
+    seen.iter().any(|&(_, s0, n)| !first.contains(&(s0, n)))
+}
+
+/// Blocks until `flag` is set (at most 20 s).
+fn wait_for(flag: &std::sync::atomic::AtomicBool) {
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    while !flag.load(std::sync::atomic::Ordering::SeqCst) {
+        assert!(
+            std::time::Instant::now() < until,
+            "the other task never began"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+}
+
+/// A rollout whose callback panics propagates the panic, and leaves its workspace as
+/// usable as a fresh one: the panicking worker had asked the other ahead and never read
+/// the answer, yet the next rollout through the workspace still hands sequences over
+/// (and gives a one-thread rollout's results).
+#[test]
+fn a_panicking_rollout_leaves_its_workspace_usable() {
+    let m = rollout_model();
+    let (ns, hz, p) = (40usize, 6usize, 3usize);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.43).sin()).collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let req = ts1_request(&start, &actions, ns, hz, p);
+    let want = m.rollout_collect(&req).unwrap();
+    let mut ws = RolloutWorkspace::default();
+    // The first task is slow; the second begins once the first has.
+    let first_began = std::sync::atomic::AtomicBool::new(false);
+    let pace = |st: &crate::model::RolloutStep<'_>| {
+        if st.seq0 == 0 {
+            first_began.store(true, std::sync::atomic::Ordering::SeqCst);
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        } else {
+            wait_for(&first_began);
+        }
+    };
+    let panicked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        pool.install(|| {
+            m.rollout_until(&req, &mut ws, |st| {
+                pace(st);
+                // The second task's last step: it has just asked the first one ahead.
+                assert!(st.h + 1 < hz || st.seq0 == 0, "callback fails");
+                std::ops::ControlFlow::Continue(())
+            })
+        })
+    }));
+    assert!(panicked.is_err(), "the callback's panic reaches the caller");
+    first_began.store(false, std::sync::atomic::Ordering::SeqCst);
+    let seen = std::sync::Mutex::new(Vec::new());
+    let out = std::sync::Mutex::new(vec![0.0f32; hz * ns * p * 3]);
+    let done = pool.install(|| {
+        m.rollout_until(&req, &mut ws, |st| {
+            pace(st);
+            seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
+            let at = (st.h * ns + st.seq0) * p * 3;
+            out.lock().unwrap()[at..at + st.next_states.len()].copy_from_slice(st.next_states);
+            std::ops::ControlFlow::Continue(())
+        })
+        .unwrap()
+    });
+    assert!(done);
+    assert_eq!(out.into_inner().unwrap(), want.states);
+    let seen = seen.into_inner().unwrap();
+    assert!(
+        changed_hands(&seen),
+        "no sequences changed hands after the panic: {seen:?}"
+    );
+}
+
 /// The packed weights belong to a model snapshot and can never be stale: after the
 /// weights change (direct mutation or training) predictions and rollouts use the new
 /// weights, exactly as a fresh copy of the changed model (packed anew) does.
