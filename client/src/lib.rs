@@ -102,6 +102,12 @@ pub struct ClientConfig {
 /// The default daemon endpoint.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
+/// Whether an error reply's payload is Zenoh's own "Timeout", which a `get` receives when
+/// no queryable answered within its timeout (not a reply of the daemon's).
+pub fn is_zenoh_timeout(payload: &[u8]) -> bool {
+    payload == b"Timeout"
+}
+
 impl Default for ClientConfig {
     fn default() -> Self {
         Self {
@@ -578,8 +584,8 @@ impl Client {
                     let bytes = err.payload().to_bytes();
                     let e = match decode::<ErrorReply>(&bytes) {
                         Ok(e) => ClientError::rejected(e),
-                        // Zenoh's own "Timeout" error: no daemon answered in time.
-                        Err(_) if bytes.as_ref() == b"Timeout" => continue,
+                        // No daemon answered in time.
+                        Err(_) if is_zenoh_timeout(&bytes) => continue,
                         Err(e) => {
                             ClientError::Decode(format!("error reply from {key}: {}", e.message))
                         }

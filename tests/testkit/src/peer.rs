@@ -67,10 +67,9 @@ impl Peer {
             Ok(s) => Ok(s.payload().to_bytes().into_owned()),
             Err(e) => {
                 let bytes = e.payload().to_bytes();
-                // Zenoh itself answers "Timeout" when no reply came in time: no daemon
-                // answered (a test killed it with the query in flight), as the client
-                // library reads it.
-                if bytes.as_ref() == b"Timeout" {
+                // No daemon answered (a test killed it with the query in flight), as the
+                // client library reads it.
+                if foresight_client::is_zenoh_timeout(&bytes) {
                     return None;
                 }
                 Err(decode(&bytes).unwrap_or_else(|_| {
