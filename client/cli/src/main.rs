@@ -286,6 +286,15 @@ enum BenchCommand {
         /// candidate and step), as a plain PETS planner does.
         #[arg(long)]
         pets: bool,
+        /// Ensemble members.
+        #[arg(long, default_value_t = 5)]
+        members: u32,
+        /// Hidden layers per member (the thesis' Table D.1 ensemble: 6).
+        #[arg(long, default_value_t = 4)]
+        hidden_layers: u32,
+        /// Hidden width (Table D.1: 400).
+        #[arg(long, default_value_t = 200)]
+        hidden_width: u32,
     },
 }
 
@@ -890,6 +899,9 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
             budgets,
             particles,
             pets,
+            members,
+            hidden_layers,
+            hidden_width,
         } => {
             use foresight_server::planning::bench::{run, Options};
             let report = run(&Options {
@@ -897,6 +909,9 @@ async fn bench(which: &BenchCommand, json_out: bool) -> anyhow::Result<()> {
                 budgets: budgets.clone(),
                 particles: particles.clone(),
                 pets: *pets,
+                members: *members,
+                hidden_layers: *hidden_layers,
+                hidden_width: *hidden_width,
                 ..Options::default()
             })?;
             if json_out {

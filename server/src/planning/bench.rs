@@ -1,5 +1,6 @@
 //! Planning benchmark (`foresight bench plan`): iCEM planning steps on the learned ensemble
-//! at HalfCheetah sizes (obs 18, act 6, 5 members × 4 × 200 SiLU, H = 30), budgets
+//! at HalfCheetah sizes (obs 18, act 6, H = 30; by default 5 members × 4 × 200 SiLU, the
+//! ensemble of [`Options`] otherwise, such as the thesis' Table D.1 5 × 6 × 400), budgets
 //! 100 / 300 / 1000 with 5 and 20 particles per candidate, against this machine's sgemm
 //! peak measured in the same run (interleaved with the planning steps: one sgemm repetition
 //! before every step, best repetition of the run). Steps run on a pool worker, as in the
@@ -125,9 +126,12 @@ impl Report {
     /// A plain-text table.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "threads {}, path {}, {}, sgemm peak {:.1} GFLOP/s\n{:>7} {:>9} {:>5} {:>6} {:>10} {:>10} {:>14} {:>9} {:>7} {:>7}\n",
+            "threads {}, path {}, ensemble {} × {} × {}, {}, sgemm peak {:.1} GFLOP/s\n{:>7} {:>9} {:>5} {:>6} {:>10} {:>10} {:>14} {:>9} {:>7} {:>7}\n",
             self.threads,
             self.path,
+            self.options.members,
+            self.options.hidden_layers,
+            self.options.hidden_width,
             if self.options.pets {
                 "PETS (no mean path)"
             } else {
