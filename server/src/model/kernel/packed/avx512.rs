@@ -216,17 +216,7 @@ mod tests {
             (vec![24, 40, 40, 36], Activation::Tanh, true),
             (vec![24, 40, 40, 36], Activation::Relu, false),
         ] {
-            let members: Vec<Mlp> = (0..2)
-                .map(|_| {
-                    let mut m = Mlp::new(&sizes, act, &mut rng);
-                    for l in &mut m.layers {
-                        l.bias
-                            .iter_mut()
-                            .for_each(|b| *b = rng.random_range(-0.5..0.5));
-                    }
-                    m
-                })
-                .collect();
+            let members = super::super::tests::random_members(&sizes, act, 2, &mut rng);
             let (din, dout) = (sizes[0], *sizes.last().unwrap());
             let dim = dout / 2;
             let mean: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect();

@@ -264,6 +264,27 @@ mod tests {
             .collect()
     }
 
+    /// `n` members of `sizes` with `act`, their biases random in ±0.5 (not zero, so that
+    /// they count).
+    pub(super) fn random_members(
+        sizes: &[usize],
+        act: Activation,
+        n: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Mlp> {
+        (0..n)
+            .map(|_| {
+                let mut m = Mlp::new(sizes, act, rng);
+                for l in &mut m.layers {
+                    l.bias
+                        .iter_mut()
+                        .for_each(|b| *b = rng.random_range(-0.5..0.5));
+                }
+                m
+            })
+            .collect()
+    }
+
     /// Row-major forward pass of `m` in f64 (the exact activations).
     fn reference(m: &Mlp, rows: usize, x: &[f32]) -> Vec<f64> {
         let mut h: Vec<f64> = x[..rows * m.in_dim()].iter().map(|&v| v as f64).collect();
@@ -311,17 +332,7 @@ mod tests {
             (vec![24, 40, 40, 36], Activation::Tanh),
             (vec![24, 40, 40, 36], Activation::Relu),
         ] {
-            let members: Vec<Mlp> = (0..3)
-                .map(|_| {
-                    let mut m = Mlp::new(&sizes, act, &mut rng);
-                    for l in &mut m.layers {
-                        l.bias
-                            .iter_mut()
-                            .for_each(|b| *b = rng.random_range(-0.5..0.5));
-                    }
-                    m
-                })
-                .collect();
+            let members = random_members(&sizes, act, 3, &mut rng);
             let (din, dout) = (sizes[0], *sizes.last().unwrap());
             let fits = sizes.iter().all(|&w| w <= MAX_WIDTH);
             for rows in [1usize, 5, 8, 9, 12, 13, 16, 17, 24, 25, 31, 33, 40, 56, 70] {
