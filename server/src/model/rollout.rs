@@ -451,30 +451,40 @@ fn retire(slot: &Handoff) {
 }
 
 /// Asks the worker other than `w` with the most work left for part of its sequences, for
-/// this thread (`work`: the sequences × steps it still has to run itself). Returns the
-/// asked worker, or `None` when none has more work than that, the one with the most has
-/// another worker's request pending or its answer unread, or it is finishing.
+/// this thread (`work`: the sequences × steps it still has to run itself), passing over
+/// a worker that has another worker's request pending or its answer unread, or is
+/// finishing, to the one with the next most (so that several idle workers help several
+/// busy ones at once). Returns the asked worker, or `None` when none with more work than
+/// `work` can be asked.
 fn post_request(slots: &[Handoff], w: usize, work: usize) -> Option<usize> {
-    let (v, most) = slots
-        .iter()
-        .enumerate()
-        .filter(|&(i, _)| i != w)
-        .map(|(i, s)| (i, s.remaining.load(Ordering::Relaxed)))
-        .max_by_key(|&(_, r)| r)?;
-    if most <= work {
-        return None;
+    // Candidates in decreasing (work left, index) order: each pass takes the largest
+    // below the last one tried.
+    let mut below = (usize::MAX, usize::MAX);
+    for _ in 0..slots.len() {
+        let (most, v) = slots
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| i != w)
+            .map(|(i, s)| (s.remaining.load(Ordering::Relaxed), i))
+            .filter(|&c| c < below)
+            .max()?;
+        if most <= work {
+            return None;
+        }
+        below = (most, v);
+        let victim = &slots[v];
+        let mut g = lock(&victim.gift);
+        if !g.alive || g.waiter.is_some() {
+            // Finishing, or asked by another worker that has not read the answer yet.
+            continue;
+        }
+        g.waiter = Some(std::thread::current());
+        g.work = work;
+        victim.answered.store(false, Ordering::Relaxed);
+        victim.asked.store(true, Ordering::Release);
+        return Some(v);
     }
-    let victim = &slots[v];
-    let mut g = lock(&victim.gift);
-    if !g.alive || g.waiter.is_some() {
-        // Finishing, or asked by another worker that has not read the answer yet.
-        return None;
-    }
-    g.waiter = Some(std::thread::current());
-    g.work = work;
-    victim.answered.store(false, Ordering::Relaxed);
-    victim.asked.store(true, Ordering::Release);
-    Some(v)
+    None
 }
 
 /// Takes back a request on `slot` whose answer will not be used (the rollout stopped):
@@ -750,7 +760,7 @@ impl Ensemble {
     /// worker with the most work left for part of its sequences ([`post_request`]) and
     /// waits for that answer; on a gift, loads its states into `ws` and returns its shape
     /// and first step, with this worker's slot open to requests again. `None` when no
-    /// worker has enough left, the one with the most is already asked or finishing, the
+    /// worker with enough left can be asked (each is already asked or finishing), the
     /// rollout stops, or no answer came in time (a worker answers at its next step
     /// boundary; the request is withdrawn after [`handoff_wait`]). Waits parked, never
     /// spinning.

@@ -850,6 +850,103 @@ fn rollout_tasks_do_not_depend_on_thread_count() {
     }
 }
 
+/// What a rollout through [`Ensemble::rollout_until`] on [`rollout_model`] reported: each
+/// call's (step, first sequence, count), the next states and the mean-path epistemic
+/// variances at their places.
+struct Reports {
+    ns: usize,
+    hz: usize,
+    seen: std::sync::Mutex<Vec<(usize, usize, usize)>>,
+    states: std::sync::Mutex<Vec<f32>>,
+    epistemic: std::sync::Mutex<Vec<f32>>,
+}
+
+impl Reports {
+    fn new(ns: usize, hz: usize, p: usize) -> Self {
+        Self {
+            ns,
+            hz,
+            seen: Default::default(),
+            states: std::sync::Mutex::new(vec![0.0; hz * ns * p * 3]),
+            epistemic: std::sync::Mutex::new(vec![0.0; hz * ns]),
+        }
+    }
+
+    fn record(&self, st: &RolloutStep<'_>) -> std::ops::ControlFlow<()> {
+        self.seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
+        let at = (st.h * self.ns + st.seq0) * st.next_states.len() / st.n_seq;
+        self.states.lock().unwrap()[at..at + st.next_states.len()].copy_from_slice(st.next_states);
+        if let Some(u) = &st.uncertainty {
+            let u = u.epistemic_var;
+            self.epistemic.lock().unwrap()[st.h * self.ns + st.seq0..][..u.len()]
+                .copy_from_slice(u);
+        }
+        std::ops::ControlFlow::Continue(())
+    }
+
+    /// Asserts the states are `want`'s, every (step, sequence) was reported once and in
+    /// step order per sequence, the first step by `tasks` tasks, and some sequences
+    /// changed hands (a range reported that is none of the tasks' ranges at the first
+    /// step); returns the epistemic variances.
+    fn check(self, want: &Trajectories, tasks: usize, what: &str) -> Vec<f32> {
+        assert_eq!(self.states.into_inner().unwrap(), want.states, "{what}");
+        let seen = self.seen.into_inner().unwrap();
+        let ns = self.ns;
+        let mut count = vec![0usize; self.hz * ns];
+        let mut last = vec![None; ns];
+        for &(h, s0, n) in &seen {
+            for s in s0..s0 + n {
+                count[h * ns + s] += 1;
+                assert!(
+                    last[s].is_none_or(|l| l < h),
+                    "{what}: steps of {s} out of order"
+                );
+                last[s] = Some(h);
+            }
+        }
+        assert!(
+            count.iter().all(|&c| c == 1),
+            "{what}: every (step, sequence) once"
+        );
+        let first: Vec<_> = seen
+            .iter()
+            .filter(|r| r.0 == 0)
+            .map(|r| (r.1, r.2))
+            .collect();
+        assert_eq!(first.len(), tasks, "{what}: tasks");
+        assert!(
+            seen.iter().any(|&(_, s0, n)| !first.contains(&(s0, n))),
+            "{what}: no sequences changed hands: {seen:?}"
+        );
+        self.epistemic.into_inner().unwrap()
+    }
+}
+
+/// A pool of two threads, the handoff tests' setting.
+fn two_threads() -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap()
+}
+
+/// Actions of `ns` sequences × `hz` steps for [`rollout_model`] (2 action coordinates).
+fn wave_actions(ns: usize, hz: usize) -> Vec<f32> {
+    (0..ns * hz * 2).map(|i| (i as f32 * 0.43).sin()).collect()
+}
+
+/// Blocks until `flag` is set (at most 20 s).
+fn wait_for(flag: &std::sync::atomic::AtomicBool) {
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    while !flag.load(std::sync::atomic::Ordering::SeqCst) {
+        assert!(
+            std::time::Instant::now() < until,
+            "the other task never began"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+}
+
 /// A worker that finishes first takes over half of a slower worker's remaining sequences
 /// at a step boundary: with the first worker's callback slowed down, the other one
 /// reports ranges that neither started with, every (step, sequence) is reported exactly
@@ -860,11 +957,8 @@ fn idle_workers_take_over_sequences() {
     let m = rollout_model();
     let (ns, hz, p) = (40usize, 12usize, 3usize);
     let start = [0.3f32, -0.2, 0.5];
-    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.43).sin()).collect();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build()
-        .unwrap();
+    let actions = wave_actions(ns, hz);
+    let pool = two_threads();
     for prop in PROPAGATIONS {
         let req = RolloutRequest {
             propagation: prop,
@@ -874,56 +968,20 @@ fn idle_workers_take_over_sequences() {
         let want = m.rollout_collect(&req).unwrap();
         let mut ws = RolloutWorkspace::default();
         for _ in 0..2 {
-            let seen = std::sync::Mutex::new(Vec::new());
-            let out = std::sync::Mutex::new(vec![0.0f32; hz * ns * p * 3]);
-            let unc = std::sync::Mutex::new(vec![0.0f32; hz * ns]);
+            let reports = Reports::new(ns, hz, p);
             let done = pool.install(|| {
                 m.rollout_until(&req, &mut ws, |st| {
                     // The first worker's sequences are slow to report.
                     if st.seq0 == 0 {
                         std::thread::sleep(std::time::Duration::from_millis(3));
                     }
-                    seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
-                    let at = (st.h * ns + st.seq0) * p * 3;
-                    out.lock().unwrap()[at..at + st.next_states.len()]
-                        .copy_from_slice(st.next_states);
-                    let u = st.uncertainty.unwrap().epistemic_var;
-                    unc.lock().unwrap()[st.h * ns + st.seq0..][..u.len()].copy_from_slice(u);
-                    std::ops::ControlFlow::Continue(())
+                    reports.record(st)
                 })
                 .unwrap()
             });
             assert!(done);
-            assert_eq!(out.into_inner().unwrap(), want.states, "{prop:?}");
-            assert_eq!(unc.into_inner().unwrap(), want.epistemic_var, "{prop:?}");
-            let seen = seen.into_inner().unwrap();
-            let mut count = vec![0usize; hz * ns];
-            let mut last = vec![None; ns];
-            for &(h, s0, n) in &seen {
-                for s in s0..s0 + n {
-                    count[h * ns + s] += 1;
-                    assert!(
-                        last[s].is_none_or(|l| l < h),
-                        "{prop:?}: steps of {s} out of order"
-                    );
-                    last[s] = Some(h);
-                }
-            }
-            assert!(
-                count.iter().all(|&c| c == 1),
-                "{prop:?}: every (step, sequence) once"
-            );
-            // The tasks' ranges at the first step, and one reported later that is none of them.
-            let first: Vec<(usize, usize)> = seen
-                .iter()
-                .filter(|r| r.0 == 0)
-                .map(|r| (r.1, r.2))
-                .collect();
-            assert_eq!(first.len(), 2, "{prop:?}: two tasks");
-            assert!(
-                seen.iter().any(|&(_, s0, n)| !first.contains(&(s0, n))),
-                "{prop:?}: no sequences changed hands: {seen:?}"
-            );
+            let epistemic = reports.check(&want, 2, &format!("{prop:?}"));
+            assert_eq!(epistemic, want.epistemic_var, "{prop:?}");
         }
     }
 }
@@ -938,19 +996,14 @@ fn idle_workers_wait_for_long_steps() {
     let m = rollout_model();
     let (ns, hz, p) = (40usize, 4usize, 3usize);
     let start = [0.3f32, -0.2, 0.5];
-    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.43).sin()).collect();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build()
-        .unwrap();
+    let actions = wave_actions(ns, hz);
     let req = ts1_request(&start, &actions, ns, hz, p);
     let want = m.rollout_collect(&req).unwrap();
     let mut ws = RolloutWorkspace::default();
-    let seen = std::sync::Mutex::new(Vec::new());
-    let out = std::sync::Mutex::new(vec![0.0f32; hz * ns * p * 3]);
+    let reports = Reports::new(ns, hz, p);
     let asker_done = std::sync::Mutex::new(None::<Instant>);
     let first_began = std::sync::atomic::AtomicBool::new(false);
-    let done = pool.install(|| {
+    let done = two_threads().install(|| {
         m.rollout_until(&req, &mut ws, |st| {
             if st.seq0 == 0 {
                 // The first task's first step ends 150 ms after the other task's last.
@@ -973,44 +1026,83 @@ fn idle_workers_wait_for_long_steps() {
                     asker_done.lock().unwrap().get_or_insert_with(Instant::now);
                 }
             }
-            seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
-            let at = (st.h * ns + st.seq0) * p * 3;
-            out.lock().unwrap()[at..at + st.next_states.len()].copy_from_slice(st.next_states);
-            std::ops::ControlFlow::Continue(())
+            reports.record(st)
         })
         .unwrap()
     });
     assert!(done);
-    assert_eq!(out.into_inner().unwrap(), want.states);
-    let seen = seen.into_inner().unwrap();
-    let mut count = vec![0usize; hz * ns];
-    for &(h, s0, n) in &seen {
-        (s0..s0 + n).for_each(|s| count[h * ns + s] += 1);
-    }
-    assert!(count.iter().all(|&c| c == 1), "every (step, sequence) once");
-    assert!(changed_hands(&seen), "no sequences changed hands: {seen:?}");
+    reports.check(&want, 2, "long steps");
 }
 
-/// Whether a rollout reported a range (step, first sequence, count) that is none of the
-/// tasks' ranges at the first step.
-fn changed_hands(seen: &[(usize, usize, usize)]) -> bool {
-    let first: Vec<_> = seen
-        .iter()
-        .filter(|r| r.0 == 0)
-        .map(|r| (r.1, r.2))
-        .collect();
-    seen.iter().any(|&(_, s0, n)| !first.contains(&(s0, n)))
-}
-
-/// Blocks until `flag` is set (at most 20 s).
-fn wait_for(flag: &std::sync::atomic::AtomicBool) {
-    let until = std::time::Instant::now() + std::time::Duration::from_secs(20);
-    while !flag.load(std::sync::atomic::Ordering::SeqCst) {
+/// Several idle workers help several busy ones at once: of four tasks, the last two finish
+/// while the first two are held in their second step, so both ask at once; the one that
+/// finds the busiest worker already asked asks the next busiest instead of giving up, and
+/// each of the two fast workers (told apart by thread) runs sequences that were not its
+/// own.
+#[test]
+fn idle_workers_spread_over_busy_ones() {
+    use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+    use std::time::{Duration, Instant};
+    let m = rollout_model();
+    let (ns, hz, p) = (80usize, 6usize, 3usize);
+    let start = [0.3f32, -0.2, 0.5];
+    let actions = wave_actions(ns, hz);
+    let req = ts1_request(&start, &actions, ns, hz, p);
+    let want = m.rollout_collect(&req).unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(4)
+        .build()
+        .unwrap();
+    let mut ws = RolloutWorkspace::default();
+    let reports = Reports::new(ns, hz, p);
+    let threads = std::sync::Mutex::new(Vec::new());
+    let (begun, fast_done) = (AtomicUsize::new(0), AtomicUsize::new(0));
+    let wait_until = |what: &str, cond: &dyn Fn() -> bool| {
+        let until = Instant::now() + Duration::from_secs(20);
+        while !cond() {
+            assert!(Instant::now() < until, "{what}");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    let done = pool.install(|| {
+        m.rollout_until(&req, &mut ws, |st| {
+            let own_task = st.seq0 % (ns / 4) == 0 && st.n_seq == ns / 4;
+            if st.h == 0 && own_task {
+                // Every task on its own thread: all four begin before any goes on.
+                begun.fetch_add(1, SeqCst);
+                wait_until("four tasks at once", &|| begun.load(SeqCst) == 4);
+            }
+            if st.seq0 < ns / 2 && own_task && st.h == 1 {
+                // The slow tasks answer only once both fast ones have finished.
+                wait_until("the fast tasks finish", &|| fast_done.load(SeqCst) == 2);
+                std::thread::sleep(Duration::from_millis(10));
+            } else if st.seq0 >= ns / 2 {
+                // Steps long enough for the slow tasks to be held before anyone asks.
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            threads
+                .lock()
+                .unwrap()
+                .push((std::thread::current().id(), st.h, st.seq0));
+            if st.seq0 >= ns / 2 && st.h + 1 == hz {
+                fast_done.fetch_add(1, SeqCst);
+            }
+            reports.record(st)
+        })
+        .unwrap()
+    });
+    assert!(done);
+    reports.check(&want, 4, "four tasks");
+    let threads = threads.into_inner().unwrap();
+    for own in [ns / 2, 3 * ns / 4] {
+        let (id, _, _) = *threads
+            .iter()
+            .find(|&&(_, h, s0)| h == 0 && s0 == own)
+            .expect("the fast task's first step");
         assert!(
-            std::time::Instant::now() < until,
-            "the other task never began"
+            threads.iter().any(|&(t, _, s0)| t == id && s0 < ns / 2),
+            "the worker of task {own} took over nothing: {threads:?}"
         );
-        std::thread::sleep(std::time::Duration::from_millis(1));
     }
 }
 
@@ -1023,17 +1115,14 @@ fn a_panicking_rollout_leaves_its_workspace_usable() {
     let m = rollout_model();
     let (ns, hz, p) = (40usize, 6usize, 3usize);
     let start = [0.3f32, -0.2, 0.5];
-    let actions: Vec<f32> = (0..ns * hz * 2).map(|i| (i as f32 * 0.43).sin()).collect();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build()
-        .unwrap();
+    let actions = wave_actions(ns, hz);
+    let pool = two_threads();
     let req = ts1_request(&start, &actions, ns, hz, p);
     let want = m.rollout_collect(&req).unwrap();
     let mut ws = RolloutWorkspace::default();
     // The first task is slow; the second begins once the first has.
     let first_began = std::sync::atomic::AtomicBool::new(false);
-    let pace = |st: &crate::model::RolloutStep<'_>| {
+    let pace = |st: &RolloutStep<'_>| {
         if st.seq0 == 0 {
             first_began.store(true, std::sync::atomic::Ordering::SeqCst);
             std::thread::sleep(std::time::Duration::from_millis(5));
@@ -1053,25 +1142,16 @@ fn a_panicking_rollout_leaves_its_workspace_usable() {
     }));
     assert!(panicked.is_err(), "the callback's panic reaches the caller");
     first_began.store(false, std::sync::atomic::Ordering::SeqCst);
-    let seen = std::sync::Mutex::new(Vec::new());
-    let out = std::sync::Mutex::new(vec![0.0f32; hz * ns * p * 3]);
+    let reports = Reports::new(ns, hz, p);
     let done = pool.install(|| {
         m.rollout_until(&req, &mut ws, |st| {
             pace(st);
-            seen.lock().unwrap().push((st.h, st.seq0, st.n_seq));
-            let at = (st.h * ns + st.seq0) * p * 3;
-            out.lock().unwrap()[at..at + st.next_states.len()].copy_from_slice(st.next_states);
-            std::ops::ControlFlow::Continue(())
+            reports.record(st)
         })
         .unwrap()
     });
     assert!(done);
-    assert_eq!(out.into_inner().unwrap(), want.states);
-    let seen = seen.into_inner().unwrap();
-    assert!(
-        changed_hands(&seen),
-        "no sequences changed hands after the panic: {seen:?}"
-    );
+    reports.check(&want, 2, "after the panic");
 }
 
 /// The packed weights belong to a model snapshot and can never be stale: after the
