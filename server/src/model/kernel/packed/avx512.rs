@@ -196,8 +196,9 @@ mod tests {
         pk.forward_simd::<Lanes16, { super::super::RB_AVX512 }>(net, k, rows, x, out, dec)
     }
 
-    /// The AVX-512 kernel's code, run in its own shape through [`Lanes16`], gives the
-    /// AVX2 kernel's bits for every shape class (one and several 32-row blocks, a last odd
+    /// The AVX-512 kernel's code, run in its own shape through [`Lanes16`] with rows in
+    /// groups of blocks, gives the AVX2 kernel's bits for every shape class (one and
+    /// several 32-row blocks and groups, a last odd
     /// vector, a last half vector, partial column blocks, every activation, with and
     /// without output decoding); where the CPU has AVX-512, the real AVX-512 build gives
     /// the same bits too (which checks [`Lanes16`] itself). On CPUs without AVX-512 this
@@ -232,6 +233,10 @@ mod tests {
             let avx2 = PackedNets::for_isa(&members, Isa::Avx2);
             let avx512 = PackedNets::for_isa(&members, Isa::Avx512);
             assert_eq!(avx2.kernel(), Some(Isa::Avx2));
+            // The AVX-512 shape runs its rows in groups of blocks, the AVX2 reference one
+            // block at a time (these members are small): both orders must give these bits.
+            let mut grouped = avx2.clone();
+            grouped.set_grouped(true);
             for rows in [
                 1usize, 4, 8, 9, 15, 16, 17, 24, 25, 31, 32, 33, 40, 47, 56, 65, 75, 100,
             ] {
@@ -243,7 +248,7 @@ mod tests {
                     avx2.forward(net, k, rows, &x, &mut want, dec);
                     let mut got = vec![f32::NAN; rows * dout];
                     // SAFETY: the CPU has AVX2 + FMA (checked above); packed from `members`.
-                    unsafe { forward_lanes16(&avx2, net, k, rows, &x, &mut got, dec) };
+                    unsafe { forward_lanes16(&grouped, net, k, rows, &x, &mut got, dec) };
                     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                     assert_eq!(
                         bits(&got),

@@ -5,9 +5,10 @@
 //! sgemm repacks its right-hand matrix on every call, which dominates for the small row
 //! batches of planning; packing once per snapshot removes that. Rows go through all
 //! layers in blocks of 16 (AVX2) or 32 (AVX-512) held feature-major on the stack, so that
-//! one layer's output is the next one's input without transposition; the hidden
-//! activation is applied to each layer's block output while it is in L1, and the output
-//! decoding to the last layer's, before the block is transposed back. The forward pass is
+//! one layer's output is the next one's input without transposition (for members too
+//! large for L2, several blocks at a time, so that each weight block is read once for all
+//! of them); the hidden activation is applied to each layer's block output, and the
+//! output decoding to the last layer's, before the block is transposed back. The forward pass is
 //! written once over a vector type (`simd.rs`); `avx512.rs` and `avx2.rs` give it their
 //! intrinsics and compile it with their target features. A kernel for another
 //! [`Isa`] is another such file, dispatched in `PackedNets::forward` and enabled in
@@ -39,9 +40,19 @@ const RB_AVX2: usize = 16;
 /// The most rows of one block of any kernel: sizes the stack buffers.
 #[cfg(target_arch = "x86_64")]
 const RB_MAX: usize = 32;
-/// Widest layer (input or output) the packed kernel takes; its two per-block activation
-/// buffers (`RB_MAX × MAX_WIDTH` each, 64 KiB) live on the stack. Wider networks use
-/// sgemm.
+/// Rows a call takes through each layer together when the members' weights are large
+/// ([`GROUP_MIN_BYTES`]), as consecutive blocks (a multiple of every kernel's block):
+/// each weight block is then read once per group of blocks, not once per block.
+#[cfg(target_arch = "x86_64")]
+const GROUP_ROWS: usize = 64;
+/// Packed weights of one member above which rows go through the layers in groups of
+/// [`GROUP_ROWS`]. Below it (the default 5 × 4 × 200 members: 0.54 MB) a member's weights
+/// come back from L2 for the next block, and a single block keeps its inputs in L1; above
+/// it (Table D.1's 6 × 400: 3.3 MB) every block would stream them from memory again.
+const GROUP_MIN_BYTES: usize = 1 << 20;
+/// Widest layer (input or output) the packed kernel takes; its two activation buffers
+/// for a group of rows (`GROUP_ROWS × MAX_WIDTH` each, 128 KiB) live on the stack. Wider
+/// networks use sgemm.
 const MAX_WIDTH: usize = 512;
 
 /// The members' weights repacked for the inference kernel: per layer, blocks of 12
@@ -59,6 +70,9 @@ pub struct PackedNets {
     ready: bool,
     /// The kernel [`PackedNets::forward`] runs (never above [`Isa::detect`]).
     isa: Option<Isa>,
+    /// Whether rows go through the layers in groups of [`GROUP_ROWS`] (some member's
+    /// packed weights exceed [`GROUP_MIN_BYTES`]) rather than one block at a time.
+    grouped: bool,
 }
 
 impl PackedNets {
@@ -111,14 +125,17 @@ impl PackedNets {
         }
         self.layers = layers;
         self.offsets.clear();
-        let mut len = 0;
+        let (mut len, mut largest) = (0, 0);
         for m in members {
+            let start = len;
             for l in &m.layers {
                 let nb = l.out_dim.div_ceil(NB);
                 self.offsets.push((len, len + nb * NB * l.in_dim));
                 len += nb * NB * (l.in_dim + 1);
             }
+            largest = largest.max(len - start);
         }
+        self.grouped = largest * std::mem::size_of::<f32>() > GROUP_MIN_BYTES;
         if self.data.len() < len {
             self.data.resize(len, 0.0);
         }
@@ -146,12 +163,20 @@ impl PackedNets {
         self.ready = true;
     }
 
+    /// Runs rows through the layers in groups of [`GROUP_ROWS`] (`true`) or one block at
+    /// a time, whatever the members' size chose: tests compare the two.
+    #[cfg(test)]
+    pub(super) fn set_grouped(&mut self, grouped: bool) {
+        self.grouped = grouped;
+    }
+
     /// Forward pass of member `k` like [`Mlp::forward`]: `rows` row-major rows of `x` into
     /// row-major `out`. Rows go through all layers in blocks of `RB` rows ([`RB_AVX2`],
-    /// [`RB_AVX512`]), held feature-major (`h[f·RB + r]`) in two stack buffers, so that
-    /// one layer's output is the next one's input without any transposition; only the
+    /// [`RB_AVX512`]), one block or a group of blocks at a time ([`GROUP_MIN_BYTES`]),
+    /// held feature-major (`h[f·RB + r]` per block) in two stack buffers, so that one
+    /// layer's output is the next one's input without any transposition; only the
     /// block's input and output are transposed.
-    /// Results depend only on each row's input (not on `rows` or the block). With `dec`,
+    /// Results depend only on each row's input (not on `rows`, the block or the group). With `dec`,
     /// the block's output is decoded while still feature-major ([`Decode::decode_lanes`],
     /// the same values as [`Decode::decode_rows`] on the row-major output).
     pub(super) fn forward(
@@ -394,6 +419,58 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// Running a call's rows through the layers in groups of blocks changes no bits:
+    /// every kernel gives the block-at-a-time outputs with groups forced on, for one and
+    /// several groups, partial blocks and half vectors.
+    #[test]
+    fn row_groups_change_no_bits() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for (sizes, act) in [
+            (vec![24usize, 400, 400, 36], Activation::Silu),
+            (vec![13, 200, 37, 6], Activation::Tanh),
+        ] {
+            let members = random_members(&sizes, act, 2, &mut rng);
+            let (din, dout) = (sizes[0], *sizes.last().unwrap());
+            for &kernel in &kernels() {
+                let mut pk = PackedNets::for_isa(&members, kernel);
+                for rows in [1usize, 5, 16, 33, 64, 65, 100, 131] {
+                    let x: Vec<f32> = (0..rows * din)
+                        .map(|_| rng.random_range(-1.0..1.0))
+                        .collect();
+                    let mut outs = vec![];
+                    for grouped in [false, true] {
+                        pk.set_grouped(grouped);
+                        let mut out = vec![f32::NAN; 2 * rows * dout];
+                        for (k, net) in members.iter().enumerate() {
+                            let o = &mut out[k * rows * dout..(k + 1) * rows * dout];
+                            pk.forward(net, k, rows, &x, o, None);
+                        }
+                        outs.push(out.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+                    }
+                    assert!(outs[0] == outs[1], "{kernel:?} {sizes:?} rows {rows}");
+                }
+            }
+        }
+    }
+
+    /// Rows go in groups exactly when a member's packed weights pass [`GROUP_MIN_BYTES`]:
+    /// Table D.1's 6 × 400 members do, the default 4 × 200 ones do not.
+    #[test]
+    fn large_members_run_in_row_groups() {
+        if Isa::detect() < Isa::Avx2 {
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for (hidden, width, want) in [(6usize, 400usize, true), (4, 200, false)] {
+            let mut sizes = vec![24];
+            sizes.extend(std::iter::repeat_n(width, hidden));
+            sizes.push(36);
+            let members = vec![Mlp::new(&sizes, Activation::Silu, &mut rng)];
+            let pk = PackedNets::for_isa(&members, Isa::Avx2);
+            assert_eq!(pk.grouped, want, "{hidden} × {width}");
         }
     }
 

@@ -10,7 +10,7 @@
 
 use foresight_proto::Activation;
 
-use super::{PackedNets, MAX_WIDTH, NB, RB_MAX};
+use super::{PackedNets, GROUP_ROWS, MAX_WIDTH, NB, RB_MAX};
 use crate::model::kernel::head::Decode;
 use crate::model::kernel::mlp::Mlp;
 
@@ -250,15 +250,20 @@ fn lanes<S: Simd>(nr: usize) -> usize {
     full * S::W + if half { S::W / 2 } else { 0 }
 }
 
-/// One layer on one feature-major block: `y[c·RB + r] = act(Σ_kk x[kk·RB + r]·w[c, kk] +
-/// b[c])` for the `nr ≤ RB` rows of the block ([`cover`]): pairs of vectors through the
-/// `2 × PAIR_COLS` micro-kernel, a last odd vector through the `1 × NB` one, and last rows
-/// that fill at most half a vector through the `1 × NB` one of `S::Half` (half the work on
-/// cores whose wide FMAs are two narrow ones); then the activation ([`activate`]).
+/// One layer on a group of `rows` rows held as consecutive feature-major blocks of `RB`
+/// rows (block `b`'s inputs at `x + b·RB·k`, `x[kk·RB + r]`; its outputs likewise at
+/// `y + b·RB·n`): `y[c·RB + r] = act(Σ_kk x[kk·RB + r]·w[c, kk] + b[c])`. Each weight
+/// block of [`NB`] columns is read against every block of the group before the next one,
+/// so a call streams a layer's weights once per group rather than once per block (which
+/// matters once a member's weights outgrow L2). In each block ([`cover`]), pairs of
+/// vectors go through the `2 × PAIR_COLS` micro-kernel, a last odd vector through the
+/// `1 × NB` one, and last rows that fill at most half a vector through the `1 × NB` one
+/// of `S::Half` (half the work on cores whose wide FMAs are two narrow ones); then the
+/// activation ([`activate`]).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn layer<S: Simd, const RB: usize>(
-    nr: usize,
+    rows: usize,
     k: usize,
     n: usize,
     x: *const f32,
@@ -267,50 +272,58 @@ unsafe fn layer<S: Simd, const RB: usize>(
     act: Activation,
     y: *mut f32,
 ) {
-    let (full, half) = cover::<S>(nr);
+    let blocks = rows.div_ceil(RB);
+    let block_rows = |b: usize| (rows - b * RB).min(RB);
     let mut c0 = 0;
     while c0 < n {
         let nc = (n - c0).min(NB);
-        let (wb, bb, yb) = (w.add(c0 * k), bias.add(c0), y.add(c0 * RB));
-        let mut v = 0;
-        while v + 2 <= full {
-            let (xv, yv) = (x.add(v * S::W), yb.add(v * S::W));
-            let mut h = 0;
-            while h < nc {
-                let hc = (nc - h).min(S::PAIR_COLS);
-                let (wh, bh, yh) = (wb.add(h), bb.add(h), yv.add(h * RB));
-                macro_rules! go2 {
-                    ($($nc:literal)*) => {
-                        match hc {
-                            $($nc => micro::<S, RB, 2, $nc>(k, xv, wh, bh, yh),)*
-                            _ => unreachable!(),
-                        }
-                    };
+        let (wb, bb) = (w.add(c0 * k), bias.add(c0));
+        for b in 0..blocks {
+            let (full, half) = cover::<S>(block_rows(b));
+            let (xb, yb) = (x.add(b * RB * k), y.add(b * RB * n + c0 * RB));
+            let mut v = 0;
+            while v + 2 <= full {
+                let (xv, yv) = (xb.add(v * S::W), yb.add(v * S::W));
+                let mut h = 0;
+                while h < nc {
+                    let hc = (nc - h).min(S::PAIR_COLS);
+                    let (wh, bh, yh) = (wb.add(h), bb.add(h), yv.add(h * RB));
+                    macro_rules! go2 {
+                        ($($nc:literal)*) => {
+                            match hc {
+                                $($nc => micro::<S, RB, 2, $nc>(k, xv, wh, bh, yh),)*
+                                _ => unreachable!(),
+                            }
+                        };
+                    }
+                    go2!(1 2 3 4 5 6 7 8 9 10 11 12);
+                    h += hc;
                 }
-                go2!(1 2 3 4 5 6 7 8 9 10 11 12);
-                h += hc;
+                v += 2;
             }
-            v += 2;
-        }
-        macro_rules! go1 {
-            ($s:ty; $($nc:literal)*) => {{
-                let (xv, yv) = (x.add(v * S::W), yb.add(v * S::W));
-                match nc {
-                    $($nc => micro::<$s, RB, 1, $nc>(k, xv, wb, bb, yv),)*
-                    _ => unreachable!(),
-                }
-            }};
-        }
-        if v < full {
-            go1!(S; 1 2 3 4 5 6 7 8 9 10 11 12);
-            v += 1;
-        }
-        if half {
-            go1!(S::Half; 1 2 3 4 5 6 7 8 9 10 11 12);
+            macro_rules! go1 {
+                ($s:ty; $($nc:literal)*) => {{
+                    let (xv, yv) = (xb.add(v * S::W), yb.add(v * S::W));
+                    match nc {
+                        $($nc => micro::<$s, RB, 1, $nc>(k, xv, wb, bb, yv),)*
+                        _ => unreachable!(),
+                    }
+                }};
+            }
+            if v < full {
+                go1!(S; 1 2 3 4 5 6 7 8 9 10 11 12);
+                v += 1;
+            }
+            if half {
+                go1!(S::Half; 1 2 3 4 5 6 7 8 9 10 11 12);
+            }
         }
         c0 += nc;
     }
-    activate::<S, RB>(act, n, full, half, y);
+    for b in 0..blocks {
+        let (full, half) = cover::<S>(block_rows(b));
+        activate::<S, RB>(act, n, full, half, y.add(b * RB * n));
+    }
 }
 
 /// `act` in place on the `n` outputs of a block computed by [`layer`] (`full` vectors and
@@ -396,23 +409,31 @@ impl PackedNets {
         let (din, dout) = (net.in_dim(), net.out_dim());
         let n = net.layers.len();
         const { assert!(RB <= RB_MAX && RB.is_multiple_of(2 * S::W)) };
-        let mut bufs = std::mem::MaybeUninit::<[[f32; RB_MAX * MAX_WIDTH]; 2]>::uninit();
+        const { assert!(GROUP_ROWS.is_multiple_of(RB)) };
+        let group = if self.grouped { GROUP_ROWS } else { RB };
+        let mut bufs = std::mem::MaybeUninit::<[[f32; GROUP_ROWS * MAX_WIDTH]; 2]>::uninit();
         let base = bufs.as_mut_ptr() as *mut f32;
-        let buf = |i: usize| base.add(i * RB * MAX_WIDTH);
+        let buf = |i: usize| base.add(i * GROUP_ROWS * MAX_WIDTH);
         let mut r0 = 0;
         while r0 < rows {
-            let nr = (rows - r0).min(RB);
-            // Input block, feature-major; the lanes past `nr` that [`layer`] computes are
-            // zero (computed, never stored), the lanes past them are not touched.
-            let lanes = lanes::<S>(nr);
+            let gr = (rows - r0).min(group);
+            let blocks = gr.div_ceil(RB);
+            // Input blocks, feature-major; the lanes past a block's rows that [`layer`]
+            // computes are zero (computed, never stored), the lanes past them are not
+            // touched.
             let xt = buf(0);
-            for f in 0..din {
-                for r in 0..lanes {
-                    *xt.add(f * RB + r) = if r < nr {
-                        *x.get_unchecked((r0 + r) * din + f)
-                    } else {
-                        0.0
-                    };
+            for b in 0..blocks {
+                let nr = (gr - b * RB).min(RB);
+                let lanes = lanes::<S>(nr);
+                let (xb, rb0) = (xt.add(b * RB * din), r0 + b * RB);
+                for f in 0..din {
+                    for r in 0..lanes {
+                        *xb.add(f * RB + r) = if r < nr {
+                            *x.get_unchecked((rb0 + r) * din + f)
+                        } else {
+                            0.0
+                        };
+                    }
                 }
             }
             let mut src = 0;
@@ -424,7 +445,7 @@ impl PackedNets {
                     Activation::Identity
                 };
                 layer::<S, RB>(
-                    nr,
+                    gr,
                     l.in_dim,
                     l.out_dim,
                     buf(src),
@@ -435,25 +456,31 @@ impl PackedNets {
                 );
                 src = 1 - src;
             }
-            let yt = buf(src);
-            if let Some(d) = dec {
-                // Inlined here, so the lane loops are compiled with the kernel's features.
-                // Lanes no row of the block uses were never written: zero them so that every
-                // lane decoded is defined (lanes are independent and those are not stored).
-                if lanes < RB {
-                    for c in 0..dout {
-                        std::ptr::write_bytes(yt.add(c * RB + lanes), 0, RB - lanes);
+            for b in 0..blocks {
+                let nr = (gr - b * RB).min(RB);
+                let lanes = lanes::<S>(nr);
+                let yt = buf(src).add(b * RB * dout);
+                if let Some(d) = dec {
+                    // Inlined here, so the lane loops are compiled with the kernel's
+                    // features. Lanes no row of the block uses were never written: zero
+                    // them so that every lane decoded is defined (lanes are independent
+                    // and those are not stored).
+                    if lanes < RB {
+                        for c in 0..dout {
+                            std::ptr::write_bytes(yt.add(c * RB + lanes), 0, RB - lanes);
+                        }
+                    }
+                    d.decode_lanes(std::slice::from_raw_parts_mut(yt, dout * RB), RB);
+                }
+                let rb0 = r0 + b * RB;
+                for r in 0..nr {
+                    let row = out.get_unchecked_mut((rb0 + r) * dout..(rb0 + r + 1) * dout);
+                    for (c, v) in row.iter_mut().enumerate() {
+                        *v = *yt.add(c * RB + r);
                     }
                 }
-                d.decode_lanes(std::slice::from_raw_parts_mut(yt, dout * RB), RB);
             }
-            for r in 0..nr {
-                let row = out.get_unchecked_mut((r0 + r) * dout..(r0 + r + 1) * dout);
-                for (c, v) in row.iter_mut().enumerate() {
-                    *v = *yt.add(c * RB + r);
-                }
-            }
-            r0 += nr;
+            r0 += gr;
         }
     }
 }
