@@ -8,9 +8,9 @@
 //! one layer's output is the next one's input without transposition (for members too
 //! large for L2, several blocks at a time, so that each weight block is read once for all
 //! of them); the hidden activation is applied to each layer's block output, and the
-//! output decoding to the last layer's, before the block is transposed back. The forward pass is
-//! written once over a vector type (`simd.rs`); `avx512.rs` and `avx2.rs` give it their
-//! intrinsics and compile it with their target features. A kernel for another
+//! output decoding to the last layer's, before the block is transposed back. The forward
+//! pass is written once over a vector type (`simd.rs`); `avx512.rs` and `avx2.rs` give it
+//! their intrinsics and compile it with their target features. A kernel for another
 //! [`Isa`] is another such file, dispatched in `PackedNets::forward` and enabled in
 //! [`PackedNets::pack`]. The generic path has no packed kernel (sgemm).
 
@@ -176,9 +176,10 @@ impl PackedNets {
     /// held feature-major (`h[f·RB + r]` per block) in two stack buffers, so that one
     /// layer's output is the next one's input without any transposition; only the
     /// block's input and output are transposed.
-    /// Results depend only on each row's input (not on `rows`, the block or the group). With `dec`,
-    /// the block's output is decoded while still feature-major ([`Decode::decode_lanes`],
-    /// the same values as [`Decode::decode_rows`] on the row-major output).
+    /// Results depend only on each row's input (not on `rows`, the block or the group).
+    /// With `dec`, the block's output is decoded while still feature-major
+    /// ([`Decode::decode_lanes`], the same values as [`Decode::decode_rows`] on the
+    /// row-major output).
     pub(super) fn forward(
         &self,
         net: &Mlp,
