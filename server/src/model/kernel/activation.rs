@@ -6,12 +6,21 @@ use foresight_proto::Activation;
 use super::approx::{exp_approx_with, sigmoid};
 use super::dispatch::simd_dispatch;
 
+/// Applies `y = act(y + bias)` row by row, in place; `y` is `rows × bias.len()`.
+///
+/// The AVX builds compute SiLU with the packed inference kernel's vector code (its bits)
+/// and use fused multiply-adds in `exp`, so their results differ from the baseline build
+/// in the last bits; on one machine results are always reproducible.
+pub fn bias_activation(y: &mut [f32], bias: &[f32], act: Activation) {
+    if matches!(act, Activation::Silu) && super::vector::silu_rows(y, None, Some(bias)) {
+        return;
+    }
+    bias_activation_lanes(y, bias, act)
+}
+
 simd_dispatch! {
-    /// Applies `y = act(y + bias)` row by row, in place; `y` is `rows × bias.len()`.
-    ///
-    /// The AVX builds use fused multiply-adds in `exp`, so their results differ from the
-    /// baseline build in the last bits; on one machine results are always reproducible.
-    pub fn bias_activation<const FMA: bool>(y: &mut [f32], bias: &[f32], act: Activation) {
+    /// [`bias_activation`] in plain loops (every activation but the vector builds' SiLU).
+    fn bias_activation_lanes<const FMA: bool>(y: &mut [f32], bias: &[f32], act: Activation) {
         bias_activation_generic::<FMA>(y, bias, act)
     }
 }
@@ -32,10 +41,18 @@ fn bias_activation_generic<const FMA: bool>(y: &mut [f32], bias: &[f32], act: Ac
     activate_generic::<FMA>(y, act);
 }
 
+/// Applies `act` element-wise in place, with [`bias_activation`]'s bits (the packed
+/// kernel's vector SiLU and fused multiply-adds in the AVX builds).
+pub fn activate(y: &mut [f32], act: Activation) {
+    if matches!(act, Activation::Silu) && super::vector::silu_rows(y, None, None) {
+        return;
+    }
+    activate_lanes(y, act)
+}
+
 simd_dispatch! {
-    /// Applies `act` element-wise in place (fused multiply-adds in the AVX builds, like
-    /// [`bias_activation`]).
-    pub fn activate<const FMA: bool>(y: &mut [f32], act: Activation) {
+    /// [`activate`] in plain loops (every activation but the vector builds' SiLU).
+    fn activate_lanes<const FMA: bool>(y: &mut [f32], act: Activation) {
         activate_generic::<FMA>(y, act)
     }
 }
@@ -55,12 +72,21 @@ fn activate_generic<const FMA: bool>(y: &mut [f32], act: Activation) {
     }
 }
 
+/// The training forward pass's activation: `z = y + bias` row by row, then `y = act(z)`
+/// (the same bits as [`bias_activation`]) and `d = act′(z)`, in one pass; `y` and `d`
+/// are `rows × bias.len()`. SiLU's derivative `σ(z)·(1 + z·(1 − σ(z)))` reuses the
+/// exponential of its value.
+pub fn bias_activation_deriv(y: &mut [f32], d: &mut [f32], bias: &[f32], act: Activation) {
+    if matches!(act, Activation::Silu) && super::vector::silu_rows(y, Some(&mut *d), Some(bias)) {
+        return;
+    }
+    bias_activation_deriv_lanes(y, d, bias, act)
+}
+
 simd_dispatch! {
-    /// The training forward pass's activation: `z = y + bias` row by row, then `y = act(z)`
-    /// (the same bits as [`bias_activation`]) and `d = act′(z)`, in one pass; `y` and `d`
-    /// are `rows × bias.len()`. SiLU's derivative `σ(z)·(1 + z·(1 − σ(z)))` reuses the
-    /// exponential of its value.
-    pub fn bias_activation_deriv<const FMA: bool>(
+    /// [`bias_activation_deriv`] in plain loops (every activation but the vector builds'
+    /// SiLU).
+    fn bias_activation_deriv_lanes<const FMA: bool>(
         y: &mut [f32],
         d: &mut [f32],
         bias: &[f32],

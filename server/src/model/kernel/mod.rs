@@ -9,6 +9,7 @@
 //! | [`gemm`] | row-major products on single-threaded `matrixmultiply::sgemm` |
 //! | [`approx`] | branch-free `exp`, `ln`, softplus, sigmoid, normal quantile |
 //! | [`noise`] | counter-based standard normal numbers for rollouts |
+//! | `vector` | the hand-written kernels' vector type (`Simd`: AVX2, AVX-512), its `exp`, SiLU and tanh, and the SiLU pass of the sgemm layers |
 //! | [`activation`] | activations, their derivatives, the fused bias + activation pass |
 //! | [`mlp`] | one member: [`Mlp`], forward (inference, training) and backward pass |
 //! | [`adamw`] | the optimiser, [`AdamW`] |
@@ -31,6 +32,7 @@ pub mod head;
 pub mod mlp;
 pub mod noise;
 pub mod packed;
+mod vector;
 
 pub use activation::{activate, activation_grad, bias_activation, bias_activation_deriv};
 pub use adamw::AdamW;

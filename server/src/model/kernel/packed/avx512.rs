@@ -1,84 +1,12 @@
-//! The AVX-512F + FMA build of the packed forward pass: [`Simd`] on 16-lane `zmm`
-//! vectors, with micro-kernels of 2 row vectors × 12 columns (24 of the 32 registers) or
-//! 1 row vector × 12 columns, and the AVX2 vectors for a block's last rows.
+//! The AVX-512F + FMA build of the packed forward pass: on 16-lane `zmm` vectors
+//! (`kernel::vector`'s `Avx512`), with micro-kernels of 2 row vectors × 12 columns (24 of
+//! the 32 registers) or 1 row vector × 12 columns, and the AVX2 vectors for a block's last
+//! rows.
 
-use std::arch::x86_64::*;
-
-use super::avx2::Avx2;
-use super::simd::Simd;
 use super::PackedNets;
 use crate::model::kernel::head::Decode;
 use crate::model::kernel::mlp::Mlp;
-
-/// AVX-512F + FMA vectors.
-pub(super) struct Avx512;
-
-// SAFETY: every method is one AVX-512F instruction; the trait's contract makes the caller
-// guarantee the features (with AVX2 for the half vectors).
-unsafe impl Simd for Avx512 {
-    type V = __m512;
-    type Half = Avx2;
-    const W: usize = 16;
-    const PAIR_COLS: usize = 12;
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn pin(mut v: __m512) -> __m512 {
-        std::arch::asm!("/* {0} */", inout(zmm_reg) v, options(pure, nomem, nostack, preserves_flags));
-        v
-    }
-    #[inline(always)]
-    unsafe fn splat(x: f32) -> __m512 {
-        _mm512_set1_ps(x)
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> __m512 {
-        _mm512_loadu_ps(p)
-    }
-    #[inline(always)]
-    unsafe fn store(p: *mut f32, v: __m512) {
-        _mm512_storeu_ps(p, v)
-    }
-    #[inline(always)]
-    unsafe fn broadcast(p: *const f32) -> __m512 {
-        _mm512_set1_ps(*p)
-    }
-    #[inline(always)]
-    unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
-        _mm512_fmadd_ps(a, b, c)
-    }
-    #[inline(always)]
-    unsafe fn fnmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
-        _mm512_fnmadd_ps(a, b, c)
-    }
-    #[inline(always)]
-    unsafe fn add(a: __m512, b: __m512) -> __m512 {
-        _mm512_add_ps(a, b)
-    }
-    #[inline(always)]
-    unsafe fn sub(a: __m512, b: __m512) -> __m512 {
-        _mm512_sub_ps(a, b)
-    }
-    #[inline(always)]
-    unsafe fn mul(a: __m512, b: __m512) -> __m512 {
-        _mm512_mul_ps(a, b)
-    }
-    #[inline(always)]
-    unsafe fn div(a: __m512, b: __m512) -> __m512 {
-        _mm512_div_ps(a, b)
-    }
-    #[inline(always)]
-    unsafe fn max(a: __m512, b: __m512) -> __m512 {
-        _mm512_max_ps(a, b)
-    }
-    #[inline(always)]
-    unsafe fn min(a: __m512, b: __m512) -> __m512 {
-        _mm512_min_ps(a, b)
-    }
-    #[inline(always)]
-    unsafe fn shl23(v: __m512) -> __m512 {
-        _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_castps_si512(v), 23))
-    }
-}
+use crate::model::kernel::vector::avx512::Avx512;
 
 impl PackedNets {
     /// [`PackedNets::forward`] on AVX-512F + FMA ([`PackedNets::forward_simd`]).
@@ -107,6 +35,8 @@ mod tests {
 
     use super::*;
     use crate::model::kernel::dispatch::Isa;
+    use crate::model::kernel::vector::avx2::Avx2;
+    use crate::model::kernel::vector::Simd;
 
     /// [`Avx512`]'s shape in plain Rust: 16 lanes, its micro-kernel columns and AVX2 half
     /// vectors, each lane operation the one the intrinsic computes (x86 `max`/`min`
@@ -274,24 +204,36 @@ mod tests {
         }
         #[target_feature(enable = "avx2,fma")]
         unsafe fn check() {
-            super::super::simd::tests::check_activations::<Lanes16>()
+            crate::model::kernel::vector::tests::check_activations::<Lanes16>()
         }
         // SAFETY: the CPU has the features.
         unsafe { check() }
     }
 
-    /// The vector `exp`, SiLU and tanh of the AVX-512 build against f64 references, on
-    /// CPUs with AVX-512F + FMA.
+    /// The SiLU rows pass of the sgemm-based layers in the AVX-512 shape ([`Lanes16`])
+    /// gives the AVX2 build's bits, and so does the real AVX-512 build where the CPU has
+    /// it (each also checked against f64).
     #[test]
-    fn fused_activations_are_accurate() {
-        if Isa::detect() < Isa::Avx512 {
+    fn the_avx512_shape_gives_the_avx2_silu_rows() {
+        if Isa::detect() < Isa::Avx2 {
             return;
         }
-        #[target_feature(enable = "avx512f,fma")]
-        unsafe fn check() {
-            super::super::simd::tests::check_activations::<Avx512>()
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn lanes() -> (Vec<f32>, Vec<f32>) {
+            use crate::model::kernel::vector::tests::check_silu_rows;
+            (check_silu_rows::<Lanes16>(), check_silu_rows::<Avx2>())
         }
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        unsafe fn real() -> Vec<f32> {
+            crate::model::kernel::vector::tests::check_silu_rows::<Avx512>()
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         // SAFETY: the CPU has the features.
-        unsafe { check() }
+        let (l16, avx2) = unsafe { lanes() };
+        assert_eq!(bits(&l16), bits(&avx2));
+        if Isa::detect() >= Isa::Avx512 {
+            // SAFETY: as above.
+            assert_eq!(bits(&unsafe { real() }), bits(&avx2));
+        }
     }
 }

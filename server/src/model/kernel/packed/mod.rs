@@ -9,10 +9,11 @@
 //! large for L2, several blocks at a time, so that each weight block is read once for all
 //! of them); the hidden activation is applied to each layer's block output, and the
 //! output decoding to the last layer's, before the block is transposed back. The forward
-//! pass is written once over a vector type (`simd.rs`); `avx512.rs` and `avx2.rs` give it
-//! their intrinsics and compile it with their target features. A kernel for another
-//! [`Isa`] is another such file, dispatched in `PackedNets::forward` and enabled in
-//! [`PackedNets::pack`]. The generic path has no packed kernel (sgemm).
+//! pass is written once (`simd.rs`) over the vector type of `kernel::vector`; `avx512.rs`
+//! and `avx2.rs` compile it with their build of that type and its target features. A
+//! kernel for another [`Isa`] is another such file (with its vector type), dispatched in
+//! `PackedNets::forward` and enabled in [`PackedNets::pack`]. The generic path has no
+//! packed kernel (sgemm).
 
 use super::dispatch::{isa, Isa};
 use super::head::Decode;
@@ -147,12 +148,11 @@ impl PackedNets {
                 let (k, n) = (l.in_dim, l.out_dim);
                 let nb = n.div_ceil(NB);
                 for p in 0..nb {
+                    let (c0, w) = (p * NB, (n - p * NB).min(NB));
                     for kk in 0..k {
                         let dst = &mut self.data[w0 + (p * k + kk) * NB..][..NB];
-                        for (c, d) in dst.iter_mut().enumerate() {
-                            let col = p * NB + c;
-                            *d = if col < n { l.weight[kk * n + col] } else { 0.0 };
-                        }
+                        dst[..w].copy_from_slice(&l.weight[kk * n + c0..][..w]);
+                        dst[w..].fill(0.0);
                     }
                 }
                 for (c, d) in self.data[b0..b0 + nb * NB].iter_mut().enumerate() {
